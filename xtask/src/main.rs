@@ -1,2 +1,51 @@
-//! Project automation.
-fn main() {}
+//! `cargo xtask`: the project's automation.
+//!
+//! - `cargo xtask systems`: the benchmark systems, their settings, and how `beta` fits them.
+//! - `cargo xtask simulate`: one ground-truth trajectory, as CSV or JSON on stdout.
+//! - `cargo xtask generate`: a multi-task pool file.
+
+mod generate;
+mod simulate;
+mod systems;
+mod util;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "cargo xtask", about = "Automation for the lilad workspace", version)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// List the systems and their settings, with rho^2 of the drawn tasks against beta.
+    Systems(systems::Args),
+    /// Write one ground-truth trajectory to stdout.
+    Simulate(simulate::Args),
+    /// Generate a multi-task pool of state/next-state pairs and save it.
+    Generate(generate::Args),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Systems(args) => systems::run(args),
+        Command::Simulate(args) => simulate::run(args),
+        Command::Generate(args) => generate::run(args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(err) => {
+            // A user mistake gets its message and the chain of causes, never a backtrace.
+            eprintln!("error: {err}");
+            for cause in err.chain().skip(1) {
+                eprintln!("  caused by: {cause}");
+            }
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,208 @@
+//! The pool file format, version 1.
+//!
+//! ```text
+//! magic        8 bytes   b"LILADPL\0"
+//! version      u32 LE    1
+//! header_len   u32 LE
+//! header       header_len bytes of JSON (serde): system, dimension, sizes, seed, parameters
+//! header_crc   u32 LE    CRC-32 of the header bytes
+//! data         for each task: states [N, d] f32 LE, then next states [N, d] f32 LE
+//! data_crc     u32 LE    CRC-32 of the data bytes
+//! ```
+//! The header fixes the data length, so a truncated file is caught before any data are read;
+//! the two CRCs catch damaged bytes. Data stream through a fixed-size buffer in both
+//! directions, so reading or writing never holds a second copy of the pool.
+
+use std::fs::File;
+use std::io::{BufReader, BufWriter, Read, Write};
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::PoolError;
+
+pub(crate) const MAGIC: &[u8; 8] = b"LILADPL\0";
+pub(crate) const VERSION: u32 = 1;
+/// Headers are small (parameters of each task); anything larger is damage.
+const MAX_HEADER: u32 = 256 << 20;
+/// Bytes converted per read or write call.
+const CHUNK: usize = 1 << 20;
+
+/// What a pool file says about itself.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PoolHeader {
+    /// System name.
+    pub system: String,
+    /// Fingerprint of the system definition the pool was made from.
+    pub spec_fingerprint: String,
+    /// State dimension `d`.
+    pub dim: usize,
+    /// Number of tasks `M`.
+    pub tasks: usize,
+    /// Pairs per task `N`.
+    pub pairs_per_task: usize,
+    /// Pairs per rollout used to cut the pairs.
+    pub rollout_steps: usize,
+    /// Seed of the pool.
+    pub seed: u64,
+    /// Parameter names.
+    pub parameter_names: Vec<String>,
+    /// Parameters of each task, `[M][p]`.
+    pub parameters: Vec<Vec<f64>>,
+}
+
+impl PoolHeader {
+    /// `f32` values of one task: states and next states.
+    pub(crate) fn task_values(&self) -> usize {
+        2 * self.pairs_per_task * self.dim
+    }
+
+    fn data_bytes(&self) -> u64 {
+        4 * (self.tasks as u64) * (self.task_values() as u64)
+    }
+}
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> PoolError + '_ {
+    move |source| PoolError::Io { path: path.to_path_buf(), source }
+}
+
+/// Writes a pool task by task into a temporary file that replaces `path` only when complete.
+pub(crate) struct PoolWriter {
+    path: PathBuf,
+    temporary: PathBuf,
+    out: Option<BufWriter<File>>,
+    crc: crc32fast::Hasher,
+    bytes: Vec<u8>,
+    tasks_left: usize,
+    task_values: usize,
+}
+
+impl PoolWriter {
+    pub(crate) fn create(path: &Path, header: &PoolHeader) -> Result<Self, PoolError> {
+        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let temporary = path.with_file_name(format!(".{name}.partial-{}", std::process::id()));
+        let mut out = BufWriter::with_capacity(CHUNK, File::create(&temporary).map_err(io(&temporary))?);
+        let json = serde_json::to_vec(header).expect("a pool header serialises");
+        let mut preamble = Vec::with_capacity(json.len() + 20);
+        preamble.extend_from_slice(MAGIC);
+        preamble.extend_from_slice(&VERSION.to_le_bytes());
+        preamble.extend_from_slice(&(json.len() as u32).to_le_bytes());
+        preamble.extend_from_slice(&json);
+        preamble.extend_from_slice(&crc32fast::hash(&json).to_le_bytes());
+        out.write_all(&preamble).map_err(io(&temporary))?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            temporary,
+            out: Some(out),
+            crc: crc32fast::Hasher::new(),
+            bytes: Vec::with_capacity(CHUNK),
+            tasks_left: header.tasks,
+            task_values: header.task_values(),
+        })
+    }
+
+    /// Appends the next task's states and next states (`[N, d]` each).
+    #[track_caller]
+    pub(crate) fn write_task(&mut self, states: &[f32], next_states: &[f32]) -> Result<(), PoolError> {
+        assert!(self.tasks_left > 0, "more tasks written than the header announces");
+        assert_eq!(states.len() + next_states.len(), self.task_values, "task has the wrong number of values");
+        let out = self.out.as_mut().expect("writer is open");
+        for values in [states, next_states] {
+            for chunk in values.chunks(CHUNK / 4) {
+                self.bytes.clear();
+                self.bytes.extend(chunk.iter().flat_map(|v| v.to_le_bytes()));
+                self.crc.update(&self.bytes);
+                out.write_all(&self.bytes).map_err(io(&self.temporary))?;
+            }
+        }
+        self.tasks_left -= 1;
+        Ok(())
+    }
+
+    /// Writes the checksum, syncs and moves the file into place.
+    pub(crate) fn finish(mut self) -> Result<(), PoolError> {
+        assert_eq!(self.tasks_left, 0, "fewer tasks written than the header announces");
+        let mut out = self.out.take().expect("writer is open");
+        let crc = std::mem::take(&mut self.crc).finalize();
+        out.write_all(&crc.to_le_bytes()).map_err(io(&self.temporary))?;
+        let file = out.into_inner().map_err(|e| io(&self.temporary)(e.into_error()))?;
+        file.sync_all().map_err(io(&self.temporary))?;
+        std::fs::rename(&self.temporary, &self.path).map_err(io(&self.path))?;
+        Ok(())
+    }
+}
+
+impl Drop for PoolWriter {
+    fn drop(&mut self) {
+        // An unfinished pool never replaces anything: remove the partial file.
+        if self.out.take().is_some() {
+            let _ = std::fs::remove_file(&self.temporary);
+        }
+    }
+}
+
+/// Reads a pool file into `(header, states, next_states)`, checking everything.
+pub(crate) fn read(path: &Path) -> Result<(PoolHeader, Vec<f32>, Vec<f32>), PoolError> {
+    let corrupted = |detail: String| PoolError::Corrupted { path: path.to_path_buf(), detail };
+    let file = File::open(path).map_err(io(path))?;
+    let on_disk = file.metadata().map_err(io(path))?.len();
+    let mut input = BufReader::with_capacity(CHUNK, file);
+
+    let mut preamble = [0u8; 16];
+    if input.read_exact(&mut preamble).is_err() || &preamble[..8] != MAGIC {
+        return Err(PoolError::NotAPool { path: path.to_path_buf() });
+    }
+    let version = u32::from_le_bytes(preamble[8..12].try_into().unwrap());
+    if version != VERSION {
+        return Err(PoolError::Version { path: path.to_path_buf(), found: version, expected: VERSION });
+    }
+    let header_len = u32::from_le_bytes(preamble[12..16].try_into().unwrap());
+    if header_len > MAX_HEADER || 16 + header_len as u64 + 4 > on_disk {
+        return Err(corrupted(format!("header length {header_len} does not fit a file of {on_disk} bytes")));
+    }
+    let mut json = vec![0u8; header_len as usize + 4];
+    input.read_exact(&mut json).map_err(io(path))?;
+    let stored_crc = u32::from_le_bytes(json[header_len as usize..].try_into().unwrap());
+    json.truncate(header_len as usize);
+    if crc32fast::hash(&json) != stored_crc {
+        return Err(corrupted("header checksum mismatch".into()));
+    }
+    let header: PoolHeader =
+        serde_json::from_slice(&json).map_err(|e| corrupted(format!("header does not parse: {e}")))?;
+    if header.parameters.len() != header.tasks
+        || header.parameters.iter().any(|p| p.len() != header.parameter_names.len())
+        || header.dim == 0
+    {
+        return Err(corrupted("header sizes are inconsistent".into()));
+    }
+    let expected = 16 + header_len as u64 + 4 + header.data_bytes() + 4;
+    if expected != on_disk {
+        return Err(PoolError::Length { path: path.to_path_buf(), expected, found: on_disk });
+    }
+
+    let per_array = header.pairs_per_task * header.dim;
+    let mut states = vec![0f32; header.tasks * per_array];
+    let mut next_states = vec![0f32; header.tasks * per_array];
+    let mut crc = crc32fast::Hasher::new();
+    let mut bytes = vec![0u8; CHUNK];
+    for t in 0..header.tasks {
+        let range = t * per_array..(t + 1) * per_array;
+        for values in [&mut states[range.clone()], &mut next_states[range]] {
+            for chunk in values.chunks_mut(CHUNK / 4) {
+                let buf = &mut bytes[..chunk.len() * 4];
+                input.read_exact(buf).map_err(io(path))?;
+                crc.update(buf);
+                for (v, b) in chunk.iter_mut().zip(buf.chunks_exact(4)) {
+                    *v = f32::from_le_bytes(b.try_into().unwrap());
+                }
+            }
+        }
+    }
+    let mut trailer = [0u8; 4];
+    input.read_exact(&mut trailer).map_err(io(path))?;
+    if crc.finalize() != u32::from_le_bytes(trailer) {
+        return Err(corrupted("data checksum mismatch".into()));
+    }
+    Ok((header, states, next_states))
+}

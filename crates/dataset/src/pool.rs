@@ -1,0 +1,234 @@
+//! The multi-task pool: `M` parameter draws, `N` shuffled pairs each, `f32`.
+
+use std::path::Path;
+
+use lilad_systems::SystemSpec;
+use rayon::prelude::*;
+
+use crate::error::PoolError;
+use crate::format::{self, PoolHeader, PoolWriter};
+use crate::pairs::task_pairs;
+
+/// Sizes and seed of a pool.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct PoolConfig {
+    /// Number of parameter draws `M`.
+    pub tasks: usize,
+    /// Pairs per task `N`.
+    pub pairs_per_task: usize,
+    /// Pairs each rollout contributes.
+    pub rollout_steps: usize,
+    /// Seed: parameters of task `i` and its pairs come from streams keyed by it.
+    pub seed: u64,
+}
+
+impl PoolConfig {
+    /// The defaults of a system's `[pool]` table (the paper's Table 2 sizes).
+    pub fn from_spec(spec: &SystemSpec) -> Self {
+        let p = &spec.pool;
+        Self { tasks: p.tasks, pairs_per_task: p.pairs_per_task, rollout_steps: p.rollout_steps, seed: p.seed }
+    }
+
+    /// Bytes the pool's data take in memory (and, within a few kilobytes, on disk).
+    pub fn data_bytes(&self, dim: usize) -> u64 {
+        8 * (self.tasks as u64) * (self.pairs_per_task as u64) * dim as u64
+    }
+}
+
+/// A pool of state/next-state pairs of `M` tasks.
+///
+/// # Shapes
+/// `states` and `next_states` are `[M, N, d]` row-major; pair `j` of task `i` is
+/// `(states[i, j, :], next_states[i, j, :])` with `next_states[i, j] = f_i(states[i, j])`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TaskPool {
+    header: PoolHeader,
+    states: Vec<f32>,
+    next_states: Vec<f32>,
+}
+
+/// A stable fingerprint of a system definition (CRC-32 of its canonical JSON).
+pub(crate) fn fingerprint(spec: &SystemSpec) -> String {
+    let json = serde_json::to_vec(spec).expect("a system spec serialises");
+    format!("{:08x}", crc32fast::hash(&json))
+}
+
+fn header_for(spec: &SystemSpec, config: &PoolConfig) -> PoolHeader {
+    assert!(config.tasks > 0 && config.pairs_per_task > 0 && config.rollout_steps > 0, "pool sizes must be positive");
+    PoolHeader {
+        system: spec.name.clone(),
+        spec_fingerprint: fingerprint(spec),
+        dim: spec.dim(),
+        tasks: config.tasks,
+        pairs_per_task: config.pairs_per_task,
+        rollout_steps: config.rollout_steps,
+        seed: config.seed,
+        parameter_names: spec.parameters.names.clone(),
+        parameters: spec.draw_tasks(config.seed, config.tasks).into_iter().map(|t| t.params).collect(),
+    }
+}
+
+impl TaskPool {
+    /// Generates a pool in memory, tasks in parallel. `progress` is called once per finished task.
+    pub fn generate(spec: &SystemSpec, config: &PoolConfig, progress: impl Fn() + Sync) -> Self {
+        let header = header_for(spec, config);
+        let per_task = config.pairs_per_task * spec.dim();
+        let mut states = vec![0f32; config.tasks * per_task];
+        let mut next_states = vec![0f32; config.tasks * per_task];
+        let tasks = spec.draw_tasks(config.seed, config.tasks);
+        states
+            .par_chunks_mut(per_task)
+            .zip(next_states.par_chunks_mut(per_task))
+            .zip(tasks.par_iter())
+            .enumerate()
+            .for_each(|(i, ((x, y), task))| {
+                task_pairs(spec, task, config.seed, i as u64, config.rollout_steps, x, y);
+                progress();
+            });
+        Self { header, states, next_states }
+    }
+
+    /// Generates a pool straight into a file, a few tasks at a time, so the pool is never
+    /// held in memory. The file appears at `path` only once it is complete.
+    pub fn generate_to_file(
+        spec: &SystemSpec,
+        config: &PoolConfig,
+        path: &Path,
+        progress: impl Fn() + Sync,
+    ) -> Result<(), PoolError> {
+        let header = header_for(spec, config);
+        let mut writer = PoolWriter::create(path, &header)?;
+        let tasks = spec.draw_tasks(config.seed, config.tasks);
+        let per_task = config.pairs_per_task * spec.dim();
+        let window = rayon::current_num_threads().max(1);
+        let mut buffers = vec![(vec![0f32; per_task], vec![0f32; per_task]); window.min(config.tasks)];
+        for start in (0..config.tasks).step_by(window) {
+            let end = (start + window).min(config.tasks);
+            buffers[..end - start].par_iter_mut().enumerate().for_each(|(k, (x, y))| {
+                let i = start + k;
+                task_pairs(spec, &tasks[i], config.seed, i as u64, config.rollout_steps, x, y);
+                progress();
+            });
+            for (x, y) in &buffers[..end - start] {
+                writer.write_task(x, y)?;
+            }
+        }
+        writer.finish()
+    }
+
+    /// Saves the pool atomically (temporary file, then rename).
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<(), PoolError> {
+        let mut writer = PoolWriter::create(path.as_ref(), &self.header)?;
+        for i in 0..self.tasks() {
+            writer.write_task(self.task_states(i), self.task_next_states(i))?;
+        }
+        writer.finish()
+    }
+
+    /// Loads and validates a pool: magic, version, length, checksums and finiteness.
+    pub fn load(path: impl AsRef<Path>) -> Result<Self, PoolError> {
+        let path = path.as_ref();
+        let (header, states, next_states) = format::read(path)?;
+        let d = header.dim;
+        let per_task = header.pairs_per_task * d;
+        for (which, values) in [(0, &states), (d, &next_states)] {
+            if let Some(k) = values.iter().position(|v| !v.is_finite()) {
+                return Err(PoolError::NonFinite {
+                    path: path.to_path_buf(),
+                    task: k / per_task,
+                    pair: (k % per_task) / d,
+                    coordinate: which + k % d,
+                    value: values[k],
+                });
+            }
+        }
+        Ok(Self { header, states, next_states })
+    }
+
+    /// Loads a pool and checks that it was made from this definition of `spec`.
+    pub fn load_for(path: impl AsRef<Path>, spec: &SystemSpec) -> Result<Self, PoolError> {
+        let path = path.as_ref();
+        let pool = Self::load(path)?;
+        let wrong = |detail: String| PoolError::WrongSystem { path: path.to_path_buf(), detail };
+        if pool.header.system != spec.name || pool.header.dim != spec.dim() {
+            return Err(wrong(format!(
+                "pool of system `{}` (dimension {}), expected `{}` (dimension {})",
+                pool.header.system,
+                pool.header.dim,
+                spec.name,
+                spec.dim()
+            )));
+        }
+        if pool.header.spec_fingerprint != fingerprint(spec) {
+            return Err(wrong(format!(
+                "pool was generated from another definition of system `{}` (the system file changed since); \
+                 regenerate it with `cargo xtask generate --system {}`",
+                spec.name, spec.name
+            )));
+        }
+        Ok(pool)
+    }
+
+    /// System name.
+    pub fn system(&self) -> &str {
+        &self.header.system
+    }
+
+    /// State dimension `d`.
+    pub fn dim(&self) -> usize {
+        self.header.dim
+    }
+
+    /// Number of tasks `M`.
+    pub fn tasks(&self) -> usize {
+        self.header.tasks
+    }
+
+    /// Pairs per task `N`.
+    pub fn pairs_per_task(&self) -> usize {
+        self.header.pairs_per_task
+    }
+
+    /// Seed the pool was generated with.
+    pub fn seed(&self) -> u64 {
+        self.header.seed
+    }
+
+    /// Parameter names.
+    pub fn parameter_names(&self) -> &[String] {
+        &self.header.parameter_names
+    }
+
+    /// Parameters of task `i`.
+    pub fn parameters(&self, i: usize) -> &[f64] {
+        &self.header.parameters[i]
+    }
+
+    /// States of task `i`, `[N, d]`.
+    pub fn task_states(&self, i: usize) -> &[f32] {
+        let n = self.header.pairs_per_task * self.header.dim;
+        &self.states[i * n..(i + 1) * n]
+    }
+
+    /// Next states of task `i`, `[N, d]`.
+    pub fn task_next_states(&self, i: usize) -> &[f32] {
+        let n = self.header.pairs_per_task * self.header.dim;
+        &self.next_states[i * n..(i + 1) * n]
+    }
+
+    /// All states, `[M, N, d]`.
+    pub fn states(&self) -> &[f32] {
+        &self.states
+    }
+
+    /// All next states, `[M, N, d]`.
+    pub fn next_states(&self) -> &[f32] {
+        &self.next_states
+    }
+
+    /// Splits task indices into training and held-out validation tasks (the last `validation`).
+    pub fn train_validation_split(&self, validation: usize) -> (Vec<usize>, Vec<usize>) {
+        let cut = self.tasks().saturating_sub(validation);
+        ((0..cut).collect(), (cut..self.tasks()).collect())
+    }
+}

@@ -1,0 +1,351 @@
+//! A system's definition as read from `data/systems/<name>.toml`.
+//!
+//! A [`SystemSpec`] holds everything that makes a benchmark system: the model and its fixed
+//! constants, the Gaussian distribution of its random parameters, the discretisation (sampling
+//! interval, integrator, sub-steps), the Lyapunov coefficient `beta` that fits that discretisation,
+//! the initial-state sampler and the horizons of pool and test rollouts.
+//!
+//! Parsing is strict (`deny_unknown_fields` everywhere) and is followed by [`SystemSpec::validate`],
+//! which checks what the TOML grammar cannot: vector lengths against the model's dimension and
+//! parameter count, positivity of variances and intervals, and consistency of the boxes. Every
+//! error names the file and the field.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::SpecError;
+use crate::models::ModelSpec;
+
+/// A whole system definition: model, parameter distribution, discretisation and protocol.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SystemSpec {
+    /// Short name used on the command line (`sp`, `dp`, `mg`, `seir`, `pde`).
+    pub name: String,
+    /// Human-readable title.
+    pub title: String,
+    /// One name per state coordinate; its length is the state dimension.
+    pub state_names: Vec<String>,
+    /// Lyapunov decrease coefficient: a certified model must satisfy `V(x_{k+1}) <= beta V(x_k)`.
+    pub beta: f64,
+    /// Steps of a ground-truth test rollout.
+    pub horizon: usize,
+    /// A rollout whose final state has Euclidean norm below this radius counts as converged.
+    pub converged_radius: f64,
+    /// The continuous-time model and its fixed constants.
+    pub model: ModelSpec,
+    /// Gaussian distribution of the random parameters.
+    pub parameters: ParameterDistribution,
+    /// How the continuous-time model becomes the discrete map `x_{k+1} = f(x_k)`.
+    pub discretisation: Discretisation,
+    /// How initial states of rollouts are drawn.
+    pub initial_states: InitialStateSampler,
+    /// Multi-task pool defaults.
+    pub pool: PoolDefaults,
+    /// The test-time protocol.
+    pub test: TestDefaults,
+}
+
+/// Independent Gaussian parameters `theta ~ N(mean, diag(variance))`.
+///
+/// The entries of `variance` are variances, not standard deviations (the paper writes
+/// `Sigma = diag(...)`). A parameter marked `positive` is physical (a length, a mass, a rate):
+/// a draw with any non-positive positive-marked entry is redrawn.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ParameterDistribution {
+    /// Names, in the order the model expects them.
+    pub names: Vec<String>,
+    /// Means.
+    pub mean: Vec<f64>,
+    /// Variances (>= 0; 0 fixes the parameter at its mean).
+    pub variance: Vec<f64>,
+    /// Which parameters must be strictly positive.
+    pub positive: Vec<bool>,
+}
+
+/// The integrator that turns the vector field into a sampled map.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Scheme {
+    /// Classical fourth-order Runge-Kutta.
+    Rk4,
+    /// Explicit (forward) Euler.
+    Euler,
+}
+
+/// Sampling interval and integrator.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Discretisation {
+    /// Integrator.
+    pub scheme: Scheme,
+    /// Sampling interval between consecutive states (time units of the model).
+    pub dt: f64,
+    /// Integrator steps per sample: each of length `dt / substeps`.
+    pub substeps: usize,
+}
+
+/// How initial states are drawn.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub enum InitialStateSampler {
+    /// Uniform in the axis-aligned box `[low, high]`.
+    Box {
+        /// Lower corner.
+        low: Vec<f64>,
+        /// Upper corner.
+        high: Vec<f64>,
+    },
+    /// Uniform in the cube `[low, high]^d` (the same bounds for every coordinate).
+    Cube {
+        /// Lower bound of every coordinate.
+        low: f64,
+        /// Upper bound of every coordinate.
+        high: f64,
+    },
+    /// Compartment fractions `S, E, I >= 0` uniform on the simplex `S + E + I <= max_total` of
+    /// each population, with `R~ = -(S + E + I)` so the state lies on the conservation manifold.
+    SeirSimplex {
+        /// Largest initial share of the population outside the removed class.
+        max_total: f64,
+    },
+}
+
+/// Defaults for the multi-task pool (the paper's Table 2 sizes).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PoolDefaults {
+    /// Number of parameter draws `M`.
+    pub tasks: usize,
+    /// State/next-state pairs per task `N`.
+    pub pairs_per_task: usize,
+    /// Each pool rollout from a fresh random initial state contributes this many pairs.
+    pub rollout_steps: usize,
+    /// Seed of the training pool.
+    pub seed: u64,
+}
+
+/// Defaults for the test-time protocol.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TestDefaults {
+    /// Number of test-time parameter draws (the paper uses 5).
+    pub tasks: usize,
+    /// Seed of the test-time draws: distinct from the pool's.
+    pub seed: u64,
+    /// Pairs in each test task's context.
+    pub context_pairs: usize,
+    /// Fixed initial states, the same for every test task. If empty, `sampled_initial_states`
+    /// states are drawn once from the initial-state sampler with the test seed.
+    #[serde(default)]
+    pub initial_states: Vec<Vec<f64>>,
+    /// How many initial states to draw when `initial_states` is empty.
+    #[serde(default)]
+    pub sampled_initial_states: usize,
+}
+
+impl SystemSpec {
+    /// State dimension.
+    pub fn dim(&self) -> usize {
+        self.state_names.len()
+    }
+
+    /// Parses and validates a spec from TOML text; `origin` names the source in errors.
+    pub fn from_toml_str(text: &str, origin: impl Into<PathBuf>) -> Result<Self, SpecError> {
+        let origin = origin.into();
+        let spec: SystemSpec = toml::from_str(text).map_err(|e| SpecError::Parse {
+            file: origin.clone(),
+            message: e.to_string(),
+        })?;
+        spec.validate(&origin)?;
+        Ok(spec)
+    }
+
+    /// Reads, parses and validates a spec file.
+    pub fn from_file(path: impl AsRef<Path>) -> Result<Self, SpecError> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path).map_err(|e| SpecError::Io {
+            file: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        Self::from_toml_str(&text, path)
+    }
+
+    /// Checks everything the TOML grammar cannot; `origin` names the file in the error.
+    pub fn validate(&self, origin: &Path) -> Result<(), SpecError> {
+        let bad = |field: &str, message: String| SpecError::Invalid {
+            file: origin.to_path_buf(),
+            field: field.to_string(),
+            message,
+        };
+        let dim = self.dim();
+        let model_dim = self.model.dim();
+        if dim != model_dim {
+            return Err(bad(
+                "state_names",
+                format!(
+                    "model `{}` has {model_dim} states, but {dim} state names are given",
+                    self.model.kind_name()
+                ),
+            ));
+        }
+        if !(self.beta > 0.0 && self.beta < 1.0) {
+            return Err(bad("beta", format!("must lie in (0, 1), got {}", self.beta)));
+        }
+        if self.horizon == 0 {
+            return Err(bad("horizon", "must be at least 1".into()));
+        }
+        if !(self.converged_radius.is_finite() && self.converged_radius > 0.0) {
+            return Err(bad(
+                "converged_radius",
+                format!("must be a positive number, got {}", self.converged_radius),
+            ));
+        }
+
+        let p = &self.parameters;
+        let expected = self.model.parameter_names();
+        if p.names != expected {
+            return Err(bad(
+                "parameters.names",
+                format!(
+                    "model `{}` takes parameters {:?} in this order, got {:?}",
+                    self.model.kind_name(),
+                    expected,
+                    p.names
+                ),
+            ));
+        }
+        let n = expected.len();
+        for (field, len) in [
+            ("parameters.mean", p.mean.len()),
+            ("parameters.variance", p.variance.len()),
+            ("parameters.positive", p.positive.len()),
+        ] {
+            if len != n {
+                return Err(bad(
+                    field,
+                    format!("needs {n} entries (one per parameter {expected:?}), got {len}"),
+                ));
+            }
+        }
+        for (i, (&m, &v)) in p.mean.iter().zip(&p.variance).enumerate() {
+            if !m.is_finite() {
+                return Err(bad(
+                    &format!("parameters.mean[{i}]"),
+                    format!("must be finite, got {m}"),
+                ));
+            }
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(bad(
+                    &format!("parameters.variance[{i}]"),
+                    format!("is a variance and must be >= 0, got {v}"),
+                ));
+            }
+            if p.positive[i] && m <= 0.0 {
+                return Err(bad(
+                    &format!("parameters.mean[{i}]"),
+                    format!(
+                        "parameter `{}` is marked positive, so its mean must be > 0, got {m}",
+                        p.names[i]
+                    ),
+                ));
+            }
+        }
+
+        let d = &self.discretisation;
+        if !(d.dt.is_finite() && d.dt > 0.0) {
+            return Err(bad(
+                "discretisation.dt",
+                format!("must be a positive number, got {}", d.dt),
+            ));
+        }
+        if d.substeps == 0 {
+            return Err(bad("discretisation.substeps", "must be at least 1".into()));
+        }
+
+        match &self.initial_states {
+            InitialStateSampler::Box { low, high } => {
+                for (field, v) in [("initial_states.box.low", low), ("initial_states.box.high", high)] {
+                    if v.len() != dim {
+                        return Err(bad(
+                            field,
+                            format!("needs {dim} entries (the state dimension), got {}", v.len()),
+                        ));
+                    }
+                }
+                if let Some(i) = (0..dim).find(|&i| !(low[i].is_finite() && high[i].is_finite() && low[i] <= high[i])) {
+                    return Err(bad(
+                        &format!("initial_states.box.low[{i}]"),
+                        format!("needs finite low <= high, got low {} and high {}", low[i], high[i]),
+                    ));
+                }
+            }
+            InitialStateSampler::Cube { low, high } => {
+                if !(low.is_finite() && high.is_finite() && low <= high) {
+                    return Err(bad(
+                        "initial_states.cube",
+                        format!("needs finite low <= high, got low {low} and high {high}"),
+                    ));
+                }
+            }
+            InitialStateSampler::SeirSimplex { max_total } => {
+                if !matches!(self.model, ModelSpec::Seir(_)) {
+                    return Err(bad(
+                        "initial_states.seir-simplex",
+                        "applies to the `seir` model only; use `box` instead".into(),
+                    ));
+                }
+                if !(*max_total > 0.0 && *max_total <= 1.0) {
+                    return Err(bad(
+                        "initial_states.seir-simplex.max_total",
+                        format!("is a population share and must lie in (0, 1], got {max_total}"),
+                    ));
+                }
+            }
+        }
+
+        let pool = &self.pool;
+        for (field, v) in [
+            ("pool.tasks", pool.tasks),
+            ("pool.pairs_per_task", pool.pairs_per_task),
+            ("pool.rollout_steps", pool.rollout_steps),
+        ] {
+            if v == 0 {
+                return Err(bad(field, "must be at least 1".into()));
+            }
+        }
+        let t = &self.test;
+        if t.tasks == 0 {
+            return Err(bad("test.tasks", "must be at least 1".into()));
+        }
+        if t.context_pairs == 0 {
+            return Err(bad("test.context_pairs", "must be at least 1".into()));
+        }
+        if t.seed == pool.seed {
+            return Err(bad(
+                "test.seed",
+                format!("must differ from pool.seed ({}) so test tasks are fresh draws", pool.seed),
+            ));
+        }
+        if t.initial_states.is_empty() && t.sampled_initial_states == 0 {
+            return Err(bad(
+                "test.initial_states",
+                "give fixed initial states, or set test.sampled_initial_states > 0".into(),
+            ));
+        }
+        for (i, x0) in t.initial_states.iter().enumerate() {
+            if x0.len() != dim {
+                return Err(bad(
+                    &format!("test.initial_states[{i}]"),
+                    format!("needs {dim} entries (the state dimension), got {}", x0.len()),
+                ));
+            }
+            if x0.iter().any(|v| !v.is_finite()) {
+                return Err(bad(&format!("test.initial_states[{i}]"), "must be finite".into()));
+            }
+        }
+        self.model.validate(dim).map_err(|(field, message)| bad(&format!("model.{field}"), message))
+    }
+}
