@@ -232,3 +232,26 @@ impl TaskPool {
         ((0..cut).collect(), (cut..self.tasks()).collect())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_pool_with_a_nan_is_rejected_on_load() {
+        let spec = SystemSpec::builtin("sp").unwrap();
+        let config = PoolConfig { tasks: 3, pairs_per_task: 20, rollout_steps: 5, seed: 4 };
+        let mut pool = TaskPool::generate(&spec, &config, || {});
+        // Task 1, pair 7, next-state coordinate 1.
+        pool.next_states[20 * 2 + 7 * 2 + 1] = f32::NAN;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("nan.pool");
+        pool.save(&path).unwrap();
+        let err = TaskPool::load(&path).unwrap_err();
+        assert!(
+            matches!(err, PoolError::NonFinite { task: 1, pair: 7, coordinate: 3, .. }),
+            "unexpected error {err:?}"
+        );
+        assert!(err.to_string().contains("task 1, pair 7"), "{err}");
+    }
+}
