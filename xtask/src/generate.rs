@@ -51,8 +51,10 @@ pub fn run(args: Args) -> Result<()> {
         config.seed
     );
     let bar = ProgressBar::new(config.tasks as u64).with_style(
-        ProgressStyle::with_template("{spinner} tasks {pos}/{len} {wide_bar} {elapsed_precise} (eta {eta})")
-            .expect("valid progress template"),
+        ProgressStyle::with_template(
+            "{spinner} tasks {pos}/{len} {wide_bar} {elapsed_precise} (eta {eta})",
+        )
+        .expect("valid progress template"),
     );
     let start = Instant::now();
     TaskPool::generate_to_file(&spec, &config, &args.out, || bar.inc(1))?;

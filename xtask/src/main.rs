@@ -14,7 +14,11 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "cargo xtask", about = "Automation for the lilad workspace", version)]
+#[command(
+    name = "cargo xtask",
+    about = "Automation for the lilad workspace",
+    version
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

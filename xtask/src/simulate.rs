@@ -72,7 +72,13 @@ pub fn run(args: Args) -> Result<()> {
             let trajectory = Trajectory {
                 system: &spec.name,
                 dt: spec.discretisation.dt,
-                params: spec.parameters.names.iter().cloned().zip(params.iter().map(|&p| p.into())).collect(),
+                params: spec
+                    .parameters
+                    .names
+                    .iter()
+                    .cloned()
+                    .zip(params.iter().map(|&p| p.into()))
+                    .collect(),
                 states: states.chunks(d).collect(),
             };
             serde_json::to_writer(&mut out, &trajectory)?;

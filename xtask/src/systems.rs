@@ -61,13 +61,25 @@ pub fn run(args: Args) -> Result<()> {
         return Ok(());
     }
     for r in &reports {
-        println!("{} — {} (dimension {}, model `{}`)", r.name, r.title, r.dim, r.model);
+        println!(
+            "{} — {} (dimension {}, model `{}`)",
+            r.name, r.title, r.dim, r.model
+        );
         println!("  parameters ~ N(mean, variance):");
         for (n, m, v, pos) in &r.parameters {
-            println!("    {n:<8} mean {m:<8} variance {v:<8}{}", if *pos { " (positive)" } else { "" });
+            println!(
+                "    {n:<8} mean {m:<8} variance {v:<8}{}",
+                if *pos { " (positive)" } else { "" }
+            );
         }
-        println!("  discretisation: {} with {} sub-steps, dt = {}", r.scheme, r.substeps, r.dt);
-        println!("  beta = {}, horizon = {} steps, converged radius = {}", r.beta, r.horizon, r.converged_radius);
+        println!(
+            "  discretisation: {} with {} sub-steps, dt = {}",
+            r.scheme, r.substeps, r.dt
+        );
+        println!(
+            "  beta = {}, horizon = {} steps, converged radius = {}",
+            r.beta, r.horizon, r.converged_radius
+        );
         println!("  initial states: {}", r.initial_states);
         println!(
             "  rho^2 of D f(0) over {} draws: median {:.4}, p99 {:.4}, max {:.4}; {:.1}% below beta",
@@ -109,14 +121,17 @@ fn report(spec: &SystemSpec, draws: usize, seed: u64) -> Report {
         .collect();
     let mut rho2: Vec<f64> = stats.iter().map(|s| s.0).collect();
     rho2.sort_by(f64::total_cmp);
-    let quantile = |q: f64| rho2[((q * (rho2.len() - 1) as f64).round() as usize).min(rho2.len() - 1)];
+    let quantile =
+        |q: f64| rho2[((q * (rho2.len() - 1) as f64).round() as usize).min(rho2.len() - 1)];
     let p = &spec.parameters;
     Report {
         name: spec.name.clone(),
         title: spec.title.clone(),
         dim: spec.dim(),
         model: spec.model.kind_name().to_string(),
-        parameters: (0..p.names.len()).map(|i| (p.names[i].clone(), p.mean[i], p.variance[i], p.positive[i])).collect(),
+        parameters: (0..p.names.len())
+            .map(|i| (p.names[i].clone(), p.mean[i], p.variance[i], p.positive[i]))
+            .collect(),
         dt: spec.discretisation.dt,
         scheme: format!("{:?}", spec.discretisation.scheme).to_lowercase(),
         substeps: spec.discretisation.substeps,
@@ -124,17 +139,25 @@ fn report(spec: &SystemSpec, draws: usize, seed: u64) -> Report {
         horizon: spec.horizon,
         converged_radius: spec.converged_radius,
         initial_states: match &spec.initial_states {
-            InitialStateSampler::Box { low, high } => format!("uniform in the box {low:?} .. {high:?}"),
-            InitialStateSampler::Cube { low, high } => format!("uniform in [{low}, {high}]^{}", spec.dim()),
+            InitialStateSampler::Box { low, high } => {
+                format!("uniform in the box {low:?} .. {high:?}")
+            }
+            InitialStateSampler::Cube { low, high } => {
+                format!("uniform in [{low}, {high}]^{}", spec.dim())
+            }
             InitialStateSampler::SeirSimplex { max_total } => {
-                format!("S, E, I uniform on the simplex S + E + I <= {max_total}, R~ = -(S + E + I)")
+                format!(
+                    "S, E, I uniform on the simplex S + E + I <= {max_total}, R~ = -(S + E + I)"
+                )
             }
         },
         rho2_median: quantile(0.5),
         rho2_p99: quantile(0.99),
         rho2_max: *rho2.last().unwrap(),
-        share_rho2_below_beta: rho2.iter().filter(|&&r| r < spec.beta).count() as f64 / rho2.len() as f64,
-        share_converged: stats.iter().map(|s| s.1).sum::<usize>() as f64 / (draws * STATES_PER_DRAW) as f64,
+        share_rho2_below_beta: rho2.iter().filter(|&&r| r < spec.beta).count() as f64
+            / rho2.len() as f64,
+        share_converged: stats.iter().map(|s| s.1).sum::<usize>() as f64
+            / (draws * STATES_PER_DRAW) as f64,
     }
 }
 

@@ -7,13 +7,18 @@ use lilad_systems::{BUILTIN_SYSTEMS, SystemSpec};
 
 /// The workspace root (xtask lives one level below it).
 pub fn workspace_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("xtask has a parent directory").to_path_buf()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("xtask has a parent directory")
+        .to_path_buf()
 }
 
 /// A system by built-in name or path. Built-in names read `data/systems/<name>.toml` from the
 /// workspace, so edits to those files take effect; a path loads a user's variant.
 pub fn load_system(name_or_path: &str) -> Result<SystemSpec> {
-    let file = workspace_root().join("data/systems").join(format!("{name_or_path}.toml"));
+    let file = workspace_root()
+        .join("data/systems")
+        .join(format!("{name_or_path}.toml"));
     let spec = if BUILTIN_SYSTEMS.contains(&name_or_path) && file.exists() {
         SystemSpec::from_file(relative(&file))?
     } else {
@@ -47,13 +52,15 @@ pub fn parse_assignments(option: &str, text: &str) -> Result<Vec<(String, f64)>>
     text.split(',')
         .filter(|s| !s.trim().is_empty())
         .map(|item| {
-            let (name, value) = item
-                .split_once('=')
-                .ok_or_else(|| anyhow::anyhow!("{option}: `{item}` is not of the form name=value"))?;
-            let value: f64 = value
-                .trim()
-                .parse()
-                .map_err(|_| anyhow::anyhow!("{option}: value of `{}` (`{value}`) is not a number", name.trim()))?;
+            let (name, value) = item.split_once('=').ok_or_else(|| {
+                anyhow::anyhow!("{option}: `{item}` is not of the form name=value")
+            })?;
+            let value: f64 = value.trim().parse().map_err(|_| {
+                anyhow::anyhow!(
+                    "{option}: value of `{}` (`{value}`) is not a number",
+                    name.trim()
+                )
+            })?;
             Ok((name.trim().to_string(), value))
         })
         .collect()

@@ -3,7 +3,10 @@
 use std::process::{Command, Output};
 
 fn xtask(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_xtask")).args(args).output().expect("xtask runs")
+    Command::new(env!("CARGO_BIN_EXE_xtask"))
+        .args(args)
+        .output()
+        .expect("xtask runs")
 }
 
 fn stderr(out: &Output) -> String {
@@ -12,7 +15,17 @@ fn stderr(out: &Output) -> String {
 
 #[test]
 fn simulate_writes_json_with_steps_plus_one_states() {
-    let out = xtask(&["simulate", "--system", "dp", "--x0", "0.3,0,-0.2,0.1", "--steps", "25", "--format", "json"]);
+    let out = xtask(&[
+        "simulate",
+        "--system",
+        "dp",
+        "--x0",
+        "0.3,0,-0.2,0.1",
+        "--steps",
+        "25",
+        "--format",
+        "json",
+    ]);
     assert!(out.status.success(), "{}", stderr(&out));
     let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(json["system"], "dp");
@@ -26,7 +39,17 @@ fn simulate_writes_json_with_steps_plus_one_states() {
 
 #[test]
 fn simulate_csv_uses_the_given_parameters() {
-    let out = xtask(&["simulate", "--system", "sp", "--params", "l=1.5,b=0.2", "--x0", "0.5,0", "--steps", "3"]);
+    let out = xtask(&[
+        "simulate",
+        "--system",
+        "sp",
+        "--params",
+        "l=1.5,b=0.2",
+        "--x0",
+        "0.5,0",
+        "--steps",
+        "3",
+    ]);
     assert!(out.status.success(), "{}", stderr(&out));
     let text = String::from_utf8(out.stdout).unwrap();
     let lines: Vec<&str> = text.lines().collect();
@@ -36,18 +59,40 @@ fn simulate_csv_uses_the_given_parameters() {
     let spec = lilad_systems::SystemSpec::builtin("sp").unwrap();
     let task = spec.task(&[9.8, 1.5, 0.2]).unwrap();
     let expected = task.rollout(&[0.5, 0.0], 3);
-    let parsed: Vec<f64> = lines[1..].iter().flat_map(|l| l.split(',').map(|v| v.parse::<f64>().unwrap())).collect();
+    let parsed: Vec<f64> = lines[1..]
+        .iter()
+        .flat_map(|l| l.split(',').map(|v| v.parse::<f64>().unwrap()))
+        .collect();
     assert_eq!(parsed, expected);
 }
 
 #[test]
 fn simulate_rejects_bad_input_with_clear_messages() {
     let cases: [(&[&str], &str); 5] = [
-        (&["--system", "sp", "--params", "mass=2", "--x0", "0,0", "--steps", "2"], "no parameter `mass`"),
-        (&["--system", "sp", "--x0", "0.1,0.2,0.3", "--steps", "2"], "--x0 needs 2 values for system `sp`, got 3"),
-        (&["--system", "sp", "--x0", "0.1,inf", "--steps", "2"], "--x0[1] is not a finite number"),
-        (&["--system", "sp", "--params", "g=nan", "--x0", "0,0", "--steps", "2"], "parameters[0] is not a finite number"),
-        (&["--system", "xyz", "--x0", "0,0", "--steps", "2"], "unknown system `xyz`"),
+        (
+            &[
+                "--system", "sp", "--params", "mass=2", "--x0", "0,0", "--steps", "2",
+            ],
+            "no parameter `mass`",
+        ),
+        (
+            &["--system", "sp", "--x0", "0.1,0.2,0.3", "--steps", "2"],
+            "--x0 needs 2 values for system `sp`, got 3",
+        ),
+        (
+            &["--system", "sp", "--x0", "0.1,inf", "--steps", "2"],
+            "--x0[1] is not a finite number",
+        ),
+        (
+            &[
+                "--system", "sp", "--params", "g=nan", "--x0", "0,0", "--steps", "2",
+            ],
+            "parameters[0] is not a finite number",
+        ),
+        (
+            &["--system", "xyz", "--x0", "0,0", "--steps", "2"],
+            "unknown system `xyz`",
+        ),
     ];
     for (args, expected) in cases {
         let out = xtask(&[&["simulate"], args].concat());
@@ -64,21 +109,47 @@ fn a_broken_system_file_names_file_and_field() {
     let file = dir.path().join("my-sp.toml");
     let sp = include_str!("../../data/systems/sp.toml").replace("dt = 0.5", "dt = -1.0");
     std::fs::write(&file, sp).unwrap();
-    let out = xtask(&["simulate", "--system", file.to_str().unwrap(), "--x0", "0,0", "--steps", "2"]);
+    let out = xtask(&[
+        "simulate",
+        "--system",
+        file.to_str().unwrap(),
+        "--x0",
+        "0,0",
+        "--steps",
+        "2",
+    ]);
     assert!(!out.status.success());
     let message = stderr(&out);
-    assert!(message.contains("my-sp.toml") && message.contains("discretisation.dt"), "{message}");
+    assert!(
+        message.contains("my-sp.toml") && message.contains("discretisation.dt"),
+        "{message}"
+    );
 }
 
 #[test]
 fn generate_writes_a_pool_that_loads() {
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("pools").join("mg.pool");
-    let out = xtask(&["generate", "--system", "mg", "--tasks", "3", "--pairs", "40", "--seed", "5", "--out", file.to_str().unwrap()]);
+    let out = xtask(&[
+        "generate",
+        "--system",
+        "mg",
+        "--tasks",
+        "3",
+        "--pairs",
+        "40",
+        "--seed",
+        "5",
+        "--out",
+        file.to_str().unwrap(),
+    ]);
     assert!(out.status.success(), "{}", stderr(&out));
     let spec = lilad_systems::SystemSpec::builtin("mg").unwrap();
     let pool = lilad_dataset::TaskPool::load_for(&file, &spec).unwrap();
-    assert_eq!((pool.tasks(), pool.pairs_per_task(), pool.dim(), pool.seed()), (3, 40, 5, 5));
+    assert_eq!(
+        (pool.tasks(), pool.pairs_per_task(), pool.dim(), pool.seed()),
+        (3, 40, 5, 5)
+    );
 }
 
 #[test]
@@ -86,10 +157,23 @@ fn systems_lists_every_system() {
     let out = xtask(&["systems", "--draws", "200", "--json"]);
     assert!(out.status.success(), "{}", stderr(&out));
     let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    let names: Vec<&str> = json.as_array().unwrap().iter().map(|s| s["name"].as_str().unwrap()).collect();
+    let names: Vec<&str> = json
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["name"].as_str().unwrap())
+        .collect();
     assert_eq!(names, ["sp", "dp", "mg", "seir", "pde"]);
     for s in json.as_array().unwrap() {
-        assert!(s["share_rho2_below_beta"].as_f64().unwrap() >= 0.99, "{}", s["name"]);
-        assert!(s["share_converged"].as_f64().unwrap() >= 0.99, "{}", s["name"]);
+        assert!(
+            s["share_rho2_below_beta"].as_f64().unwrap() >= 0.99,
+            "{}",
+            s["name"]
+        );
+        assert!(
+            s["share_converged"].as_f64().unwrap() >= 0.99,
+            "{}",
+            s["name"]
+        );
     }
 }

@@ -64,7 +64,10 @@ impl PoolHeader {
 }
 
 fn io(path: &Path) -> impl Fn(std::io::Error) -> PoolError + '_ {
-    move |source| PoolError::Io { path: path.to_path_buf(), source }
+    move |source| PoolError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 /// Writes a pool task by task into a temporary file that replaces `path` only when complete.
@@ -80,9 +83,13 @@ pub(crate) struct PoolWriter {
 
 impl PoolWriter {
     pub(crate) fn create(path: &Path, header: &PoolHeader) -> Result<Self, PoolError> {
-        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
         let temporary = path.with_file_name(format!(".{name}.partial-{}", std::process::id()));
-        let mut out = BufWriter::with_capacity(CHUNK, File::create(&temporary).map_err(io(&temporary))?);
+        let mut out =
+            BufWriter::with_capacity(CHUNK, File::create(&temporary).map_err(io(&temporary))?);
         let json = serde_json::to_vec(header).expect("a pool header serialises");
         let mut preamble = Vec::with_capacity(json.len() + 20);
         preamble.extend_from_slice(MAGIC);
@@ -104,14 +111,26 @@ impl PoolWriter {
 
     /// Appends the next task's states and next states (`[N, d]` each).
     #[track_caller]
-    pub(crate) fn write_task(&mut self, states: &[f32], next_states: &[f32]) -> Result<(), PoolError> {
-        assert!(self.tasks_left > 0, "more tasks written than the header announces");
-        assert_eq!(states.len() + next_states.len(), self.task_values, "task has the wrong number of values");
+    pub(crate) fn write_task(
+        &mut self,
+        states: &[f32],
+        next_states: &[f32],
+    ) -> Result<(), PoolError> {
+        assert!(
+            self.tasks_left > 0,
+            "more tasks written than the header announces"
+        );
+        assert_eq!(
+            states.len() + next_states.len(),
+            self.task_values,
+            "task has the wrong number of values"
+        );
         let out = self.out.as_mut().expect("writer is open");
         for values in [states, next_states] {
             for chunk in values.chunks(CHUNK / 4) {
                 self.bytes.clear();
-                self.bytes.extend(chunk.iter().flat_map(|v| v.to_le_bytes()));
+                self.bytes
+                    .extend(chunk.iter().flat_map(|v| v.to_le_bytes()));
                 self.crc.update(&self.bytes);
                 out.write_all(&self.bytes).map_err(io(&self.temporary))?;
             }
@@ -122,11 +141,17 @@ impl PoolWriter {
 
     /// Writes the checksum, syncs and moves the file into place.
     pub(crate) fn finish(mut self) -> Result<(), PoolError> {
-        assert_eq!(self.tasks_left, 0, "fewer tasks written than the header announces");
+        assert_eq!(
+            self.tasks_left, 0,
+            "fewer tasks written than the header announces"
+        );
         let mut out = self.out.take().expect("writer is open");
         let crc = std::mem::take(&mut self.crc).finalize();
-        out.write_all(&crc.to_le_bytes()).map_err(io(&self.temporary))?;
-        let file = out.into_inner().map_err(|e| io(&self.temporary)(e.into_error()))?;
+        out.write_all(&crc.to_le_bytes())
+            .map_err(io(&self.temporary))?;
+        let file = out
+            .into_inner()
+            .map_err(|e| io(&self.temporary)(e.into_error()))?;
         file.sync_all().map_err(io(&self.temporary))?;
         std::fs::rename(&self.temporary, &self.path).map_err(io(&self.path))?;
         Ok(())
@@ -144,22 +169,33 @@ impl Drop for PoolWriter {
 
 /// Reads a pool file into `(header, states, next_states)`, checking everything.
 pub(crate) fn read(path: &Path) -> Result<(PoolHeader, Vec<f32>, Vec<f32>), PoolError> {
-    let corrupted = |detail: String| PoolError::Corrupted { path: path.to_path_buf(), detail };
+    let corrupted = |detail: String| PoolError::Corrupted {
+        path: path.to_path_buf(),
+        detail,
+    };
     let file = File::open(path).map_err(io(path))?;
     let on_disk = file.metadata().map_err(io(path))?.len();
     let mut input = BufReader::with_capacity(CHUNK, file);
 
     let mut preamble = [0u8; 16];
     if input.read_exact(&mut preamble).is_err() || &preamble[..8] != MAGIC {
-        return Err(PoolError::NotAPool { path: path.to_path_buf() });
+        return Err(PoolError::NotAPool {
+            path: path.to_path_buf(),
+        });
     }
     let version = u32::from_le_bytes(preamble[8..12].try_into().unwrap());
     if version != VERSION {
-        return Err(PoolError::Version { path: path.to_path_buf(), found: version, expected: VERSION });
+        return Err(PoolError::Version {
+            path: path.to_path_buf(),
+            found: version,
+            expected: VERSION,
+        });
     }
     let header_len = u32::from_le_bytes(preamble[12..16].try_into().unwrap());
     if header_len > MAX_HEADER || 16 + header_len as u64 + 4 > on_disk {
-        return Err(corrupted(format!("header length {header_len} does not fit a file of {on_disk} bytes")));
+        return Err(corrupted(format!(
+            "header length {header_len} does not fit a file of {on_disk} bytes"
+        )));
     }
     let mut json = vec![0u8; header_len as usize + 4];
     input.read_exact(&mut json).map_err(io(path))?;
@@ -168,17 +204,24 @@ pub(crate) fn read(path: &Path) -> Result<(PoolHeader, Vec<f32>, Vec<f32>), Pool
     if crc32fast::hash(&json) != stored_crc {
         return Err(corrupted("header checksum mismatch".into()));
     }
-    let header: PoolHeader =
-        serde_json::from_slice(&json).map_err(|e| corrupted(format!("header does not parse: {e}")))?;
+    let header: PoolHeader = serde_json::from_slice(&json)
+        .map_err(|e| corrupted(format!("header does not parse: {e}")))?;
     if header.parameters.len() != header.tasks
-        || header.parameters.iter().any(|p| p.len() != header.parameter_names.len())
+        || header
+            .parameters
+            .iter()
+            .any(|p| p.len() != header.parameter_names.len())
         || header.dim == 0
     {
         return Err(corrupted("header sizes are inconsistent".into()));
     }
     let expected = 16 + header_len as u64 + 4 + header.data_bytes() + 4;
     if expected != on_disk {
-        return Err(PoolError::Length { path: path.to_path_buf(), expected, found: on_disk });
+        return Err(PoolError::Length {
+            path: path.to_path_buf(),
+            expected,
+            found: on_disk,
+        });
     }
 
     let per_array = header.pairs_per_task * header.dim;

@@ -25,8 +25,17 @@ pub fn task_pairs(
     next_states: &mut [f32],
 ) {
     let d = spec.dim();
-    assert_eq!(states.len(), next_states.len(), "state and next-state buffers differ in length");
-    assert_eq!(states.len() % d, 0, "pair buffer length {} is not a multiple of d = {d}", states.len());
+    assert_eq!(
+        states.len(),
+        next_states.len(),
+        "state and next-state buffers differ in length"
+    );
+    assert_eq!(
+        states.len() % d,
+        0,
+        "pair buffer length {} is not a multiple of d = {d}",
+        states.len()
+    );
     assert!(rollout_steps > 0, "rollout_steps must be at least 1");
     let pairs = states.len() / d;
     let rollouts = pairs.div_ceil(rollout_steps);
@@ -43,7 +52,10 @@ pub fn task_pairs(
         for k in 0..rollout_steps {
             let s = slot[r * rollout_steps + k] as usize;
             if s < pairs {
-                let (x, y) = (&trajectory[k * d..(k + 1) * d], &trajectory[(k + 1) * d..(k + 2) * d]);
+                let (x, y) = (
+                    &trajectory[k * d..(k + 1) * d],
+                    &trajectory[(k + 1) * d..(k + 2) * d],
+                );
                 for (dst, v) in states[s * d..(s + 1) * d].iter_mut().zip(x) {
                     *dst = *v as f32;
                 }

@@ -26,7 +26,12 @@ impl PoolConfig {
     /// The defaults of a system's `[pool]` table (the paper's Table 2 sizes).
     pub fn from_spec(spec: &SystemSpec) -> Self {
         let p = &spec.pool;
-        Self { tasks: p.tasks, pairs_per_task: p.pairs_per_task, rollout_steps: p.rollout_steps, seed: p.seed }
+        Self {
+            tasks: p.tasks,
+            pairs_per_task: p.pairs_per_task,
+            rollout_steps: p.rollout_steps,
+            seed: p.seed,
+        }
     }
 
     /// Bytes the pool's data take in memory (and, within a few kilobytes, on disk).
@@ -54,7 +59,10 @@ pub(crate) fn fingerprint(spec: &SystemSpec) -> String {
 }
 
 fn header_for(spec: &SystemSpec, config: &PoolConfig) -> PoolHeader {
-    assert!(config.tasks > 0 && config.pairs_per_task > 0 && config.rollout_steps > 0, "pool sizes must be positive");
+    assert!(
+        config.tasks > 0 && config.pairs_per_task > 0 && config.rollout_steps > 0,
+        "pool sizes must be positive"
+    );
     PoolHeader {
         system: spec.name.clone(),
         spec_fingerprint: fingerprint(spec),
@@ -64,7 +72,11 @@ fn header_for(spec: &SystemSpec, config: &PoolConfig) -> PoolHeader {
         rollout_steps: config.rollout_steps,
         seed: config.seed,
         parameter_names: spec.parameters.names.clone(),
-        parameters: spec.draw_tasks(config.seed, config.tasks).into_iter().map(|t| t.params).collect(),
+        parameters: spec
+            .draw_tasks(config.seed, config.tasks)
+            .into_iter()
+            .map(|t| t.params)
+            .collect(),
     }
 }
 
@@ -82,10 +94,22 @@ impl TaskPool {
             .zip(tasks.par_iter())
             .enumerate()
             .for_each(|(i, ((x, y), task))| {
-                task_pairs(spec, task, config.seed, i as u64, config.rollout_steps, x, y);
+                task_pairs(
+                    spec,
+                    task,
+                    config.seed,
+                    i as u64,
+                    config.rollout_steps,
+                    x,
+                    y,
+                );
                 progress();
             });
-        Self { header, states, next_states }
+        Self {
+            header,
+            states,
+            next_states,
+        }
     }
 
     /// Generates a pool straight into a file, a few tasks at a time, so the pool is never
@@ -101,14 +125,26 @@ impl TaskPool {
         let tasks = spec.draw_tasks(config.seed, config.tasks);
         let per_task = config.pairs_per_task * spec.dim();
         let window = rayon::current_num_threads().max(1);
-        let mut buffers = vec![(vec![0f32; per_task], vec![0f32; per_task]); window.min(config.tasks)];
+        let mut buffers =
+            vec![(vec![0f32; per_task], vec![0f32; per_task]); window.min(config.tasks)];
         for start in (0..config.tasks).step_by(window) {
             let end = (start + window).min(config.tasks);
-            buffers[..end - start].par_iter_mut().enumerate().for_each(|(k, (x, y))| {
-                let i = start + k;
-                task_pairs(spec, &tasks[i], config.seed, i as u64, config.rollout_steps, x, y);
-                progress();
-            });
+            buffers[..end - start]
+                .par_iter_mut()
+                .enumerate()
+                .for_each(|(k, (x, y))| {
+                    let i = start + k;
+                    task_pairs(
+                        spec,
+                        &tasks[i],
+                        config.seed,
+                        i as u64,
+                        config.rollout_steps,
+                        x,
+                        y,
+                    );
+                    progress();
+                });
             for (x, y) in &buffers[..end - start] {
                 writer.write_task(x, y)?;
             }
@@ -142,14 +178,21 @@ impl TaskPool {
                 });
             }
         }
-        Ok(Self { header, states, next_states })
+        Ok(Self {
+            header,
+            states,
+            next_states,
+        })
     }
 
     /// Loads a pool and checks that it was made from this definition of `spec`.
     pub fn load_for(path: impl AsRef<Path>, spec: &SystemSpec) -> Result<Self, PoolError> {
         let path = path.as_ref();
         let pool = Self::load(path)?;
-        let wrong = |detail: String| PoolError::WrongSystem { path: path.to_path_buf(), detail };
+        let wrong = |detail: String| PoolError::WrongSystem {
+            path: path.to_path_buf(),
+            detail,
+        };
         if pool.header.system != spec.name || pool.header.dim != spec.dim() {
             return Err(wrong(format!(
                 "pool of system `{}` (dimension {}), expected `{}` (dimension {})",
@@ -240,7 +283,12 @@ mod tests {
     #[test]
     fn a_pool_with_a_nan_is_rejected_on_load() {
         let spec = SystemSpec::builtin("sp").unwrap();
-        let config = PoolConfig { tasks: 3, pairs_per_task: 20, rollout_steps: 5, seed: 4 };
+        let config = PoolConfig {
+            tasks: 3,
+            pairs_per_task: 20,
+            rollout_steps: 5,
+            seed: 4,
+        };
         let mut pool = TaskPool::generate(&spec, &config, || {});
         // Task 1, pair 7, next-state coordinate 1.
         pool.next_states[20 * 2 + 7 * 2 + 1] = f32::NAN;
@@ -249,7 +297,15 @@ mod tests {
         pool.save(&path).unwrap();
         let err = TaskPool::load(&path).unwrap_err();
         assert!(
-            matches!(err, PoolError::NonFinite { task: 1, pair: 7, coordinate: 3, .. }),
+            matches!(
+                err,
+                PoolError::NonFinite {
+                    task: 1,
+                    pair: 7,
+                    coordinate: 3,
+                    ..
+                }
+            ),
             "unexpected error {err:?}"
         );
         assert!(err.to_string().contains("task 1, pair 7"), "{err}");

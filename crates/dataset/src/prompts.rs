@@ -85,7 +85,12 @@ impl<'a> PromptSampler<'a> {
     /// # Panics
     /// If the prompt length is 0, exceeds the pool's pairs per task, or `min > max`.
     #[track_caller]
-    pub fn new(pool: &'a TaskPool, tasks_per_batch: usize, length: PrefixLength, seed: u64) -> Self {
+    pub fn new(
+        pool: &'a TaskPool,
+        tasks_per_batch: usize,
+        length: PrefixLength,
+        seed: u64,
+    ) -> Self {
         assert!(tasks_per_batch > 0, "a batch needs at least one task");
         assert!(
             length.min() >= 1 && length.min() <= length.max(),
@@ -97,14 +102,23 @@ impl<'a> PromptSampler<'a> {
             length.max(),
             pool.pairs_per_task()
         );
-        Self { pool, task_ids: (0..pool.tasks()).collect(), tasks_per_batch, length, seed }
+        Self {
+            pool,
+            task_ids: (0..pool.tasks()).collect(),
+            tasks_per_batch,
+            length,
+            seed,
+        }
     }
 
     /// Restricts the sampler to some tasks (a training or validation split).
     #[track_caller]
     pub fn with_tasks(mut self, task_ids: Vec<usize>) -> Self {
         assert!(!task_ids.is_empty(), "a sampler needs at least one task");
-        assert!(task_ids.iter().all(|&t| t < self.pool.tasks()), "task index out of range");
+        assert!(
+            task_ids.iter().all(|&t| t < self.pool.tasks()),
+            "task index out of range"
+        );
         self.task_ids = task_ids;
         self
     }
@@ -119,9 +133,14 @@ impl<'a> PromptSampler<'a> {
         let available = self.task_ids.len();
         // Distinct tasks when there are enough, with replacement otherwise.
         let task_ids: Vec<usize> = if self.tasks_per_batch <= available {
-            index::sample(&mut rng, available, self.tasks_per_batch).into_iter().map(|i| self.task_ids[i]).collect()
+            index::sample(&mut rng, available, self.tasks_per_batch)
+                .into_iter()
+                .map(|i| self.task_ids[i])
+                .collect()
         } else {
-            (0..self.tasks_per_batch).map(|_| self.task_ids[rng.random_range(0..available)]).collect()
+            (0..self.tasks_per_batch)
+                .map(|_| self.task_ids[rng.random_range(0..available)])
+                .collect()
         };
         let d = self.pool.dim();
         let mut x = Vec::with_capacity(self.tasks_per_batch * pairs * d);
@@ -133,6 +152,13 @@ impl<'a> PromptSampler<'a> {
                 y.extend_from_slice(&ys[j * d..(j + 1) * d]);
             }
         }
-        PromptBatch { tasks: self.tasks_per_batch, pairs, dim: d, x, y, task_ids }
+        PromptBatch {
+            tasks: self.tasks_per_batch,
+            pairs,
+            dim: d,
+            x,
+            y,
+            task_ids,
+        }
     }
 }

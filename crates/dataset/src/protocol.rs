@@ -71,7 +71,15 @@ impl TestProtocol {
             .map(|(i, task)| {
                 let mut context_x = vec![0f32; context_pairs * d];
                 let mut context_y = vec![0f32; context_pairs * d];
-                task_pairs(spec, &task, t.seed, i as u64, spec.pool.rollout_steps, &mut context_x, &mut context_y);
+                task_pairs(
+                    spec,
+                    &task,
+                    t.seed,
+                    i as u64,
+                    spec.pool.rollout_steps,
+                    &mut context_x,
+                    &mut context_y,
+                );
                 TestTask {
                     ground_truth: task.rollouts(&initial_states, spec.horizon),
                     params: task.params,
@@ -80,7 +88,14 @@ impl TestProtocol {
                 }
             })
             .collect();
-        Self { system: spec.name.clone(), dim: d, horizon: spec.horizon, context_pairs, initial_states, tasks }
+        Self {
+            system: spec.name.clone(),
+            dim: d,
+            horizon: spec.horizon,
+            context_pairs,
+            initial_states,
+            tasks,
+        }
     }
 
     /// Number of initial states `S`.

@@ -19,7 +19,9 @@ pub struct StateScale {
 impl StateScale {
     /// No scaling.
     pub fn identity(dim: usize) -> Self {
-        Self { scale: vec![1.0; dim] }
+        Self {
+            scale: vec![1.0; dim],
+        }
     }
 
     /// Root mean square of each coordinate over the pool's states.
@@ -36,7 +38,11 @@ impl StateScale {
             .iter()
             .map(|s| {
                 let rms = (s / count).sqrt() as f32;
-                if rms.is_finite() && rms > f32::MIN_POSITIVE { rms } else { 1.0 }
+                if rms.is_finite() && rms > f32::MIN_POSITIVE {
+                    rms
+                } else {
+                    1.0
+                }
             })
             .collect();
         Self { scale }

@@ -6,11 +6,20 @@ use lilad_dataset::{PoolConfig, PoolError, TaskPool};
 use lilad_systems::{BUILTIN_SYSTEMS, SystemSpec};
 
 fn small(seed: u64) -> PoolConfig {
-    PoolConfig { tasks: 6, pairs_per_task: 150, rollout_steps: 20, seed }
+    PoolConfig {
+        tasks: 6,
+        pairs_per_task: 150,
+        rollout_steps: 20,
+        seed,
+    }
 }
 
 fn on_threads<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
-    rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap().install(f)
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap()
+        .install(f)
 }
 
 #[test]
@@ -30,8 +39,13 @@ fn streaming_generation_writes_the_same_file_as_generate_then_save() {
     let dir = tempfile::tempdir().unwrap();
     let spec = SystemSpec::builtin("mg").unwrap();
     let (a, b) = (dir.path().join("a.pool"), dir.path().join("b.pool"));
-    on_threads(2, || TaskPool::generate_to_file(&spec, &small(8), &a, || {})).unwrap();
-    TaskPool::generate(&spec, &small(8), || {}).save(&b).unwrap();
+    on_threads(2, || {
+        TaskPool::generate_to_file(&spec, &small(8), &a, || {})
+    })
+    .unwrap();
+    TaskPool::generate(&spec, &small(8), || {})
+        .save(&b)
+        .unwrap();
     assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
 }
 
@@ -51,14 +65,22 @@ fn pairs_are_true_transitions_and_shuffled() {
                 let fx = task.step(&x);
                 for (k, (&y, f)) in ys[j * d..(j + 1) * d].iter().zip(&fx).enumerate() {
                     // x was rounded to f32, so compare with f32-level tolerance.
-                    assert!((y as f64 - f).abs() <= 1e-5 * (1.0 + f.abs()), "{name} task {i} pair {j} coord {k}");
+                    assert!(
+                        (y as f64 - f).abs() <= 1e-5 * (1.0 + f.abs()),
+                        "{name} task {i} pair {j} coord {k}"
+                    );
                 }
-                if j + 1 < pool.pairs_per_task() && ys[j * d..(j + 1) * d] == xs[(j + 1) * d..(j + 2) * d] {
+                if j + 1 < pool.pairs_per_task()
+                    && ys[j * d..(j + 1) * d] == xs[(j + 1) * d..(j + 2) * d]
+                {
                     chained += 1;
                 }
             }
             // In temporal order every pair would chain into the next; shuffled, almost none do.
-            assert!(chained * 10 < pool.pairs_per_task(), "{name}: {chained} consecutive pairs chain");
+            assert!(
+                chained * 10 < pool.pairs_per_task(),
+                "{name}: {chained} consecutive pairs chain"
+            );
         }
     }
 }
@@ -71,16 +93,24 @@ fn save_load_round_trip() {
     let spec = SystemSpec::builtin("seir").unwrap();
     let pool = TaskPool::generate(&spec, &small(2), || {});
     pool.save(&path).unwrap();
-    assert!(TaskPool::load(&path).unwrap() == pool, "loaded pool differs from the saved one");
+    assert!(
+        TaskPool::load(&path).unwrap() == pool,
+        "loaded pool differs from the saved one"
+    );
     assert!(TaskPool::load_for(&path, &spec).unwrap() == pool);
     // Atomic save: nothing but the pool is left in the directory.
-    let names: Vec<_> = std::fs::read_dir(path.parent().unwrap()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    let names: Vec<_> = std::fs::read_dir(path.parent().unwrap())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
     assert_eq!(names, vec![std::ffi::OsString::from("seir.pool")]);
 }
 
 fn saved(dir: &Path) -> (std::path::PathBuf, Vec<u8>) {
     let path = dir.join("p.pool");
-    TaskPool::generate(&SystemSpec::builtin("sp").unwrap(), &small(1), || {}).save(&path).unwrap();
+    TaskPool::generate(&SystemSpec::builtin("sp").unwrap(), &small(1), || {})
+        .save(&path)
+        .unwrap();
     let bytes = std::fs::read(&path).unwrap();
     (path, bytes)
 }
@@ -93,7 +123,10 @@ fn truncated_file() {
         std::fs::write(&path, &bytes[..keep]).unwrap();
         let err = TaskPool::load(&path).unwrap_err();
         assert!(
-            matches!(err, PoolError::Length { .. } | PoolError::NotAPool { .. } | PoolError::Corrupted { .. }),
+            matches!(
+                err,
+                PoolError::Length { .. } | PoolError::NotAPool { .. } | PoolError::Corrupted { .. }
+            ),
             "keeping {keep} bytes: {err:?}"
         );
         assert!(err.to_string().contains("p.pool"), "{err}");
@@ -113,7 +146,10 @@ fn corrupted_bytes() {
         damaged[position] ^= 0x10;
         std::fs::write(&path, &damaged).unwrap();
         let message = TaskPool::load(&path).unwrap_err().to_string();
-        assert!(message.contains("corrupted") && message.contains("checksum"), "byte {position}: {message}");
+        assert!(
+            message.contains("corrupted") && message.contains("checksum"),
+            "byte {position}: {message}"
+        );
     }
 }
 
@@ -122,25 +158,44 @@ fn not_a_pool_and_other_versions() {
     let dir = tempfile::tempdir().unwrap();
     let (path, bytes) = saved(dir.path());
     std::fs::write(&path, b"x,y\n1,2\n3,4\n5,6\n7,8\n").unwrap();
-    assert!(TaskPool::load(&path).unwrap_err().to_string().contains("not a lilad pool file"));
+    assert!(
+        TaskPool::load(&path)
+            .unwrap_err()
+            .to_string()
+            .contains("not a lilad pool file")
+    );
     let mut future = bytes.clone();
     future[8] = 9;
     std::fs::write(&path, &future).unwrap();
     let message = TaskPool::load(&path).unwrap_err().to_string();
-    assert!(message.contains("version 9") && message.contains("regenerate"), "{message}");
-    assert!(matches!(TaskPool::load(dir.path().join("missing.pool")), Err(PoolError::Io { .. })));
+    assert!(
+        message.contains("version 9") && message.contains("regenerate"),
+        "{message}"
+    );
+    assert!(matches!(
+        TaskPool::load(dir.path().join("missing.pool")),
+        Err(PoolError::Io { .. })
+    ));
 }
 
 #[test]
 fn a_pool_of_another_system_is_rejected() {
     let dir = tempfile::tempdir().unwrap();
     let (path, _) = saved(dir.path());
-    let message = TaskPool::load_for(&path, &SystemSpec::builtin("dp").unwrap()).unwrap_err().to_string();
-    assert!(message.contains("pool of system `sp`") && message.contains("expected `dp`"), "{message}");
+    let message = TaskPool::load_for(&path, &SystemSpec::builtin("dp").unwrap())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        message.contains("pool of system `sp`") && message.contains("expected `dp`"),
+        "{message}"
+    );
     let mut edited = SystemSpec::builtin("sp").unwrap();
     edited.discretisation.dt = 0.25;
     let message = TaskPool::load_for(&path, &edited).unwrap_err().to_string();
-    assert!(message.contains("another definition") && message.contains("cargo xtask generate"), "{message}");
+    assert!(
+        message.contains("another definition") && message.contains("cargo xtask generate"),
+        "{message}"
+    );
 }
 
 #[test]

@@ -6,7 +6,16 @@ use proptest::prelude::*;
 
 fn pool(name: &str) -> (SystemSpec, TaskPool) {
     let spec = SystemSpec::builtin(name).unwrap();
-    let pool = TaskPool::generate(&spec, &PoolConfig { tasks: 8, pairs_per_task: 64, rollout_steps: 16, seed: 9 }, || {});
+    let pool = TaskPool::generate(
+        &spec,
+        &PoolConfig {
+            tasks: 8,
+            pairs_per_task: 64,
+            rollout_steps: 16,
+            seed: 9,
+        },
+        || {},
+    );
     (spec, pool)
 }
 
@@ -21,13 +30,18 @@ fn batches_have_their_documented_shape_and_come_from_the_pool() {
     let mut ids = batch.task_ids.clone();
     ids.sort();
     ids.dedup();
-    assert_eq!(ids.len(), 5, "tasks in a batch are distinct when the pool has enough");
+    assert_eq!(
+        ids.len(),
+        5,
+        "tasks in a batch are distinct when the pool has enough"
+    );
     for (b, &t) in batch.task_ids.iter().enumerate() {
         let (xs, ys) = (pool.task_states(t), pool.task_next_states(t));
         for j in 0..batch.pairs {
             let x = &batch.x[(b * 17 + j) * 4..(b * 17 + j + 1) * 4];
             let y = &batch.y[(b * 17 + j) * 4..(b * 17 + j + 1) * 4];
-            let found = (0..pool.pairs_per_task()).any(|k| &xs[k * 4..(k + 1) * 4] == x && &ys[k * 4..(k + 1) * 4] == y);
+            let found = (0..pool.pairs_per_task())
+                .any(|k| &xs[k * 4..(k + 1) * 4] == x && &ys[k * 4..(k + 1) * 4] == y);
             assert!(found, "prompt {b} pair {j} is not a pair of task {t}");
         }
     }
@@ -42,7 +56,10 @@ fn batch_k_is_reproducible_and_batches_differ() {
     assert_ne!(a.batch(12), a.batch(13));
     let lengths: Vec<usize> = (0..200).map(|k| a.batch(k).pairs).collect();
     assert!(lengths.iter().all(|p| (2..=40).contains(p)));
-    assert!(lengths.contains(&2) && lengths.contains(&40), "both ends of the range are drawn");
+    assert!(
+        lengths.contains(&2) && lengths.contains(&40),
+        "both ends of the range are drawn"
+    );
 }
 
 #[test]
@@ -50,9 +67,16 @@ fn samplers_restricted_to_a_split_stay_inside_it() {
     let (_, pool) = pool("mg");
     let (train, validation) = pool.train_validation_split(2);
     assert_eq!((train.len(), validation.len()), (6, 2));
-    let sampler = PromptSampler::new(&pool, 12, PrefixLength::Fixed(8), 3).with_tasks(validation.clone());
+    let sampler =
+        PromptSampler::new(&pool, 12, PrefixLength::Fixed(8), 3).with_tasks(validation.clone());
     for k in 0..20 {
-        assert!(sampler.batch(k).task_ids.iter().all(|t| validation.contains(t)));
+        assert!(
+            sampler
+                .batch(k)
+                .task_ids
+                .iter()
+                .all(|t| validation.contains(t))
+        );
     }
 }
 
@@ -71,21 +95,43 @@ fn the_test_protocol_is_the_papers() {
         let d = spec.dim();
         assert_eq!(protocol.tasks.len(), 5);
         assert_eq!(protocol.initial_state_count(), 4);
-        assert_eq!(protocol, TestProtocol::new(&spec), "{name}: the protocol is deterministic");
-        let pool_params: Vec<Vec<f64>> = spec.draw_tasks(spec.pool.seed, 200).into_iter().map(|t| t.params).collect();
+        assert_eq!(
+            protocol,
+            TestProtocol::new(&spec),
+            "{name}: the protocol is deterministic"
+        );
+        let pool_params: Vec<Vec<f64>> = spec
+            .draw_tasks(spec.pool.seed, 200)
+            .into_iter()
+            .map(|t| t.params)
+            .collect();
         for (i, test_task) in protocol.tasks.iter().enumerate() {
-            assert!(!pool_params.contains(&test_task.params), "{name}: test task {i} is a pool task");
+            assert!(
+                !pool_params.contains(&test_task.params),
+                "{name}: test task {i} is a pool task"
+            );
             let task = spec.task(&test_task.params).unwrap();
             for s in 0..4 {
                 let truth = protocol.ground_truth(i, s);
                 assert_eq!(truth.len(), (spec.horizon + 1) * d);
                 assert_eq!(&truth[..d], protocol.initial_state(s));
-                assert_eq!(truth, &task.rollout(protocol.initial_state(s), spec.horizon)[..]);
+                assert_eq!(
+                    truth,
+                    &task.rollout(protocol.initial_state(s), spec.horizon)[..]
+                );
             }
             assert_eq!(test_task.context_x.len(), spec.test.context_pairs * d);
-            for (x, y) in test_task.context_x.chunks(d).zip(test_task.context_y.chunks(d)) {
+            for (x, y) in test_task
+                .context_x
+                .chunks(d)
+                .zip(test_task.context_y.chunks(d))
+            {
                 let fx = task.step(&x.iter().map(|&v| v as f64).collect::<Vec<_>>());
-                assert!(y.iter().zip(&fx).all(|(&a, b)| (a as f64 - b).abs() <= 1e-5 * (1.0 + b.abs())));
+                assert!(
+                    y.iter()
+                        .zip(&fx)
+                        .all(|(&a, b)| (a as f64 - b).abs() <= 1e-5 * (1.0 + b.abs()))
+                );
             }
         }
         // A larger context keeps the tasks and initial states.
@@ -107,7 +153,14 @@ fn scaling_keeps_the_origin_and_inverts() {
     scale.apply(&mut states);
     // Each scaled coordinate has unit root mean square.
     for k in 0..8 {
-        let rms = (states.iter().skip(k).step_by(8).map(|v| (*v as f64).powi(2)).sum::<f64>() / (states.len() / 8) as f64).sqrt();
+        let rms = (states
+            .iter()
+            .skip(k)
+            .step_by(8)
+            .map(|v| (*v as f64).powi(2))
+            .sum::<f64>()
+            / (states.len() / 8) as f64)
+            .sqrt();
         assert!((rms - 1.0).abs() < 1e-4, "coordinate {k}: rms {rms}");
     }
     scale.invert(&mut states);

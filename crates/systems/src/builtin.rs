@@ -21,7 +21,10 @@ pub const BUILTIN_SYSTEMS: [&str; 5] = ["sp", "dp", "mg", "seir", "pde"];
 impl SystemSpec {
     /// A built-in system by name (`sp`, `dp`, `mg`, `seir`, `pde`).
     pub fn builtin(name: &str) -> Result<Self, SpecError> {
-        let (_, text) = FILES.iter().find(|(n, _)| *n == name).ok_or_else(|| SpecError::Unknown(name.to_string()))?;
+        let (_, text) = FILES
+            .iter()
+            .find(|(n, _)| *n == name)
+            .ok_or_else(|| SpecError::Unknown(name.to_string()))?;
         Self::from_toml_str(text, Path::new("data/systems").join(format!("{name}.toml")))
     }
 

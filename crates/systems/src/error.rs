@@ -32,7 +32,9 @@ pub enum SpecError {
         message: String,
     },
     /// No built-in system of that name.
-    #[error("unknown system `{0}`; built-in systems are sp, dp, mg, seir, pde (or give a path to a .toml file)")]
+    #[error(
+        "unknown system `{0}`; built-in systems are sp, dp, mg, seir, pde (or give a path to a .toml file)"
+    )]
     Unknown(String),
 }
 

@@ -42,7 +42,12 @@ impl Stepper {
     #[track_caller]
     pub fn step(&mut self, field: &impl VectorField, x: &[f64], out: &mut [f64]) {
         let d = self.k1.len();
-        assert!(x.len() == d && out.len() == d, "state has length {} and {}, stepper expects {d}", x.len(), out.len());
+        assert!(
+            x.len() == d && out.len() == d,
+            "state has length {} and {}, stepper expects {d}",
+            x.len(),
+            out.len()
+        );
         out.copy_from_slice(x);
         let h = self.h;
         for _ in 0..self.substeps {
@@ -62,8 +67,14 @@ impl Stepper {
                     axpy_into(&mut self.stage, out, h, &self.k3);
                     field.eval(&self.stage, &mut self.k4);
                     let w = h / 6.0;
-                    for i in 0..d {
-                        out[i] += w * (self.k1[i] + 2.0 * (self.k2[i] + self.k3[i]) + self.k4[i]);
+                    for ((((y, k1), k2), k3), k4) in out
+                        .iter_mut()
+                        .zip(&self.k1)
+                        .zip(&self.k2)
+                        .zip(&self.k3)
+                        .zip(&self.k4)
+                    {
+                        *y += w * (k1 + 2.0 * (k2 + k3) + k4);
                     }
                 }
             }

@@ -192,7 +192,10 @@ impl SystemSpec {
             ));
         }
         if !(self.beta > 0.0 && self.beta < 1.0) {
-            return Err(bad("beta", format!("must lie in (0, 1), got {}", self.beta)));
+            return Err(bad(
+                "beta",
+                format!("must lie in (0, 1), got {}", self.beta),
+            ));
         }
         if self.horizon == 0 {
             return Err(bad("horizon", "must be at least 1".into()));
@@ -267,7 +270,10 @@ impl SystemSpec {
 
         match &self.initial_states {
             InitialStateSampler::Box { low, high } => {
-                for (field, v) in [("initial_states.box.low", low), ("initial_states.box.high", high)] {
+                for (field, v) in [
+                    ("initial_states.box.low", low),
+                    ("initial_states.box.high", high),
+                ] {
                     if v.len() != dim {
                         return Err(bad(
                             field,
@@ -275,10 +281,15 @@ impl SystemSpec {
                         ));
                     }
                 }
-                if let Some(i) = (0..dim).find(|&i| !(low[i].is_finite() && high[i].is_finite() && low[i] <= high[i])) {
+                if let Some(i) = (0..dim)
+                    .find(|&i| !(low[i].is_finite() && high[i].is_finite() && low[i] <= high[i]))
+                {
                     return Err(bad(
                         &format!("initial_states.box.low[{i}]"),
-                        format!("needs finite low <= high, got low {} and high {}", low[i], high[i]),
+                        format!(
+                            "needs finite low <= high, got low {} and high {}",
+                            low[i], high[i]
+                        ),
                     ));
                 }
             }
@@ -326,7 +337,10 @@ impl SystemSpec {
         if t.seed == pool.seed {
             return Err(bad(
                 "test.seed",
-                format!("must differ from pool.seed ({}) so test tasks are fresh draws", pool.seed),
+                format!(
+                    "must differ from pool.seed ({}) so test tasks are fresh draws",
+                    pool.seed
+                ),
             ));
         }
         if t.initial_states.is_empty() && t.sampled_initial_states == 0 {
@@ -339,13 +353,21 @@ impl SystemSpec {
             if x0.len() != dim {
                 return Err(bad(
                     &format!("test.initial_states[{i}]"),
-                    format!("needs {dim} entries (the state dimension), got {}", x0.len()),
+                    format!(
+                        "needs {dim} entries (the state dimension), got {}",
+                        x0.len()
+                    ),
                 ));
             }
             if x0.iter().any(|v| !v.is_finite()) {
-                return Err(bad(&format!("test.initial_states[{i}]"), "must be finite".into()));
+                return Err(bad(
+                    &format!("test.initial_states[{i}]"),
+                    "must be finite".into(),
+                ));
             }
         }
-        self.model.validate(dim).map_err(|(field, message)| bad(&format!("model.{field}"), message))
+        self.model
+            .validate(dim)
+            .map_err(|(field, message)| bad(&format!("model.{field}"), message))
     }
 }

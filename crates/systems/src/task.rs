@@ -54,8 +54,18 @@ impl Task {
     #[track_caller]
     pub fn rollout_into(&self, stepper: &mut Stepper, x0: &[f64], out: &mut [f64]) {
         let d = self.dim();
-        assert_eq!(x0.len(), d, "initial state has length {}, the system has dimension {d}", x0.len());
-        assert_eq!(out.len() % d, 0, "rollout buffer length {} is not a multiple of {d}", out.len());
+        assert_eq!(
+            x0.len(),
+            d,
+            "initial state has length {}, the system has dimension {d}",
+            x0.len()
+        );
+        assert_eq!(
+            out.len() % d,
+            0,
+            "rollout buffer length {} is not a multiple of {d}",
+            out.len()
+        );
         out[..d].copy_from_slice(x0);
         for k in 1..out.len() / d {
             let (done, rest) = out.split_at_mut(k * d);
@@ -77,13 +87,20 @@ impl Task {
     #[track_caller]
     pub fn rollouts(&self, x0s: &[f64], steps: usize) -> Vec<f64> {
         let d = self.dim();
-        assert_eq!(x0s.len() % d, 0, "initial states length {} is not a multiple of {d}", x0s.len());
+        assert_eq!(
+            x0s.len() % d,
+            0,
+            "initial states length {} is not a multiple of {d}",
+            x0s.len()
+        );
         let len = (steps + 1) * d;
         let mut out = vec![0.0; x0s.len() / d * len];
-        out.par_chunks_mut(len).zip(x0s.par_chunks(d)).for_each_init(
-            || self.stepper(),
-            |stepper, (traj, x0)| self.rollout_into(stepper, x0, traj),
-        );
+        out.par_chunks_mut(len)
+            .zip(x0s.par_chunks(d))
+            .for_each_init(
+                || self.stepper(),
+                |stepper, (traj, x0)| self.rollout_into(stepper, x0, traj),
+            );
         out
     }
 }
@@ -108,7 +125,11 @@ impl SystemSpec {
         check_finite("parameters", params)?;
         for (i, &v) in params.iter().enumerate() {
             if self.parameters.positive[i] && v <= 0.0 {
-                return Err(UsageError::NonPositive { system: self.name.clone(), name: names[i].clone(), value: v });
+                return Err(UsageError::NonPositive {
+                    system: self.name.clone(),
+                    name: names[i].clone(),
+                    value: v,
+                });
             }
         }
         Ok(self.task_unchecked(params.to_vec()))
@@ -159,11 +180,17 @@ impl SystemSpec {
             .mean
             .iter()
             .zip(&p.variance)
-            .map(|(&m, &v)| Normal::new(m, v.sqrt()).expect("validated: finite mean, variance >= 0"))
+            .map(|(&m, &v)| {
+                Normal::new(m, v.sqrt()).expect("validated: finite mean, variance >= 0")
+            })
             .collect();
         for _ in 0..MAX_REDRAWS {
             let draw: Vec<f64> = normals.iter().map(|n| n.sample(rng)).collect();
-            if draw.iter().zip(&p.positive).all(|(&v, &pos)| !pos || v > 0.0) {
+            if draw
+                .iter()
+                .zip(&p.positive)
+                .all(|(&v, &pos)| !pos || v > 0.0)
+            {
                 return draw;
             }
         }
@@ -178,7 +205,13 @@ impl SystemSpec {
     /// `count` is.
     pub fn draw_tasks(&self, seed: u64, count: usize) -> Vec<Task> {
         (0..count)
-            .map(|i| self.task_unchecked(self.draw_parameters(&mut stream(seed, Purpose::Parameters, i as u64))))
+            .map(|i| {
+                self.task_unchecked(self.draw_parameters(&mut stream(
+                    seed,
+                    Purpose::Parameters,
+                    i as u64,
+                )))
+            })
             .collect()
     }
 
@@ -187,12 +220,20 @@ impl SystemSpec {
         match &self.initial_states {
             InitialStateSampler::Box { low, high } => {
                 for ((o, &lo), &hi) in out.iter_mut().zip(low).zip(high) {
-                    *o = if hi > lo { rng.random_range(lo..hi) } else { lo };
+                    *o = if hi > lo {
+                        rng.random_range(lo..hi)
+                    } else {
+                        lo
+                    };
                 }
             }
             InitialStateSampler::Cube { low, high } => {
                 for o in out.iter_mut() {
-                    *o = if high > low { rng.random_range(*low..*high) } else { *low };
+                    *o = if high > low {
+                        rng.random_range(*low..*high)
+                    } else {
+                        *low
+                    };
                 }
             }
             InitialStateSampler::SeirSimplex { max_total } => {
@@ -225,7 +266,11 @@ impl SystemSpec {
 
 fn check_finite(what: &str, x: &[f64]) -> Result<(), UsageError> {
     match x.iter().position(|v| !v.is_finite()) {
-        Some(index) => Err(UsageError::NonFinite { what: what.into(), index, value: x[index] }),
+        Some(index) => Err(UsageError::NonFinite {
+            what: what.into(),
+            index,
+            value: x[index],
+        }),
         None => Ok(()),
     }
 }

@@ -4,12 +4,20 @@ use lilad_systems::{Discretisation, Scheme, SystemSpec, Task};
 
 fn with_substeps(task: &Task, scheme: Scheme, substeps: usize) -> Task {
     let mut t = task.clone();
-    t.discretisation = Discretisation { scheme, dt: task.discretisation.dt, substeps };
+    t.discretisation = Discretisation {
+        scheme,
+        dt: task.discretisation.dt,
+        substeps,
+    };
     t
 }
 
 fn error(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt()
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).powi(2))
+        .sum::<f64>()
+        .sqrt()
 }
 
 #[test]
@@ -25,7 +33,10 @@ fn rk4_error_drops_sixteenfold_when_the_step_halves() {
         let coarse = error(&with_substeps(&long, Scheme::Rk4, 16).step(&x0), &reference);
         let fine = error(&with_substeps(&long, Scheme::Rk4, 32).step(&x0), &reference);
         let ratio = coarse / fine;
-        assert!((12.0..20.0).contains(&ratio), "{name}: RK4 error ratio {ratio} (coarse {coarse:e}, fine {fine:e})");
+        assert!(
+            (12.0..20.0).contains(&ratio),
+            "{name}: RK4 error ratio {ratio} (coarse {coarse:e}, fine {fine:e})"
+        );
     }
 }
 
@@ -35,8 +46,14 @@ fn euler_error_halves_when_the_step_halves() {
     let task = spec.task(&spec.nominal_parameters()).unwrap();
     let x0 = [0.7, -0.3];
     let reference = with_substeps(&task, Scheme::Rk4, 2048).step(&x0);
-    let coarse = error(&with_substeps(&task, Scheme::Euler, 64).step(&x0), &reference);
-    let fine = error(&with_substeps(&task, Scheme::Euler, 128).step(&x0), &reference);
+    let coarse = error(
+        &with_substeps(&task, Scheme::Euler, 64).step(&x0),
+        &reference,
+    );
+    let fine = error(
+        &with_substeps(&task, Scheme::Euler, 128).step(&x0),
+        &reference,
+    );
     let ratio = coarse / fine;
     assert!((1.8..2.2).contains(&ratio), "Euler error ratio {ratio}");
 }
@@ -49,7 +66,10 @@ fn rollout_applies_the_map_repeatedly() {
     let traj = task.rollout(&x0, 5);
     assert_eq!(&traj[..4], &x0);
     for k in 0..5 {
-        assert_eq!(task.step(&traj[k * 4..(k + 1) * 4]), &traj[(k + 1) * 4..(k + 2) * 4]);
+        assert_eq!(
+            task.step(&traj[k * 4..(k + 1) * 4]),
+            &traj[(k + 1) * 4..(k + 2) * 4]
+        );
     }
     // The parallel batch gives the same trajectories as one at a time.
     let x0s = spec.sample_initial_states(11, 0, 9);

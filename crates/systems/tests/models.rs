@@ -16,7 +16,10 @@ fn eval(spec: &SystemSpec, params: &[f64], x: &[f64]) -> Vec<f64> {
 fn assert_close(a: &[f64], b: &[f64], tol: f64) {
     assert_eq!(a.len(), b.len());
     for (i, (x, y)) in a.iter().zip(b).enumerate() {
-        assert!((x - y).abs() <= tol * (1.0 + y.abs()), "component {i}: {x} vs {y}");
+        assert!(
+            (x - y).abs() <= tol * (1.0 + y.abs()),
+            "component {i}: {x} vs {y}"
+        );
     }
 }
 
@@ -24,7 +27,11 @@ fn assert_close(a: &[f64], b: &[f64], tol: f64) {
 fn simple_pendulum_matches_hand_values() {
     let spec = SystemSpec::builtin("sp").unwrap();
     // -(g/l) sin(0.5) - b/(m l^2) * 0.2 with (g, l, b, m) = (9.8, 3, 0.5, 1), evaluated by hand.
-    assert_close(&eval(&spec, &[9.8, 3.0, 0.5], &[0.5, 0.2]), &[0.2, -1.5772345372181744], 1e-14);
+    assert_close(
+        &eval(&spec, &[9.8, 3.0, 0.5], &[0.5, 0.2]),
+        &[0.2, -1.5772345372181744],
+        1e-14,
+    );
 }
 
 /// The double pendulum from its Lagrangian: solve the 2x2 mass-matrix system
@@ -35,7 +42,11 @@ fn double_pendulum_lagrange(p: &[f64], x: &[f64]) -> [f64; 4] {
     let d = t1 - t2;
     // (m1 + m2) l1 a1 + m2 l2 cos(d) a2 = -m2 l2 w2^2 sin(d) - (m1 + m2) g sin(t1)
     // l1 cos(d) a1 + l2 a2            =  l1 w1^2 sin(d) - g sin(t2)
-    let (a11, a12, r1) = ((m1 + m2) * l1, m2 * l2 * d.cos(), -m2 * l2 * w2 * w2 * d.sin() - (m1 + m2) * g * t1.sin());
+    let (a11, a12, r1) = (
+        (m1 + m2) * l1,
+        m2 * l2 * d.cos(),
+        -m2 * l2 * w2 * w2 * d.sin() - (m1 + m2) * g * t1.sin(),
+    );
     let (a21, a22, r2) = (l1 * d.cos(), l2, l1 * w1 * w1 * d.sin() - g * t2.sin());
     let det = a11 * a22 - a12 * a21;
     let acc1 = (r1 * a22 - a12 * r2) / det;
@@ -46,8 +57,16 @@ fn double_pendulum_lagrange(p: &[f64], x: &[f64]) -> [f64; 4] {
 #[test]
 fn double_pendulum_matches_lagrange_equations() {
     let spec = SystemSpec::builtin("dp").unwrap();
-    let params = [[9.8, 3.0, 3.0, 1.0, 1.0, 0.5, 0.5], [9.1, 2.2, 3.7, 0.8, 1.4, 0.4, 0.6]];
-    let states = [[0.3, -0.2, -0.5, 0.7], [1.2, 0.9, -0.4, -1.1], [0.0, 0.0, 0.0, 0.0], [-2.0, 0.5, 2.5, 0.1]];
+    let params = [
+        [9.8, 3.0, 3.0, 1.0, 1.0, 0.5, 0.5],
+        [9.1, 2.2, 3.7, 0.8, 1.4, 0.4, 0.6],
+    ];
+    let states = [
+        [0.3, -0.2, -0.5, 0.7],
+        [1.2, 0.9, -0.4, -1.1],
+        [0.0, 0.0, 0.0, 0.0],
+        [-2.0, 0.5, 2.5, 0.1],
+    ];
     for p in &params {
         for x in &states {
             assert_close(&eval(&spec, p, x), &double_pendulum_lagrange(p, x), 1e-12);
@@ -60,7 +79,9 @@ fn seir_matches_hand_values_and_conserves_populations() {
     let spec = SystemSpec::builtin("seir").unwrap();
     let x = [0.4, 0.05, 0.1, -0.55, 0.3, 0.02, 0.08, -0.4];
     let dx = eval(&spec, &[0.2, 0.2, 0.75, 0.75], &x);
-    let by_hand = [-0.04832, -0.00168, -0.065, 0.115, -0.0351, 0.0011, -0.056, 0.09];
+    let by_hand = [
+        -0.04832, -0.00168, -0.065, 0.115, -0.0351, 0.0011, -0.056, 0.09,
+    ];
     assert_close(&dx, &by_hand, 1e-12);
     assert!((dx[..4].iter().sum::<f64>()).abs() < 1e-15);
     assert!((dx[4..].iter().sum::<f64>()).abs() < 1e-15);
@@ -94,7 +115,14 @@ fn active_power(net: &lilad_systems::models::MicrogridNetwork, delta: &[f64]) ->
             y[i * n + i] = C(y[i * n + i].0 + ya.0, y[i * n + i].1 + ya.1);
         }
     }
-    let v: Vec<C> = (0..n).map(|i| C(net.voltages[i] * delta[i].cos(), net.voltages[i] * delta[i].sin())).collect();
+    let v: Vec<C> = (0..n)
+        .map(|i| {
+            C(
+                net.voltages[i] * delta[i].cos(),
+                net.voltages[i] * delta[i].sin(),
+            )
+        })
+        .collect();
     (0..n)
         .map(|i| {
             let mut current = C(0.0, 0.0);
@@ -110,24 +138,44 @@ fn active_power(net: &lilad_systems::models::MicrogridNetwork, delta: &[f64]) ->
 #[test]
 fn microgrid_matches_complex_power_flow() {
     let spec = SystemSpec::builtin("mg").unwrap();
-    let ModelSpec::Microgrid(net) = &spec.model else { panic!("mg is a microgrid") };
+    let ModelSpec::Microgrid(net) = &spec.model else {
+        panic!("mg is a microgrid")
+    };
     let admittance = net.admittance();
     // The network data's conductances and admittance angles as published.
     let expected_g = [1.0918, 0.8316, 1.0073, 0.7876, 0.8009];
     for (g, e) in admittance.conductance.iter().zip(expected_g) {
         assert!((g - e).abs() < 1e-4, "G_ii {g} vs {e}");
     }
-    for (m, a) in admittance.magnitude.iter().zip(&admittance.angle).enumerate().filter_map(|(i, (m, a))| {
-        (i / 5 != i % 5 && *m > 0.0).then_some((m, a))
-    }) {
+    for (m, a) in admittance
+        .magnitude
+        .iter()
+        .zip(&admittance.angle)
+        .enumerate()
+        .filter_map(|(i, (m, a))| (i / 5 != i % 5 && *m > 0.0).then_some((m, a)))
+    {
         assert!(*m > 0.0 && (2.39..2.53).contains(a), "gamma_ik = {a}");
     }
     let droop = [2.1, 1.8, 2.4, 1.9, 2.0];
     let grid = Microgrid::new(net, &droop);
-    for x in [[0.1, -0.2, 0.05, 0.3, -0.1], [0.0; 5], [-0.4, 0.4, -0.3, 0.2, 0.1]] {
-        let delta: Vec<f64> = net.set_point_angles.iter().zip(&x).map(|(s, v)| s + v).collect();
-        let (p, p_star) = (active_power(net, &delta), active_power(net, &net.set_point_angles));
-        let expected: Vec<f64> = (0..5).map(|i| (-droop[i] * x[i] - (p[i] - p_star[i])) / net.inertia[i]).collect();
+    for x in [
+        [0.1, -0.2, 0.05, 0.3, -0.1],
+        [0.0; 5],
+        [-0.4, 0.4, -0.3, 0.2, 0.1],
+    ] {
+        let delta: Vec<f64> = net
+            .set_point_angles
+            .iter()
+            .zip(&x)
+            .map(|(s, v)| s + v)
+            .collect();
+        let (p, p_star) = (
+            active_power(net, &delta),
+            active_power(net, &net.set_point_angles),
+        );
+        let expected: Vec<f64> = (0..5)
+            .map(|i| (-droop[i] * x[i] - (p[i] - p_star[i])) / net.inertia[i])
+            .collect();
         let mut dx = vec![0.0; 5];
         grid.eval(&x, &mut dx);
         assert_close(&dx, &expected, 1e-12);
@@ -139,9 +187,14 @@ fn pde_field_is_the_laplacian_plus_reaction() {
     let spec = SystemSpec::builtin("pde").unwrap();
     let l = ReactionDiffusion::laplacian_matrix(10, 1.0);
     let alpha = 1.37;
-    let u: Vec<f64> = (0..100).map(|i| ((i * 37 % 101) as f64 / 50.0 - 1.0) * 0.8).collect();
+    let u: Vec<f64> = (0..100)
+        .map(|i| ((i * 37 % 101) as f64 / 50.0 - 1.0) * 0.8)
+        .collect();
     let expected: Vec<f64> = (0..100)
-        .map(|i| alpha * (0..100).map(|j| l[i * 100 + j] * u[j]).sum::<f64>() - u[i] * (1.0 + u[i] * u[i]))
+        .map(|i| {
+            alpha * (0..100).map(|j| l[i * 100 + j] * u[j]).sum::<f64>()
+                - u[i] * (1.0 + u[i] * u[i])
+        })
         .collect();
     assert_close(&eval(&spec, &[alpha], &u), &expected, 1e-12);
 
@@ -161,7 +214,11 @@ fn laplacian_is_symmetric_negative_definite_with_the_known_spectrum() {
     let d = n * n;
     for i in 0..d {
         for j in 0..d {
-            assert_eq!(l[i * d + j], l[j * d + i], "L is not symmetric at ({i}, {j})");
+            assert_eq!(
+                l[i * d + j],
+                l[j * d + i],
+                "L is not symmetric at ({i}, {j})"
+            );
         }
     }
     let m = faer::Mat::<f64>::from_fn(d, d, |i, j| l[i * d + j]);
@@ -171,11 +228,19 @@ fn laplacian_is_symmetric_negative_definite_with_the_known_spectrum() {
     let mut analytic: Vec<f64> = (1..=n)
         .flat_map(|p| (1..=n).map(move |q| (p, q)))
         .map(|(p, q)| {
-            let s = |k: usize| (k as f64 * std::f64::consts::PI / (2.0 * (n + 1) as f64)).sin().powi(2);
+            let s = |k: usize| {
+                (k as f64 * std::f64::consts::PI / (2.0 * (n + 1) as f64))
+                    .sin()
+                    .powi(2)
+            };
             -4.0 * (s(p) + s(q))
         })
         .collect();
     analytic.sort_by(f64::total_cmp);
-    assert!(eig.iter().all(|&e| e < 0.0), "largest eigenvalue {}", eig[d - 1]);
+    assert!(
+        eig.iter().all(|&e| e < 0.0),
+        "largest eigenvalue {}",
+        eig[d - 1]
+    );
     assert_close(&eig, &analytic, 1e-10);
 }

@@ -5,13 +5,17 @@ use lilad_systems::{SpecError, SystemSpec};
 const SP: &str = include_str!("../../../data/systems/sp.toml");
 
 fn error_of(text: &str) -> String {
-    let err = SystemSpec::from_toml_str(text, "variants/my-sp.toml").expect_err("the file must be rejected");
+    let err = SystemSpec::from_toml_str(text, "variants/my-sp.toml")
+        .expect_err("the file must be rejected");
     err.to_string()
 }
 
 fn assert_mentions(message: &str, parts: &[&str]) {
     for p in parts {
-        assert!(message.contains(p), "message {message:?} should mention {p:?}");
+        assert!(
+            message.contains(p),
+            "message {message:?} should mention {p:?}"
+        );
     }
 }
 
@@ -28,7 +32,10 @@ fn the_shipped_files_are_valid() {
 #[test]
 fn unknown_field() {
     let text = SP.replace("beta = 0.995", "beta = 0.995\nbta = 0.9");
-    assert_mentions(&error_of(&text), &["variants/my-sp.toml", "unknown field", "bta"]);
+    assert_mentions(
+        &error_of(&text),
+        &["variants/my-sp.toml", "unknown field", "bta"],
+    );
 }
 
 #[test]
@@ -40,27 +47,52 @@ fn unknown_field_in_a_nested_table() {
 #[test]
 fn mean_vector_of_the_wrong_length() {
     let text = SP.replace("mean = [9.8, 3.0, 0.5]", "mean = [9.8, 3.0]");
-    assert_mentions(&error_of(&text), &["variants/my-sp.toml", "parameters.mean", "3 entries", "got 2"]);
+    assert_mentions(
+        &error_of(&text),
+        &[
+            "variants/my-sp.toml",
+            "parameters.mean",
+            "3 entries",
+            "got 2",
+        ],
+    );
 }
 
 #[test]
 fn negative_variance() {
-    let text = SP.replace("variance = [1.0, 1.0, 0.01]", "variance = [1.0, -1.0, 0.01]");
-    assert_mentions(&error_of(&text), &["variants/my-sp.toml", "parameters.variance[1]", ">= 0", "-1"]);
+    let text = SP.replace(
+        "variance = [1.0, 1.0, 0.01]",
+        "variance = [1.0, -1.0, 0.01]",
+    );
+    assert_mentions(
+        &error_of(&text),
+        &[
+            "variants/my-sp.toml",
+            "parameters.variance[1]",
+            ">= 0",
+            "-1",
+        ],
+    );
 }
 
 #[test]
 fn non_positive_dt() {
     for dt in ["0.0", "-0.5"] {
         let text = SP.replace("dt = 0.5", &format!("dt = {dt}"));
-        assert_mentions(&error_of(&text), &["variants/my-sp.toml", "discretisation.dt", "positive"]);
+        assert_mentions(
+            &error_of(&text),
+            &["variants/my-sp.toml", "discretisation.dt", "positive"],
+        );
     }
 }
 
 #[test]
 fn wrong_parameter_names_box_lengths_and_beta() {
     let text = SP.replace(r#"names = ["g", "l", "b"]"#, r#"names = ["g", "L", "b"]"#);
-    assert_mentions(&error_of(&text), &["parameters.names", r#"["g", "l", "b"]"#]);
+    assert_mentions(
+        &error_of(&text),
+        &["parameters.names", r#"["g", "l", "b"]"#],
+    );
     let text = SP.replace("low = [-1.0, -1.0]", "low = [-1.0, -1.0, 0.0]");
     assert_mentions(&error_of(&text), &["initial_states.box.low", "2 entries"]);
     let text = SP.replace("beta = 0.995", "beta = 1.2");
@@ -75,9 +107,15 @@ fn wrong_parameter_names_box_lengths_and_beta() {
 
 #[test]
 fn microgrid_line_to_a_missing_bus() {
-    let mg = include_str!("../../../data/systems/mg.toml").replace("{ from = 4, to = 5", "{ from = 4, to = 6");
-    let message = SystemSpec::from_toml_str(&mg, "mg.toml").unwrap_err().to_string();
-    assert_mentions(&message, &["mg.toml", "model.microgrid.lines[4].to", "1..=5"]);
+    let mg = include_str!("../../../data/systems/mg.toml")
+        .replace("{ from = 4, to = 5", "{ from = 4, to = 6");
+    let message = SystemSpec::from_toml_str(&mg, "mg.toml")
+        .unwrap_err()
+        .to_string();
+    assert_mentions(
+        &message,
+        &["mg.toml", "model.microgrid.lines[4].to", "1..=5"],
+    );
 }
 
 #[test]
@@ -85,17 +123,35 @@ fn missing_file_and_unknown_system() {
     let err = SystemSpec::from_file("no/such/system.toml").unwrap_err();
     assert!(matches!(err, SpecError::Io { .. }));
     assert_mentions(&err.to_string(), &["no/such/system.toml"]);
-    assert_mentions(&SystemSpec::load("nope").unwrap_err().to_string(), &["unknown system `nope`", "sp, dp"]);
+    assert_mentions(
+        &SystemSpec::load("nope").unwrap_err().to_string(),
+        &["unknown system `nope`", "sp, dp"],
+    );
 }
 
 #[test]
 fn user_input_errors_name_the_problem() {
     let spec = SystemSpec::builtin("sp").unwrap();
     assert_mentions(
-        &spec.parameters_with(&[("gg".into(), 1.0)]).unwrap_err().to_string(),
+        &spec
+            .parameters_with(&[("gg".into(), 1.0)])
+            .unwrap_err()
+            .to_string(),
         &["no parameter `gg`", "\"g\""],
     );
-    assert_mentions(&spec.task(&[9.8, -3.0, 0.5]).unwrap_err().to_string(), &["`l`", "positive"]);
-    assert_mentions(&spec.check_state("x0", &[1.0]).unwrap_err().to_string(), &["x0", "2 values", "got 1"]);
-    assert_mentions(&spec.check_state("x0", &[1.0, f64::INFINITY]).unwrap_err().to_string(), &["x0[1]", "finite"]);
+    assert_mentions(
+        &spec.task(&[9.8, -3.0, 0.5]).unwrap_err().to_string(),
+        &["`l`", "positive"],
+    );
+    assert_mentions(
+        &spec.check_state("x0", &[1.0]).unwrap_err().to_string(),
+        &["x0", "2 values", "got 1"],
+    );
+    assert_mentions(
+        &spec
+            .check_state("x0", &[1.0, f64::INFINITY])
+            .unwrap_err()
+            .to_string(),
+        &["x0[1]", "finite"],
+    );
 }

@@ -16,7 +16,12 @@ fn every_drawn_task_has_its_equilibrium_at_the_origin() {
         let spec = SystemSpec::builtin(name).unwrap();
         let zero = vec![0.0; spec.dim()];
         for task in spec.draw_tasks(5, DRAWS) {
-            assert_eq!(task.step(&zero), zero, "{name}: f(0) != 0 for parameters {:?}", task.params);
+            assert_eq!(
+                task.step(&zero),
+                zero,
+                "{name}: f(0) != 0 for parameters {:?}",
+                task.params
+            );
         }
     }
 }
@@ -28,14 +33,25 @@ fn drawn_parameters_are_physical_and_reproducible() {
         let many = spec.draw_tasks(9, 50);
         let few = spec.draw_tasks(9, 10);
         for (a, b) in few.iter().zip(&many) {
-            assert_eq!(a.params, b.params, "{name}: task i must not depend on how many are drawn");
+            assert_eq!(
+                a.params, b.params,
+                "{name}: task i must not depend on how many are drawn"
+            );
         }
         for task in &many {
             for (v, &positive) in task.params.iter().zip(&spec.parameters.positive) {
-                assert!(!positive || *v > 0.0, "{name}: non-physical draw {:?}", task.params);
+                assert!(
+                    !positive || *v > 0.0,
+                    "{name}: non-physical draw {:?}",
+                    task.params
+                );
             }
         }
-        assert_ne!(spec.draw_tasks(10, 1)[0].params, many[0].params, "{name}: seeds must matter");
+        assert_ne!(
+            spec.draw_tasks(10, 1)[0].params,
+            many[0].params,
+            "{name}: seeds must matter"
+        );
     }
 }
 
@@ -47,12 +63,24 @@ fn parameter_draws_follow_the_configured_gaussian() {
     let draws: Vec<Vec<f64>> = (0..20_000)
         .map(|i| spec.draw_parameters(&mut stream(3, Purpose::Parameters, i)))
         .collect();
-    for (k, (&mean, &var)) in spec.parameters.mean.iter().zip(&spec.parameters.variance).enumerate() {
+    for (k, (&mean, &var)) in spec
+        .parameters
+        .mean
+        .iter()
+        .zip(&spec.parameters.variance)
+        .enumerate()
+    {
         let m = draws.iter().map(|d| d[k]).sum::<f64>() / draws.len() as f64;
         let v = draws.iter().map(|d| (d[k] - m).powi(2)).sum::<f64>() / draws.len() as f64;
         let se = (var / draws.len() as f64).sqrt();
-        assert!((m - mean).abs() < 5.0 * se + 0.002, "parameter {k}: mean {m} vs {mean}");
-        assert!((v / var - 1.0).abs() < 0.06, "parameter {k}: variance {v} vs {var}");
+        assert!(
+            (m - mean).abs() < 5.0 * se + 0.002,
+            "parameter {k}: mean {m} vs {mean}"
+        );
+        assert!(
+            (v / var - 1.0).abs() < 0.06,
+            "parameter {k}: variance {v} vs {var}"
+        );
     }
 }
 
@@ -73,11 +101,19 @@ fn rollouts_from_the_initial_state_box_converge_within_the_horizon() {
                 if end <= spec.converged_radius {
                     converged += 1;
                 }
-                assert!(end < norm(&t[..d]), "{name}: a rollout grew: {:?}", task.params);
+                assert!(
+                    end < norm(&t[..d]),
+                    "{name}: a rollout grew: {:?}",
+                    task.params
+                );
             }
         }
         let share = converged as f64 / total as f64;
-        assert!(share >= 0.99, "{name}: only {:.1}% of rollouts converged", 100.0 * share);
+        assert!(
+            share >= 0.99,
+            "{name}: only {:.1}% of rollouts converged",
+            100.0 * share
+        );
     }
 }
 
@@ -90,7 +126,10 @@ fn beta_fits_the_true_dynamics() {
             .iter()
             .filter(|t| spectral_radius_at_origin(t).powi(2) < spec.beta)
             .count();
-        assert!(fitting * 100 >= 99 * DRAWS, "{name}: rho^2 < beta for only {fitting} of {DRAWS} tasks");
+        assert!(
+            fitting * 100 >= 99 * DRAWS,
+            "{name}: rho^2 < beta for only {fitting} of {DRAWS} tasks"
+        );
     }
 }
 
@@ -115,8 +154,14 @@ fn seir_keeps_each_population_on_its_conservation_manifold() {
         let x0s = spec.sample_initial_states(4, i as u64, 4);
         for x in task.rollouts(&x0s, spec.horizon).chunks(8) {
             for population in x.chunks(4) {
-                assert!(population.iter().sum::<f64>().abs() < 1e-12, "S + E + I + R~ drifted: {population:?}");
-                assert!(population[..3].iter().all(|&v| v >= -1e-12), "negative compartment: {population:?}");
+                assert!(
+                    population.iter().sum::<f64>().abs() < 1e-12,
+                    "S + E + I + R~ drifted: {population:?}"
+                );
+                assert!(
+                    population[..3].iter().all(|&v| v >= -1e-12),
+                    "negative compartment: {population:?}"
+                );
             }
         }
     }

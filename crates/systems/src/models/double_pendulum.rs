@@ -44,7 +44,15 @@ pub struct DoublePendulum {
 impl DoublePendulum {
     /// From `[g, l1, l2, m1, m2, b1, b2]`.
     pub fn new(p: &[f64]) -> Self {
-        Self { g: p[0], l1: p[1], l2: p[2], m1: p[3], m2: p[4], b1: p[5], b2: p[6] }
+        Self {
+            g: p[0],
+            l1: p[1],
+            l2: p[2],
+            m1: p[3],
+            m2: p[4],
+            b1: p[5],
+            b2: p[6],
+        }
     }
 }
 
@@ -55,7 +63,15 @@ impl VectorField for DoublePendulum {
 
     #[inline]
     fn eval(&self, x: &[f64], dxdt: &mut [f64]) {
-        let Self { g, l1, l2, m1, m2, b1, b2 } = *self;
+        let Self {
+            g,
+            l1,
+            l2,
+            m1,
+            m2,
+            b1,
+            b2,
+        } = *self;
         let (x1, x2, x3, x4) = (x[0], x[1], x[2], x[3]);
         let delta = x1 - x3;
         let (sin_d, cos_d) = delta.sin_cos();

@@ -60,7 +60,10 @@ impl MicrogridNetwork {
             ("voltages", self.voltages.len()),
         ] {
             if len != dim {
-                return Err((field.into(), format!("needs {dim} entries (one per microgrid), got {len}")));
+                return Err((
+                    field.into(),
+                    format!("needs {dim} entries (one per microgrid), got {len}"),
+                ));
             }
         }
         for (i, &j) in self.inertia.iter().enumerate() {
@@ -84,10 +87,17 @@ impl MicrogridNetwork {
             if line.from == line.to {
                 return Err((format!("lines[{i}]"), "connects a bus to itself".into()));
             }
-            if !(line.r.is_finite() && line.x.is_finite() && line.r >= 0.0 && line.r.hypot(line.x) > 0.0) {
+            if !(line.r.is_finite()
+                && line.x.is_finite()
+                && line.r >= 0.0
+                && line.r.hypot(line.x) > 0.0)
+            {
                 return Err((
                     format!("lines[{i}]"),
-                    format!("needs r >= 0 and a non-zero impedance, got r = {}, x = {}", line.r, line.x),
+                    format!(
+                        "needs r >= 0 and a non-zero impedance, got r = {}, x = {}",
+                        line.r, line.x
+                    ),
                 ));
             }
         }
@@ -114,7 +124,11 @@ impl MicrogridNetwork {
         let magnitude = re.iter().zip(&im).map(|(r, i)| r.hypot(*i)).collect();
         let angle = re.iter().zip(&im).map(|(r, i)| i.atan2(*r)).collect();
         let conductance = (0..n).map(|i| re[i * n + i]).collect();
-        Admittance { magnitude, angle, conductance }
+        Admittance {
+            magnitude,
+            angle,
+            conductance,
+        }
     }
 }
 
@@ -141,7 +155,9 @@ impl Microgrid {
             admittance: net.admittance(),
             set_point_power: Vec::new(),
         };
-        grid.set_point_power = (0..grid.inertia.len()).map(|i| grid.power(i, &grid.set_point, None)).collect();
+        grid.set_point_power = (0..grid.inertia.len())
+            .map(|i| grid.power(i, &grid.set_point, None))
+            .collect();
         grid
     }
 

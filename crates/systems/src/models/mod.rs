@@ -86,11 +86,13 @@ impl ModelSpec {
     pub fn parameter_names(&self) -> Vec<String> {
         let names: Vec<String> = match self {
             ModelSpec::SimplePendulum(_) => ["g", "l", "b"].map(String::from).to_vec(),
-            ModelSpec::DoublePendulum(_) => {
-                ["g", "l1", "l2", "m1", "m2", "b1", "b2"].map(String::from).to_vec()
-            }
+            ModelSpec::DoublePendulum(_) => ["g", "l1", "l2", "m1", "m2", "b1", "b2"]
+                .map(String::from)
+                .to_vec(),
             ModelSpec::Microgrid(net) => (1..=net.inertia.len()).map(|i| format!("D{i}")).collect(),
-            ModelSpec::Seir(_) => ["beta11", "beta22", "gamma1", "gamma2"].map(String::from).to_vec(),
+            ModelSpec::Seir(_) => ["beta11", "beta22", "gamma1", "gamma2"]
+                .map(String::from)
+                .to_vec(),
             ModelSpec::ReactionDiffusion(_) => vec!["alpha".to_string()],
         };
         names
@@ -175,6 +177,9 @@ pub(crate) fn check_positive(field: &str, v: f64) -> Result<(), (String, String)
     if v.is_finite() && v > 0.0 {
         Ok(())
     } else {
-        Err((field.to_string(), format!("must be a positive number, got {v}")))
+        Err((
+            field.to_string(),
+            format!("must be a positive number, got {v}"),
+        ))
     }
 }

@@ -26,7 +26,10 @@ pub struct GridConstants {
 impl GridConstants {
     pub(crate) fn validate(&self) -> Result<(), (String, String)> {
         if self.size < 2 {
-            return Err(("size".into(), format!("must be at least 2, got {}", self.size)));
+            return Err((
+                "size".into(),
+                format!("must be at least 2, got {}", self.size),
+            ));
         }
         check_positive("spacing", self.spacing)
     }
@@ -44,7 +47,10 @@ pub struct ReactionDiffusion {
 impl ReactionDiffusion {
     /// From grid constants and the diffusion coefficient `alpha`.
     pub fn new(g: &GridConstants, alpha: f64) -> Self {
-        Self { size: g.size, diffusion: alpha / (g.spacing * g.spacing) }
+        Self {
+            size: g.size,
+            diffusion: alpha / (g.spacing * g.spacing),
+        }
     }
 
     /// The dense `n^2 x n^2` discrete Laplacian `L` (row-major), for tests and analysis.

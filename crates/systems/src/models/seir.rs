@@ -80,7 +80,8 @@ impl VectorField for Seir {
         for p in 0..2 {
             let o = 4 * p;
             let (s, e, i) = (x[o], x[o + 1], x[o + 2]);
-            let force = self.transmission[p][0] * infectious[0] + self.transmission[p][1] * infectious[1];
+            let force =
+                self.transmission[p][0] * infectious[0] + self.transmission[p][1] * infectious[1];
             let infection = force * s;
             let vaccinated = self.vaccination[p] * s;
             dxdt[o] = -infection - vaccinated;

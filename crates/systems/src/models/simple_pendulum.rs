@@ -38,7 +38,10 @@ impl SimplePendulum {
     /// From constants and `[g, l, b]`.
     pub fn new(c: &PendulumConstants, params: &[f64]) -> Self {
         let (g, l, b) = (params[0], params[1], params[2]);
-        Self { stiffness: g / l, damping: b / (c.mass * l * l) }
+        Self {
+            stiffness: g / l,
+            damping: b / (c.mass * l * l),
+        }
     }
 }
 
