@@ -51,7 +51,9 @@ pub struct SystemSpec {
 ///
 /// The entries of `variance` are variances, not standard deviations (the paper writes
 /// `Sigma = diag(...)`). A parameter marked `positive` is physical (a length, a mass, a rate):
-/// a draw with any non-positive positive-marked entry is redrawn.
+/// a draw with any non-positive positive-marked entry is redrawn. `lower_bounds`, where given,
+/// also redraws draws at or below a bound: far tails of the Gaussian (a 5 cm pendulum, a
+/// 5 g mass) make the sampled map stiff or aliased at the system's `dt`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ParameterDistribution {
@@ -63,6 +65,23 @@ pub struct ParameterDistribution {
     pub variance: Vec<f64>,
     /// Which parameters must be strictly positive.
     pub positive: Vec<bool>,
+    /// Optional strict lower bounds, one per parameter (empty: none beyond positivity).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub lower_bounds: Vec<f64>,
+}
+
+impl ParameterDistribution {
+    /// The strict lower bound of parameter `i` for draws (`-inf` where there is none).
+    pub fn lower_bound(&self, i: usize) -> f64 {
+        let positive = if self.positive[i] {
+            0.0
+        } else {
+            f64::NEG_INFINITY
+        };
+        self.lower_bounds
+            .get(i)
+            .map_or(positive, |&b| b.max(positive))
+    }
 }
 
 /// The integrator that turns the vector field into a sampled map.
@@ -233,6 +252,15 @@ impl SystemSpec {
                 ));
             }
         }
+        if !p.lower_bounds.is_empty() && p.lower_bounds.len() != n {
+            return Err(bad(
+                "parameters.lower_bounds",
+                format!(
+                    "needs {n} entries (one per parameter {expected:?}) or none, got {}",
+                    p.lower_bounds.len()
+                ),
+            ));
+        }
         for (i, (&m, &v)) in p.mean.iter().zip(&p.variance).enumerate() {
             if !m.is_finite() {
                 return Err(bad(
@@ -252,6 +280,15 @@ impl SystemSpec {
                     format!(
                         "parameter `{}` is marked positive, so its mean must be > 0, got {m}",
                         p.names[i]
+                    ),
+                ));
+            }
+            if p.lower_bounds.get(i).is_some_and(|&b| b.is_nan() || m <= b) {
+                return Err(bad(
+                    &format!("parameters.lower_bounds[{i}]"),
+                    format!(
+                        "must be a number below the mean of `{}` ({m}), got {}",
+                        p.names[i], p.lower_bounds[i]
                     ),
                 ));
             }

@@ -173,7 +173,8 @@ impl SystemSpec {
         check_finite(what, x)
     }
 
-    /// One parameter draw from `N(mean, diag(variance))`, redrawing non-physical samples.
+    /// One parameter draw from `N(mean, diag(variance))`, redrawing non-physical samples
+    /// (non-positive physical parameters, or values at or below `lower_bounds`).
     pub fn draw_parameters(&self, rng: &mut ChaCha8Rng) -> Vec<f64> {
         let p = &self.parameters;
         let normals: Vec<Normal<f64>> = p
@@ -186,16 +187,12 @@ impl SystemSpec {
             .collect();
         for _ in 0..MAX_REDRAWS {
             let draw: Vec<f64> = normals.iter().map(|n| n.sample(rng)).collect();
-            if draw
-                .iter()
-                .zip(&p.positive)
-                .all(|(&v, &pos)| !pos || v > 0.0)
-            {
+            if draw.iter().enumerate().all(|(i, &v)| v > p.lower_bound(i)) {
                 return draw;
             }
         }
         panic!(
-            "system `{}`: {MAX_REDRAWS} parameter draws in a row had a non-positive physical parameter; \
+            "system `{}`: {MAX_REDRAWS} parameter draws in a row fell below a lower bound; \
              the distribution puts almost no mass on physical values",
             self.name
         )

@@ -101,6 +101,19 @@ fn wrong_parameter_names_box_lengths_and_beta() {
     assert_mentions(&error_of(&text), &["test.seed", "differ"]);
     let text = SP.replace("[0.8, 0.0], ", "[0.8], ");
     assert_mentions(&error_of(&text), &["test.initial_states[0]", "2 entries"]);
+    let text = SP.replace(
+        "lower_bounds = [0.0, 0.5, 0.0]",
+        "lower_bounds = [0.0, 0.5]",
+    );
+    assert_mentions(&error_of(&text), &["parameters.lower_bounds", "3 entries"]);
+    let text = SP.replace(
+        "lower_bounds = [0.0, 0.5, 0.0]",
+        "lower_bounds = [0.0, 3.5, 0.0]",
+    );
+    assert_mentions(
+        &error_of(&text),
+        &["parameters.lower_bounds[1]", "below the mean of `l`"],
+    );
     let text = SP.replace("scheme = \"rk4\"", "scheme = \"rk5\"");
     assert_mentions(&error_of(&text), &["variants/my-sp.toml", "rk5"]);
 }
