@@ -6,7 +6,7 @@
 //! test-time context of `n` pairs from that task's own data, cut and shuffled exactly as pool
 //! pairs are. Every method is evaluated against this one structure.
 
-use lilad_systems::SystemSpec;
+use lilad_systems::{SystemSpec, rollout_tasks};
 use serde::Serialize;
 
 use crate::pairs::task_pairs;
@@ -64,24 +64,28 @@ impl TestProtocol {
         } else {
             t.initial_states.concat()
         };
-        let tasks = spec
-            .draw_tasks(t.seed, t.tasks)
+        let drawn = spec.draw_tasks(t.seed, t.tasks);
+        let truth = rollout_tasks(&drawn, &initial_states, spec.horizon);
+        let per_task = truth.len() / drawn.len().max(1);
+        let tasks = drawn
             .into_iter()
+            .zip(truth.chunks(per_task.max(1)))
             .enumerate()
-            .map(|(i, task)| {
+            .map(|(i, (task, ground_truth))| {
                 let mut context_x = vec![0f32; context_pairs * d];
                 let mut context_y = vec![0f32; context_pairs * d];
+                let steps = spec.pool.rollout_steps;
                 task_pairs(
                     spec,
                     &task,
                     t.seed,
                     i as u64,
-                    spec.pool.rollout_steps,
+                    steps,
                     &mut context_x,
                     &mut context_y,
                 );
                 TestTask {
-                    ground_truth: task.rollouts(&initial_states, spec.horizon),
+                    ground_truth: ground_truth.to_vec(),
                     params: task.params,
                     context_x,
                     context_y,

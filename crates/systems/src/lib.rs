@@ -36,4 +36,4 @@ pub use spec::{
     Discretisation, InitialStateSampler, ParameterDistribution, PoolDefaults, Scheme, SystemSpec,
     TestDefaults,
 };
-pub use task::Task;
+pub use task::{Task, rollout_tasks};

@@ -105,6 +105,35 @@ impl Task {
     }
 }
 
+/// Rollouts of every task from every initial state, all in parallel.
+///
+/// # Shapes
+/// `x0s`: `[S, d]`; returns `[T, S, steps + 1, d]` for `T = tasks.len()`.
+#[track_caller]
+pub fn rollout_tasks(tasks: &[Task], x0s: &[f64], steps: usize) -> Vec<f64> {
+    let Some(d) = tasks.first().map(Task::dim) else {
+        return Vec::new();
+    };
+    assert!(
+        tasks.iter().all(|t| t.dim() == d),
+        "tasks of different dimensions"
+    );
+    assert_eq!(
+        x0s.len() % d,
+        0,
+        "initial states length {} is not a multiple of {d}",
+        x0s.len()
+    );
+    let states = x0s.len() / d;
+    let len = (steps + 1) * d;
+    let mut out = vec![0.0; tasks.len() * states * len];
+    out.par_chunks_mut(len).enumerate().for_each(|(k, traj)| {
+        let (task, s) = (&tasks[k / states], k % states);
+        task.rollout_into(&mut task.stepper(), &x0s[s * d..(s + 1) * d], traj);
+    });
+    out
+}
+
 impl SystemSpec {
     /// The mean parameters.
     pub fn nominal_parameters(&self) -> Vec<f64> {

@@ -78,3 +78,19 @@ fn rollout_applies_the_map_repeatedly() {
         assert_eq!(&batch[s * 24..(s + 1) * 24], &task.rollout(x0, 5)[..]);
     }
 }
+
+#[test]
+fn rollouts_of_many_tasks_match_one_at_a_time() {
+    let spec = SystemSpec::builtin("mg").unwrap();
+    let tasks = spec.draw_tasks(2, 3);
+    let x0s = spec.sample_initial_states(2, 0, 4);
+    let all = lilad_systems::rollout_tasks(&tasks, &x0s, 7);
+    let len = 8 * 5;
+    assert_eq!(all.len(), 3 * 4 * len);
+    for (t, task) in tasks.iter().enumerate() {
+        for (s, x0) in x0s.chunks(5).enumerate() {
+            let k = t * 4 + s;
+            assert_eq!(&all[k * len..(k + 1) * len], &task.rollout(x0, 7)[..]);
+        }
+    }
+}
