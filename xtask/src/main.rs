@@ -3,9 +3,11 @@
 //! - `cargo xtask systems`: the benchmark systems, their settings, and how `beta` fits them.
 //! - `cargo xtask simulate`: one ground-truth trajectory, as CSV or JSON on stdout.
 //! - `cargo xtask generate`: a multi-task pool file.
+//! - `cargo xtask fit-stable-linear`: the stable-linear baseline on a user's CSV of pairs.
 
 mod generate;
 mod simulate;
+mod stable_linear;
 mod systems;
 mod util;
 
@@ -32,6 +34,8 @@ enum Command {
     Simulate(simulate::Args),
     /// Generate a multi-task pool of state/next-state pairs and save it.
     Generate(generate::Args),
+    /// Fit the stable-linear baseline (|A|_2 <= 1 - eta) to pairs from a CSV file.
+    FitStableLinear(stable_linear::Args),
 }
 
 fn main() -> ExitCode {
@@ -40,6 +44,7 @@ fn main() -> ExitCode {
         Command::Systems(args) => systems::run(args),
         Command::Simulate(args) => simulate::run(args),
         Command::Generate(args) => generate::run(args),
+        Command::FitStableLinear(args) => stable_linear::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use lilad_systems::{BUILTIN_SYSTEMS, SystemSpec};
 
 /// The workspace root (xtask lives one level below it).
@@ -64,4 +64,73 @@ pub fn parse_assignments(option: &str, text: &str) -> Result<Vec<(String, f64)>>
             Ok((name.trim().to_string(), value))
         })
         .collect()
+}
+
+/// State/next-state pairs read from a user's CSV file.
+pub struct CsvPairs {
+    /// State dimension `d`.
+    pub dim: usize,
+    /// States `[n, d]`.
+    pub states: Vec<f64>,
+    /// Next states `[n, d]`.
+    pub next_states: Vec<f64>,
+}
+
+/// Reads pairs, one a row: `x_1..x_d, f(x)_1..f(x)_d`. A first row that is not all numbers is a
+/// header; lines starting with `#` are comments. Errors name the file, the row and the column.
+pub fn read_pairs_csv(path: &Path) -> Result<CsvPairs> {
+    let mut reader = csv::ReaderBuilder::new()
+        .has_headers(false)
+        .comment(Some(b'#'))
+        .trim(csv::Trim::All)
+        .from_path(path)
+        .with_context(|| format!("{}: cannot open the pairs file", path.display()))?;
+    let mut values = Vec::new();
+    let mut width = None;
+    for (row, record) in reader.records().enumerate() {
+        let record = record
+            .with_context(|| format!("{}: row {} is not valid CSV", path.display(), row + 1))?;
+        let parsed: Vec<Option<f64>> = record.iter().map(|s| s.parse::<f64>().ok()).collect();
+        if row == 0 && parsed.iter().any(Option::is_none) {
+            continue; // a header
+        }
+        let w = *width.get_or_insert(record.len());
+        anyhow::ensure!(
+            record.len() == w,
+            "{}: row {} has {} columns, earlier rows have {w}",
+            path.display(),
+            row + 1,
+            record.len()
+        );
+        anyhow::ensure!(
+            w % 2 == 0 && w > 0,
+            "{}: rows have {w} columns; a pair needs an even number (x then f(x), d columns each)",
+            path.display()
+        );
+        for (col, (v, s)) in parsed.iter().zip(record.iter()).enumerate() {
+            match v {
+                Some(v) if v.is_finite() => values.push(*v),
+                _ => anyhow::bail!(
+                    "{}: row {}, column {}: `{s}` is not a finite number",
+                    path.display(),
+                    row + 1,
+                    col + 1
+                ),
+            }
+        }
+    }
+    let Some(w) = width else {
+        anyhow::bail!("{}: no pairs in the file", path.display());
+    };
+    let dim = w / 2;
+    let (mut states, mut next_states) = (Vec::new(), Vec::new());
+    for row in values.chunks(w) {
+        states.extend_from_slice(&row[..dim]);
+        next_states.extend_from_slice(&row[dim..]);
+    }
+    Ok(CsvPairs {
+        dim,
+        states,
+        next_states,
+    })
 }

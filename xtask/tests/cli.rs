@@ -177,3 +177,40 @@ fn systems_lists_every_system() {
         );
     }
 }
+
+#[test]
+fn fit_stable_linear_reads_a_csv_and_prints_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("pairs.csv");
+    // y = 2 x: unstable, so the fit is the clipped map 0.9 I.
+    std::fs::write(
+        &file,
+        "x1,x2,y1,y2\n# a comment\n1,0,2,0\n0,1,0,2\n1,1,2,2\n",
+    )
+    .unwrap();
+    let out = xtask(&[
+        "fit-stable-linear",
+        "--pairs",
+        file.to_str().unwrap(),
+        "--eta",
+        "0.1",
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(json["spectral_norm"].as_f64().unwrap() <= 0.9);
+    assert_eq!(json["constrained"], true);
+    assert_eq!(json["pairs"], 3);
+    let a = json["matrix"].as_array().unwrap();
+    assert!(
+        (a[0][0].as_f64().unwrap() - 0.9).abs() < 1e-9 && a[0][1].as_f64().unwrap().abs() < 1e-9
+    );
+
+    std::fs::write(&file, "1,0,2,0\n0,1,0,oops\n").unwrap();
+    let out = xtask(&["fit-stable-linear", "--pairs", file.to_str().unwrap()]);
+    assert!(!out.status.success());
+    assert!(
+        stderr(&out).contains("pairs.csv: row 2, column 4: `oops` is not a finite number"),
+        "{}",
+        stderr(&out)
+    );
+}
