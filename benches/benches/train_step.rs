@@ -1,0 +1,74 @@
+//! One training step of the in-context transformer G (forward over every
+//! prefix, MSE loss, backward, Adam) on each CPU backend, at the paper's
+//! size and at a small one.
+//!
+//! ```text
+//! cargo bench -p lilad-benches --bench train_step
+//! ```
+
+use burn::optim::{AdamConfig, GradientsParams};
+use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
+use lilad_icl_transformer::{InContextTransformer, InContextTransformerConfig};
+use lilad_tensor::{BackendKind, Tensor, tensor_from_f32, tensor_to_vec};
+use std::time::Duration;
+
+/// `(name, d_model, n_layer, n_head, context)`.
+const SIZES: [(&str, usize, usize, usize, usize); 2] = [
+    ("small-64x2x4-ctx64", 64, 2, 4, 64),
+    ("paper-128x6x4-ctx128", 128, 6, 4, 128),
+];
+const BATCH: usize = 32;
+const STATE_DIM: usize = 2;
+
+/// Deterministic inputs in `[-1, 1)`.
+fn buffer(seed: u32, len: usize) -> Vec<f32> {
+    (0..len as u32)
+        .map(|i| {
+            ((i.wrapping_mul(2654435761).wrapping_add(seed * 40503)) >> 8) as f32
+                / (1u32 << 23) as f32
+                - 1.0
+        })
+        .collect()
+}
+
+fn train_step(c: &mut Criterion) {
+    let mut group = c.benchmark_group("train_step");
+    group
+        .sample_size(10)
+        .warm_up_time(Duration::from_secs(2))
+        .measurement_time(Duration::from_secs(8));
+    for (name, d_model, n_layer, n_head, context) in SIZES {
+        for &backend in BackendKind::CPU {
+            let device = backend.seeded_device(0, true);
+            let config = InContextTransformerConfig::new(STATE_DIM, STATE_DIM)
+                .with_d_model(d_model)
+                .with_n_layer(n_layer)
+                .with_n_head(n_head)
+                .with_max_context(context);
+            let pairs = context + 1;
+            let shape = [BATCH, pairs, STATE_DIM];
+            let len = BATCH * pairs * STATE_DIM;
+            let x: Tensor<3> = tensor_from_f32(&buffer(1, len), shape, &device);
+            let y: Tensor<3> = tensor_from_f32(&buffer(2, len), shape, &device);
+            let mut model: Option<InContextTransformer> = Some(config.init(&device));
+            let mut optimizer = AdamConfig::new().init();
+            group.bench_function(BenchmarkId::new(name, backend), |b| {
+                b.iter(|| {
+                    let current = model.take().expect("the model is put back every step");
+                    let prediction = current.forward(x.clone(), y.clone()).expect("shapes fit");
+                    let loss = (prediction - y.clone()).powi_scalar(2).mean();
+                    let grads = GradientsParams::from_grads(loss.backward(), &current);
+                    let next = optimizer.step(1e-4, current, grads);
+                    // Reading a weight waits for the step to finish on lazy backends.
+                    let _ = tensor_to_vec(next.head.bias.as_ref().expect("bias").val());
+                    model = Some(next);
+                    tensor_to_vec(loss)[0]
+                })
+            });
+        }
+    }
+    group.finish();
+}
+
+criterion_group!(benches, train_step);
+criterion_main!(benches);

@@ -1,0 +1,88 @@
+//! A pre-LayerNorm GPT-2 block:
+//!
+//! ```text
+//! x = x + attn(ln_1(x))
+//! x = x + mlp(ln_2(x))
+//! ```
+//!
+//! # Shapes
+//!
+//! - input: `[batch, tokens, d_model]`
+//! - output: `[batch, tokens, d_model]`
+
+use burn::module::Module;
+use burn::nn::LayerNorm;
+use burn::tensor::{Device, Tensor};
+
+use crate::attention::{KeyValue, SelfAttention};
+use crate::config::InContextTransformerConfig;
+use crate::init;
+use crate::mlp::Mlp;
+
+/// One transformer block.
+#[derive(Module, Debug)]
+pub struct Block {
+    /// LayerNorm before attention.
+    pub ln_1: LayerNorm,
+    /// Multi-head self-attention.
+    pub attn: SelfAttention,
+    /// LayerNorm before the MLP.
+    pub ln_2: LayerNorm,
+    /// Feed-forward layer.
+    pub mlp: Mlp,
+}
+
+impl Block {
+    /// GPT-2 initialised block.
+    pub fn new(config: &InContextTransformerConfig, device: &Device) -> Self {
+        let d_model = config.d_model;
+        let residual_std = init::INIT_STD / ((2 * config.n_layer) as f64).sqrt();
+        Self {
+            ln_1: init::layer_norm(d_model, config.layer_norm_eps, device),
+            attn: SelfAttention::new(d_model, config.n_head, residual_std, device),
+            ln_2: init::layer_norm(d_model, config.layer_norm_eps, device),
+            mlp: Mlp::new(d_model, residual_std, device),
+        }
+    }
+
+    /// The block over a prompt's context tokens, returning their keys and values.
+    ///
+    /// # Shapes
+    ///
+    /// - input: `[batch, tokens, d_model]`
+    /// - causal_mask: `[1, 1, tokens, tokens]`
+    /// - output: `[batch, tokens, d_model]`
+    pub fn forward_context(
+        &self,
+        input: Tensor<3>,
+        causal_mask: &Tensor<4>,
+    ) -> (Tensor<3>, KeyValue) {
+        let (attended, cache) = self
+            .attn
+            .forward_context(self.ln_1.forward(input.clone()), causal_mask);
+        let hidden = input + attended;
+        let output = hidden.clone() + self.mlp.forward(self.ln_2.forward(hidden));
+        (output, cache)
+    }
+
+    /// The block over query tokens against this layer's cached context.
+    ///
+    /// # Shapes
+    ///
+    /// - input: `[batch, queries, d_model]`
+    /// - mask: `[1, 1, queries, visible]`
+    /// - output: `[batch, queries, d_model]`
+    pub fn forward_query(
+        &self,
+        input: Tensor<3>,
+        context: &KeyValue,
+        visible: usize,
+        mask: Option<&Tensor<4>>,
+    ) -> Tensor<3> {
+        let attended =
+            self.attn
+                .forward_query(self.ln_1.forward(input.clone()), context, visible, mask);
+        let hidden = input + attended;
+        hidden.clone() + self.mlp.forward(self.ln_2.forward(hidden))
+    }
+}

@@ -1,0 +1,113 @@
+//! [`InContextTransformerConfig`]: the sizes of an in-context transformer.
+//!
+//! The paper's GPT-2 sizes `(d_model, n_layer, n_head)` are `(128, 6, 4)`
+//! with a context of 128 pairs and `(512, 12, 8)` with 256 pairs.
+
+use burn::config::Config;
+use burn::tensor::Device;
+
+use crate::error::ModelError;
+use crate::model::InContextTransformer;
+
+/// Configuration of an [`InContextTransformer`], built with
+/// [`init`](InContextTransformerConfig::init).
+#[derive(Config, Debug, PartialEq)]
+pub struct InContextTransformerConfig {
+    /// Dimension of a state `x` (and of the next state `y` in a context pair).
+    pub state_dim: usize,
+    /// Dimension of one prediction: `state_dim` for the dynamics model, 1 for
+    /// the Lyapunov model.
+    pub output_dim: usize,
+    /// Width of the residual stream.
+    #[config(default = 128)]
+    pub d_model: usize,
+    /// Number of transformer blocks.
+    #[config(default = 6)]
+    pub n_layer: usize,
+    /// Number of attention heads; must divide `d_model`.
+    #[config(default = 4)]
+    pub n_head: usize,
+    /// The longest context prefix a query can be conditioned on. A prompt
+    /// holds at most `max_context + 1` pairs (the last one serves only as a
+    /// query), and the position table has `max_context + 1` rows.
+    #[config(default = 128)]
+    pub max_context: usize,
+    /// Epsilon of every LayerNorm.
+    #[config(default = 1e-5)]
+    pub layer_norm_eps: f64,
+}
+
+impl InContextTransformerConfig {
+    /// The paper's small GPT-2: `(d_model, n_layer, n_head) = (128, 6, 4)`,
+    /// context 128.
+    pub fn paper_small(state_dim: usize, output_dim: usize) -> Self {
+        Self::new(state_dim, output_dim)
+    }
+
+    /// The paper's large GPT-2: `(512, 12, 8)`, context 256.
+    pub fn paper_large(state_dim: usize, output_dim: usize) -> Self {
+        Self::new(state_dim, output_dim)
+            .with_d_model(512)
+            .with_n_layer(12)
+            .with_n_head(8)
+            .with_max_context(256)
+    }
+
+    /// Width of one attention head.
+    pub fn head_dim(&self) -> usize {
+        self.d_model / self.n_head
+    }
+
+    /// Width of one input token: the previous pair `(x, y)` and the query `x`.
+    pub fn token_dim(&self) -> usize {
+        3 * self.state_dim
+    }
+
+    /// Checks that the sizes describe a model that can be built.
+    pub fn validate(&self) -> Result<(), ModelError> {
+        let invalid = |reason: String| Err(ModelError::InvalidConfig(reason));
+        if self.state_dim == 0 {
+            return invalid("state_dim must be at least 1".into());
+        }
+        if self.output_dim == 0 {
+            return invalid("output_dim must be at least 1".into());
+        }
+        if self.n_layer == 0 {
+            return invalid("n_layer must be at least 1".into());
+        }
+        if self.n_head == 0 || !self.d_model.is_multiple_of(self.n_head) {
+            return invalid(format!(
+                "n_head ({}) must be positive and divide d_model ({})",
+                self.n_head, self.d_model
+            ));
+        }
+        if self.layer_norm_eps.is_nan() || self.layer_norm_eps <= 0.0 {
+            return invalid(format!(
+                "layer_norm_eps must be positive, got {}",
+                self.layer_norm_eps
+            ));
+        }
+        Ok(())
+    }
+
+    /// Builds a model with GPT-2 initialisation on `device`.
+    ///
+    /// # Panics
+    ///
+    /// If [`validate`](Self::validate) rejects the configuration; use
+    /// [`try_init`](Self::try_init) to get the error instead.
+    #[track_caller]
+    pub fn init(&self, device: &Device) -> InContextTransformer {
+        match self.try_init(device) {
+            Ok(model) => model,
+            Err(err) => panic!("{err}"),
+        }
+    }
+
+    /// Builds a model with GPT-2 initialisation on `device`, or says why the
+    /// configuration cannot be built.
+    pub fn try_init(&self, device: &Device) -> Result<InContextTransformer, ModelError> {
+        self.validate()?;
+        Ok(InContextTransformer::new(self.clone(), device))
+    }
+}

@@ -1,0 +1,45 @@
+//! The GPT-2 feed-forward layer: `c_proj(gelu(c_fc(x)))`, widening to
+//! `4 * d_model` in between.
+//!
+//! # Shapes
+//!
+//! - input: `[batch, tokens, d_model]`
+//! - output: `[batch, tokens, d_model]`
+
+use burn::module::Module;
+use burn::nn::Linear;
+use burn::tensor::activation::gelu;
+use burn::tensor::{Device, Tensor};
+
+use crate::init;
+
+/// Two linear layers with a GELU between them.
+#[derive(Module, Debug)]
+pub struct Mlp {
+    /// `d_model -> 4 * d_model`.
+    pub c_fc: Linear,
+    /// `4 * d_model -> d_model`, a residual projection.
+    pub c_proj: Linear,
+}
+
+impl Mlp {
+    /// GPT-2 initialised MLP; `residual_std` is the scaled standard deviation
+    /// of the residual projection.
+    pub fn new(d_model: usize, residual_std: f64, device: &Device) -> Self {
+        Self {
+            c_fc: init::linear(d_model, 4 * d_model, init::INIT_STD, device),
+            c_proj: init::linear(4 * d_model, d_model, residual_std, device),
+        }
+    }
+
+    /// Applies the layer to every token.
+    ///
+    /// # Shapes
+    ///
+    /// - input: `[batch, tokens, d_model]`
+    /// - output: `[batch, tokens, d_model]`
+    pub fn forward(&self, input: Tensor<3>) -> Tensor<3> {
+        let hidden = gelu(self.c_fc.forward(input)); // [batch, tokens, 4 d]
+        self.c_proj.forward(hidden) // [batch, tokens, d]
+    }
+}

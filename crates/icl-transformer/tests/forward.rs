@@ -1,0 +1,114 @@
+//! Causality of the full forward pass and equivalence of the cached path.
+
+mod common;
+
+use common::{max_abs_diff, normal_buffer, normal_tensor, tiny_config};
+use lilad_tensor::{BackendKind, tensor_from_f32};
+use proptest::prelude::*;
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 12, failure_persistence: None, ..ProptestConfig::default() })]
+
+    /// Output j depends on pairs 0..j and the query x_j only: changing y_j
+    /// and every pair after j leaves it unchanged.
+    #[test]
+    fn output_j_ignores_later_pairs(seed in any::<u64>(), pairs in 1usize..=9, j_frac in 0.0f64..1.0) {
+        let j = ((pairs as f64) * j_frac) as usize; // 0..pairs
+        let device = BackendKind::Flex.seeded_device(seed, false);
+        let model = tiny_config().init(&device);
+        let (batch, n) = (2, 2);
+        let x = normal_buffer(seed ^ 1, batch * pairs * n);
+        let y = normal_buffer(seed ^ 2, batch * pairs * n);
+        let noise = normal_buffer(seed ^ 3, batch * pairs * n);
+        let (mut x2, mut y2) = (x.clone(), y.clone());
+        for b in 0..batch {
+            for i in j..pairs {
+                for d in 0..n {
+                    let at = (b * pairs + i) * n + d;
+                    y2[at] += 3.0 * noise[at];
+                    if i > j {
+                        x2[at] -= 2.0 * noise[at];
+                    }
+                }
+            }
+        }
+        let shape = [batch, pairs, n];
+        let out = model.forward(tensor_from_f32(&x, shape, &device), tensor_from_f32(&y, shape, &device)).unwrap();
+        let out2 = model.forward(tensor_from_f32(&x2, shape, &device), tensor_from_f32(&y2, shape, &device)).unwrap();
+        let diff_j = max_abs_diff(out.clone().narrow(1, j, 1), out2.clone().narrow(1, j, 1));
+        prop_assert!(diff_j <= 1e-6, "output {j} moved by {diff_j}");
+        if j + 1 < pairs {
+            // The change is visible later: the test can fail.
+            let diff_after = max_abs_diff(out.narrow(1, j + 1, pairs - j - 1), out2.narrow(1, j + 1, pairs - j - 1));
+            prop_assert!(diff_after > 1e-6, "later outputs did not move ({diff_after})");
+        }
+    }
+
+    /// Querying the cache with the prompt's own query x_j at prefix j gives
+    /// the full pass's output j, through both query paths.
+    #[test]
+    fn cached_queries_equal_the_full_pass(seed in any::<u64>(), pairs in 1usize..=9) {
+        let device = BackendKind::Flex.seeded_device(seed, false);
+        let model = tiny_config().init(&device);
+        let shape = [3, pairs, 2];
+        let x = normal_tensor(seed ^ 1, shape, &device);
+        let y = normal_tensor(seed ^ 2, shape, &device);
+        let (full, cache) = model.forward_with_cache(x.clone(), y).unwrap();
+        for j in 0..pairs {
+            let cached = model.query(&cache, x.clone().narrow(1, j, 1), j).unwrap();
+            let diff = max_abs_diff(cached, full.clone().narrow(1, j, 1));
+            prop_assert!(diff <= 1e-5, "prefix {j}: cached query differs by {diff}");
+        }
+        let prefixes: Vec<usize> = (0..pairs).collect();
+        let per_query = model.query_prefixes(&cache, x, &prefixes).unwrap();
+        let diff = max_abs_diff(per_query, full);
+        prop_assert!(diff <= 1e-5, "per-query prefixes differ by {diff}");
+    }
+
+    /// A large batch of queries against one prefix: each result is the one
+    /// the query would get alone, and the one a prompt with that query in
+    /// place of x_j gets in the full pass.
+    #[test]
+    fn queries_do_not_see_each_other(seed in any::<u64>(), prefix in 0usize..=6) {
+        let device = BackendKind::Flex.seeded_device(seed, false);
+        let model = tiny_config().init(&device);
+        let pairs = 7;
+        let x = normal_tensor(seed ^ 1, [1, pairs, 2], &device);
+        let y = normal_tensor(seed ^ 2, [1, pairs, 2], &device);
+        let cache = model.encode_context(x.clone(), y.clone()).unwrap();
+        let count = 300;
+        let queries = normal_tensor(seed ^ 3, [1, count, 2], &device);
+        let batch = model.query(&cache, queries.clone(), prefix).unwrap(); // [1, count, 2]
+        for q in [0, 1, count / 2, count - 1] {
+            let query = queries.clone().narrow(1, q, 1);
+            let alone = model.query(&cache, query.clone(), prefix).unwrap();
+            let diff = max_abs_diff(batch.clone().narrow(1, q, 1), alone);
+            prop_assert!(diff <= 1e-5, "query {q} changes with its batch by {diff}");
+            // The same query as x_prefix of a prompt, in the full pass.
+            let x_swapped = x.clone().slice_assign([0..1, prefix..prefix + 1, 0..2], query);
+            let full = model.forward(x_swapped, y.clone()).unwrap();
+            let diff = max_abs_diff(batch.clone().narrow(1, q, 1), full.narrow(1, prefix, 1));
+            prop_assert!(diff <= 1e-5, "query {q} differs from the full pass by {diff}");
+        }
+    }
+}
+
+#[test]
+fn empty_context_prediction_depends_on_the_query_only() {
+    let device = BackendKind::Flex.seeded_device(7, false);
+    let model = tiny_config().init(&device);
+    let x = normal_tensor(1, [1, 4, 2], &device);
+    let cache_a = model
+        .encode_context(x.clone(), normal_tensor(2, [1, 4, 2], &device))
+        .unwrap();
+    let cache_b = model
+        .encode_context(
+            normal_tensor(3, [1, 4, 2], &device),
+            normal_tensor(4, [1, 4, 2], &device),
+        )
+        .unwrap();
+    let queries = normal_tensor(5, [1, 10, 2], &device);
+    let a = model.query(&cache_a, queries.clone(), 0).unwrap();
+    let b = model.query(&cache_b, queries, 0).unwrap();
+    assert!(max_abs_diff(a, b) <= 1e-6);
+}

@@ -1,0 +1,28 @@
+//! The in-context Lyapunov model `V(x | C)` of LILAD: the in-context
+//! transformer with a scalar output `Vraw`, warped so that `V` is positive
+//! definite for every context,
+//!
+//! ```text
+//! V(x | C) = sigma(c tanh(Vraw(x | C)) - c tanh(Vraw(0 | C))) + eps |x|^2
+//! ```
+//!
+//! with `sigma` the smoothed ReLU of width `delta` (see [`warp`]).
+//!
+//! - [`LyapunovModel::encode_context`] encodes contexts once, computing
+//!   `Vraw(0 | C_p)` for every prefix `p` in the same step; [`LyapunovModel::values`]
+//!   then evaluates `V` at any batch of states under any prefix, and
+//!   `V(0 | C_p)` is exactly `0`.
+//! - [`LyapunovModel::training_values`] evaluates, from one encoded context,
+//!   `V(x_j | C_j)`, `V(G(x_j) | C_j)` (differentiable through the given
+//!   `G(x_j)`) and `V(0 | C_j)` for every prefix `j` of a prompt.
+
+mod config;
+mod model;
+pub mod warp;
+
+pub use config::LyapunovConfig;
+pub use model::{LyapunovContext, LyapunovModel, LyapunovValues};
+pub use warp::{Warp, smoothed_relu, smoothed_relu_scalar};
+
+/// Errors are those of the underlying transformer.
+pub use lilad_icl_transformer::ModelError;

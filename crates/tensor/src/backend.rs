@@ -1,0 +1,151 @@
+//! [`BackendKind`]: the backends the workspace can run on, parsed from the
+//! command line, and the devices they build.
+
+use std::fmt;
+use std::str::FromStr;
+
+use burn::tensor::Device;
+
+/// A burn backend the models can run on.
+///
+/// The default is [`BackendKind::Flex`], the fastest CPU backend on the
+/// project's own training-step benchmark (see `docs/backends.md`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum BackendKind {
+    /// burn's ndarray CPU backend (deprecated upstream in burn 0.22, kept
+    /// as a reference implementation to check the others against).
+    Ndarray,
+    /// burn-flex, burn's native pure-Rust CPU backend.
+    #[default]
+    Flex,
+    /// The wgpu GPU backend (cargo feature `wgpu`).
+    #[cfg(feature = "wgpu")]
+    Wgpu,
+}
+
+impl BackendKind {
+    /// Every backend compiled into this build, in the order the command line
+    /// lists them.
+    pub const ALL: &'static [BackendKind] = &[
+        BackendKind::Ndarray,
+        BackendKind::Flex,
+        #[cfg(feature = "wgpu")]
+        BackendKind::Wgpu,
+    ];
+
+    /// The CPU backends (always compiled in).
+    pub const CPU: &'static [BackendKind] = &[BackendKind::Ndarray, BackendKind::Flex];
+
+    /// The name used on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            BackendKind::Ndarray => "ndarray",
+            BackendKind::Flex => "flex",
+            #[cfg(feature = "wgpu")]
+            BackendKind::Wgpu => "wgpu",
+        }
+    }
+
+    /// A device for inference: tensors created on it record no graph.
+    pub fn device(self) -> Device {
+        match self {
+            #[allow(deprecated)] // ndarray is kept on purpose, see the variant's docs.
+            BackendKind::Ndarray => Device::ndarray(),
+            BackendKind::Flex => Device::flex(),
+            #[cfg(feature = "wgpu")]
+            BackendKind::Wgpu => Device::wgpu(burn::tensor::DeviceKind::DefaultDevice),
+        }
+    }
+
+    /// A device for training: the same backend with first-order autodiff.
+    pub fn autodiff_device(self) -> Device {
+        self.device().autodiff()
+    }
+
+    /// A device seeded with `seed`, so parameter initialisation and random
+    /// tensors created on it are reproducible.
+    ///
+    /// Depending on the backend the seed may be global to the backend rather
+    /// than scoped to the device; seed right before initialising a model.
+    pub fn seeded_device(self, seed: u64, autodiff: bool) -> Device {
+        let device = if autodiff {
+            self.autodiff_device()
+        } else {
+            self.device()
+        };
+        device.seed(seed);
+        device
+    }
+}
+
+impl fmt::Display for BackendKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// A backend name that is not one of [`BackendKind::ALL`].
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown backend `{given}`: expected one of {}", choices())]
+pub struct ParseBackendError {
+    /// The name that was given.
+    pub given: String,
+}
+
+fn choices() -> String {
+    BackendKind::ALL
+        .iter()
+        .map(|kind| kind.name())
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+impl FromStr for BackendKind {
+    type Err = ParseBackendError;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let wanted = s.trim().to_ascii_lowercase();
+        BackendKind::ALL
+            .iter()
+            .copied()
+            .find(|kind| kind.name() == wanted)
+            .ok_or_else(|| ParseBackendError {
+                given: s.to_owned(),
+            })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_round_trip() {
+        for &kind in BackendKind::ALL {
+            assert_eq!(kind.name().parse::<BackendKind>(), Ok(kind));
+            assert_eq!(kind.to_string(), kind.name());
+        }
+        assert_eq!(" FLEX ".parse::<BackendKind>(), Ok(BackendKind::Flex));
+    }
+
+    #[test]
+    fn unknown_name_lists_the_choices() {
+        let err = "cuda".parse::<BackendKind>().unwrap_err();
+        let message = err.to_string();
+        assert!(message.contains("`cuda`"), "{message}");
+        assert!(message.contains("ndarray, flex"), "{message}");
+    }
+
+    #[test]
+    fn default_is_flex() {
+        assert_eq!(BackendKind::default(), BackendKind::Flex);
+    }
+
+    #[test]
+    fn autodiff_device_differentiates() {
+        for &kind in BackendKind::CPU {
+            assert!(!kind.device().is_autodiff());
+            assert!(kind.autodiff_device().is_autodiff());
+        }
+    }
+}
