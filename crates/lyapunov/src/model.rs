@@ -164,9 +164,20 @@ impl LyapunovModel {
         context_x: Tensor<3>,
         context_y: Tensor<3>,
     ) -> Result<Tensor<2>, ModelError> {
-        let context = self.encode_context(context_x.clone(), context_y)?;
-        let prefixes: Vec<usize> = (0..context_x.dims()[1]).collect();
-        self.values_prefixes(&context, context_x, &prefixes)
+        let pairs = context_x.dims()[1];
+        // The prompt's own tokens give Vraw(x_j | C_j); the origin is one
+        // query per prefix against the same encoding.
+        let (raw_state, cache) = self.net.forward_with_cache(context_x.clone(), context_y)?; // [b, p, 1]
+        let prefixes: Vec<usize> = (0..pairs).collect();
+        let raw_origin = self
+            .net
+            .query_prefixes(&cache, context_x.zeros_like(), &prefixes)?; // [b, p, 1]
+        let warp = self.warp();
+        Ok(warp.apply(
+            warp.squash(raw_state.squeeze_dim(2)),
+            warp.squash(raw_origin.squeeze_dim(2)),
+            context_x,
+        ))
     }
 
     /// The three values the LILAD losses need, from one encoded context:
