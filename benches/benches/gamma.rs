@@ -1,0 +1,196 @@
+//! gamma bisection throughput: states certified per second.
+//!
+//! For one encoded test-time context, the batched path certifies a batch of states together
+//! (each bisection step one batched query of V against the cached context). The
+//! straightforward port of the paper's procedure certifies one state at a time and runs the
+//! full prompt (context + query) through the model for every evaluation of G and V.
+//!
+//! Sizes: the small CPU size (64, 2, 4) with context 64 and the paper's (128, 6, 4) with
+//! context 128; batches of 1, 64 and 4096 states (the straightforward path's rate does not
+//! depend on the batch: it is measured on a few states). Also a plain f32 matrix multiply on
+//! the same backend, the yardstick for the arithmetic rate.
+//!
+//! ```text
+//! cargo bench -p lilad-benches --bench gamma
+//! ```
+
+use std::time::Duration;
+
+use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
+use lilad_certify::{CertifiedModel, CertifyConfig};
+use lilad_icl_transformer::{InContextTransformer, InContextTransformerConfig};
+use lilad_lyapunov::{LyapunovConfig, LyapunovModel};
+use lilad_tensor::{BackendKind, Tensor, tensor_from_f32, tensor_to_vec};
+
+const STATE_DIM: usize = 2;
+const BETA: f64 = 0.9;
+/// `(name, d_model, n_layer, n_head, context)`.
+const SIZES: [(&str, usize, usize, usize, usize); 2] = [
+    ("small-64x2x4-ctx64", 64, 2, 4, 64),
+    ("paper-128x6x4-ctx128", 128, 6, 4, 128),
+];
+
+fn buffer(seed: u32, len: usize, scale: f32) -> Vec<f32> {
+    (0..len as u32)
+        .map(|i| {
+            let u = ((i.wrapping_mul(2654435761).wrapping_add(seed * 40503)) >> 8) as f32
+                / (1u32 << 23) as f32
+                - 1.0;
+            u * scale
+        })
+        .collect()
+}
+
+fn models(
+    d_model: usize,
+    n_layer: usize,
+    n_head: usize,
+    context: usize,
+) -> (InContextTransformer, LyapunovModel) {
+    let device = BackendKind::default().seeded_device(0, false);
+    let config = |out| {
+        InContextTransformerConfig::new(STATE_DIM, out)
+            .with_d_model(d_model)
+            .with_n_layer(n_layer)
+            .with_n_head(n_head)
+            .with_max_context(context)
+    };
+    (
+        config(STATE_DIM).init(&device),
+        LyapunovConfig::new(config(1)).init(&device),
+    )
+}
+
+/// The straightforward port: one state, the whole prompt re-encoded for every evaluation.
+struct Straightforward<'a> {
+    g: &'a InContextTransformer,
+    v: &'a LyapunovModel,
+    context_x: Vec<f32>,
+    context_y: Vec<f32>,
+    pairs: usize,
+}
+
+impl Straightforward<'_> {
+    /// Runs the prompt `context + (query, 0)` and reads the last output.
+    fn prompt(&self, query: &[f32]) -> (Tensor<3>, Tensor<3>) {
+        let device = self.g.device();
+        let mut x = self.context_x.clone();
+        x.extend_from_slice(query);
+        let mut y = self.context_y.clone();
+        y.extend(std::iter::repeat_n(0.0, STATE_DIM));
+        let shape = [1, self.pairs + 1, STATE_DIM];
+        (
+            tensor_from_f32(&x, shape, &device),
+            tensor_from_f32(&y, shape, &device),
+        )
+    }
+
+    fn g(&self, x: &[f32]) -> Vec<f32> {
+        let (px, py) = self.prompt(x);
+        let out = tensor_to_vec(self.g.forward(px, py).unwrap());
+        out[self.pairs * STATE_DIM..].to_vec()
+    }
+
+    fn v(&self, x: &[f32]) -> f32 {
+        let (px, py) = self.prompt(x);
+        *tensor_to_vec(self.v.forward(px, py).unwrap())
+            .last()
+            .unwrap()
+    }
+
+    fn gamma(&self, x: &[f32], config: &CertifyConfig) -> f64 {
+        let prediction = self.g(x);
+        let target = BETA * (1.0 - config.margin) * self.v(x) as f64;
+        let scaled = |g: f64| {
+            prediction
+                .iter()
+                .map(|&p| g as f32 * p)
+                .collect::<Vec<f32>>()
+        };
+        if (self.v(&prediction) as f64) < target {
+            return 1.0;
+        }
+        let (mut lo, mut hi) = (0.0, 1.0);
+        while hi - lo > config.tolerance {
+            let mid = 0.5 * (lo + hi);
+            if (self.v(&scaled(mid)) as f64) < target {
+                lo = mid
+            } else {
+                hi = mid
+            }
+        }
+        lo
+    }
+}
+
+fn gamma_throughput(c: &mut Criterion) {
+    let config = CertifyConfig::default();
+    let mut group = c.benchmark_group("gamma");
+    group
+        .sample_size(10)
+        .warm_up_time(Duration::from_secs(1))
+        .measurement_time(Duration::from_secs(5));
+    for (name, d_model, n_layer, n_head, context) in SIZES {
+        let (g, v) = models(d_model, n_layer, n_head, context);
+        let model = CertifiedModel::new(&g, &v, BETA, config).unwrap();
+        let (cx, cy) = (
+            buffer(1, context * STATE_DIM, 1.0),
+            buffer(2, context * STATE_DIM, 0.9),
+        );
+        let encoded = model.encode(&cx, &cy).unwrap();
+        for batch in [1usize, 64, 4096] {
+            // States far enough out that untrained models attenuate most of them.
+            let states = buffer(3 + batch as u32, batch * STATE_DIM, 5.0);
+            let attenuated = model
+                .gamma(&encoded, &states)
+                .unwrap()
+                .attenuated
+                .iter()
+                .filter(|&&a| a)
+                .count();
+            eprintln!("gamma/{name}/batched/{batch}: {attenuated} of {batch} states attenuated");
+            group.throughput(Throughput::Elements(batch as u64));
+            group.bench_function(BenchmarkId::new(format!("{name}/batched"), batch), |b| {
+                b.iter(|| model.gamma(&encoded, &states).unwrap())
+            });
+        }
+        let naive = Straightforward {
+            g: &g,
+            v: &v,
+            context_x: cx.clone(),
+            context_y: cy.clone(),
+            pairs: context,
+        };
+        let states = buffer(99, 4 * STATE_DIM, 5.0);
+        group.throughput(Throughput::Elements(4));
+        group.bench_function(
+            BenchmarkId::new(format!("{name}/straightforward"), 4),
+            |b| {
+                b.iter(|| {
+                    states
+                        .chunks(STATE_DIM)
+                        .map(|x| naive.gamma(x, &config))
+                        .sum::<f64>()
+                })
+            },
+        );
+    }
+    group.finish();
+
+    // The yardstick: one f32 matrix multiply on the same backend, 2 n^3 flops.
+    let mut group = c.benchmark_group("matmul");
+    group.sample_size(10);
+    let device = BackendKind::default().device();
+    for n in [256usize, 1024] {
+        let a: Tensor<2> = tensor_from_f32(&buffer(5, n * n, 1.0), [n, n], &device);
+        let b: Tensor<2> = tensor_from_f32(&buffer(6, n * n, 1.0), [n, n], &device);
+        group.throughput(Throughput::Elements((2 * n * n * n) as u64));
+        group.bench_function(BenchmarkId::new("f32-flops", n), |bench| {
+            bench.iter(|| tensor_to_vec(a.clone().matmul(b.clone())))
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, gamma_throughput);
+criterion_main!(benches);

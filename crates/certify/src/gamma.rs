@@ -1,0 +1,486 @@
+//! The attenuator `gamma(x)` for a batch of states.
+//!
+//! With `t(x) = beta (1 - margin) V(x | C)` and `H(g) = V(g G(x | C) | C) - t(x)`:
+//! - `H(1) < 0`: no attenuation, `gamma = 1`.
+//! - otherwise `H(0) = V(0 | C) - t(x) = -t(x) < 0` (`V(0 | C) = 0` exactly, `V(x | C) > 0`
+//!   for `x != 0`), so `H` changes sign on `[0, 1]` (the paper's intermediate-value argument)
+//!   and bisection keeps `H(lo) < 0 <= H(hi)` until `hi - lo <= tolerance`, returning `lo`:
+//!   the certified step always satisfies the decrease strictly.
+//! - `x = 0` (`V(x | C) = 0`): only `gamma G(x) = 0` keeps `V(x_{k+1}) <= beta V(x_k) = 0`, so
+//!   `gamma = 0` and the origin stays put.
+//! - A non-finite `G(x)` or `V` (a state so large that `f32` overflows): `gamma = 0`, the safe
+//!   step to the origin, reported in [`GammaBatch::fallback`].
+//!
+//! The small `margin` (default `1e-4`) absorbs `f32` rounding: `V` at a point evaluated in
+//! another batch can differ in the last bits, and the certificate re-checks every step with a
+//! fresh evaluation against the plain `beta`.
+//!
+//! Every state of a batch is bisected together on one encoded context: each bisection step is
+//! one batched query of `V` against the cached context (no per-state loop over the model, no
+//! re-encoding of the prompt). Because every attenuated state halves its bracket at every
+//! step, all of them need the same number of steps, `ceil(log2(1 / tolerance))`.
+//!
+//! # The largest root
+//!
+//! The paper asks for the largest `gamma` in `[0, 1)` with `H(gamma) = 0`; bisection from
+//! `[0, 1]` finds *a* root. [`GammaMode::LargestRoot`] first evaluates `H` on the grid
+//! `1 - k / K`, `k = 1..K-1`, takes the bracket below the largest grid point where `H < 0`,
+//! and bisects there; it also runs plain bisection and keeps the larger `gamma`, so it is
+//! never below it. Cost: `K - 1` extra evaluations per state and a second bisection, i.e.
+//! about `K - 1 + 2 ceil(log2(1 / tolerance))` against `ceil(log2(1 / tolerance))`. Between
+//! grid points it can still miss a narrower interval where `H < 0`; no finite search can
+//! rule that out for a general `V`.
+
+use lilad_icl_transformer::{ContextCache, InContextTransformer};
+use lilad_lyapunov::{LyapunovContext, LyapunovModel};
+use lilad_tensor::{Device, Tensor, tensor_from_f32, tensor_to_vec};
+use serde::{Deserialize, Serialize};
+
+use crate::error::CertifyError;
+
+/// How `gamma` is searched for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum GammaMode {
+    /// Bisection on `[0, 1]`.
+    Bisection,
+    /// Coarse scan from 1 downward over `grid` points, then bisection in the top bracket
+    /// (and never below plain bisection).
+    LargestRoot {
+        /// Number of grid intervals `K` (at least 2).
+        grid: usize,
+    },
+}
+
+/// Settings of the attenuator.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CertifyConfig {
+    /// Width of the final bracket `hi - lo`.
+    pub tolerance: f64,
+    /// Cap on bisection steps (the tolerance needs `ceil(log2(1 / tolerance))`).
+    pub max_iterations: usize,
+    /// Relative safety margin: the target is `beta (1 - margin) V(x)`.
+    pub margin: f64,
+    /// Search mode.
+    pub mode: GammaMode,
+}
+
+impl Default for CertifyConfig {
+    fn default() -> Self {
+        Self {
+            tolerance: 1e-5,
+            max_iterations: 40,
+            margin: 1e-4,
+            mode: GammaMode::Bisection,
+        }
+    }
+}
+
+impl CertifyConfig {
+    /// Checks the settings.
+    pub fn validate(&self) -> Result<(), CertifyError> {
+        if !(self.tolerance > 0.0 && self.tolerance < 1.0) {
+            return Err(CertifyError::Config(format!(
+                "tolerance must lie in (0, 1), got {}",
+                self.tolerance
+            )));
+        }
+        if self.max_iterations == 0 {
+            return Err(CertifyError::Config(
+                "max_iterations must be at least 1".into(),
+            ));
+        }
+        if !(0.0..0.5).contains(&self.margin) {
+            return Err(CertifyError::Config(format!(
+                "margin must lie in [0, 0.5), got {}",
+                self.margin
+            )));
+        }
+        if let GammaMode::LargestRoot { grid } = self.mode
+            && grid < 2
+        {
+            return Err(CertifyError::Config(format!(
+                "the largest-root grid needs at least 2 intervals, got {grid}"
+            )));
+        }
+        Ok(())
+    }
+
+    /// Bisection steps a bracket of width `width` needs to reach the tolerance.
+    fn steps_for(&self, width: f64) -> usize {
+        ((width / self.tolerance).log2().ceil().max(0.0) as usize).min(self.max_iterations)
+    }
+}
+
+/// A trained `G`, `V` and `beta`: the certified dynamics.
+#[derive(Debug)]
+pub struct CertifiedModel<'a> {
+    /// The dynamics model `G`.
+    pub dynamics: &'a InContextTransformer,
+    /// The Lyapunov model `V`.
+    pub lyapunov: &'a LyapunovModel,
+    /// Decrease coefficient.
+    pub beta: f64,
+    /// Attenuator settings.
+    pub config: CertifyConfig,
+}
+
+/// A test-time context encoded once for both models.
+#[derive(Debug, Clone)]
+pub struct EncodedContext {
+    pub(crate) dynamics: ContextCache,
+    pub(crate) lyapunov: LyapunovContext,
+    /// Prefix the queries are conditioned on: all pairs of the context.
+    pub prefix: usize,
+}
+
+/// `gamma` and what goes with it, for a batch of `n` states.
+#[derive(Clone, Debug, PartialEq)]
+pub struct GammaBatch {
+    /// `gamma(x)`, `[n]`.
+    pub gamma: Vec<f64>,
+    /// Upper end of the final bracket (`1` where no attenuation was needed).
+    pub gamma_upper: Vec<f64>,
+    /// Whether attenuation was needed.
+    pub attenuated: Vec<bool>,
+    /// Whether the safe fallback `gamma = 0` was taken for a non-finite model output.
+    pub fallback: Vec<bool>,
+    /// Bisection steps taken (0 where no attenuation was needed).
+    pub iterations: Vec<u32>,
+    /// `G(x | C)`, `[n, d]`.
+    pub prediction: Vec<f32>,
+    /// The certified next states `gamma(x) G(x | C)`, `[n, d]`.
+    pub next_states: Vec<f32>,
+    /// `V(x | C)`, `[n]`.
+    pub v_state: Vec<f32>,
+    /// `V(gamma G(x | C) | C)` as evaluated during the search, `[n]`.
+    pub v_next: Vec<f32>,
+}
+
+impl<'a> CertifiedModel<'a> {
+    /// The certified dynamics of `dynamics` under `lyapunov`.
+    pub fn new(
+        dynamics: &'a InContextTransformer,
+        lyapunov: &'a LyapunovModel,
+        beta: f64,
+        config: CertifyConfig,
+    ) -> Result<Self, CertifyError> {
+        config.validate()?;
+        if !(beta > 0.0 && beta < 1.0) {
+            return Err(CertifyError::Config(format!(
+                "beta must lie in (0, 1), got {beta}"
+            )));
+        }
+        let (g, v) = (
+            dynamics.config().state_dim,
+            lyapunov.config().transformer.state_dim,
+        );
+        if g != v || dynamics.config().output_dim != g {
+            return Err(CertifyError::ModelMismatch {
+                dynamics: g,
+                lyapunov: v,
+            });
+        }
+        Ok(Self {
+            dynamics,
+            lyapunov,
+            beta,
+            config,
+        })
+    }
+
+    /// State dimension `d`.
+    pub fn dim(&self) -> usize {
+        self.dynamics.config().state_dim
+    }
+
+    fn device(&self) -> Device {
+        self.dynamics.device()
+    }
+
+    /// Largest context the two models accept.
+    pub fn max_context(&self) -> usize {
+        self.dynamics
+            .config()
+            .max_context
+            .min(self.lyapunov.config().transformer.max_context)
+    }
+
+    /// Encodes a context of `n` pairs (`[n, d]` each) once for both models.
+    pub fn encode(
+        &self,
+        context_x: &[f32],
+        context_y: &[f32],
+    ) -> Result<EncodedContext, CertifyError> {
+        let d = self.dim();
+        let pairs = check_states("context x", context_x, d)?;
+        if check_states("context y", context_y, d)? != pairs {
+            return Err(CertifyError::Shape {
+                what: "context y",
+                len: context_y.len(),
+                dim: d,
+            });
+        }
+        if pairs == 0 || pairs > self.max_context() {
+            return Err(CertifyError::ContextSize {
+                pairs,
+                max: self.max_context(),
+            });
+        }
+        let device = self.device();
+        let x = tensor_from_f32(context_x, [1, pairs, d], &device);
+        let y = tensor_from_f32(context_y, [1, pairs, d], &device);
+        Ok(EncodedContext {
+            dynamics: self.dynamics.encode_context(x.clone(), y.clone())?,
+            lyapunov: self.lyapunov.encode_context(x, y)?,
+            prefix: pairs,
+        })
+    }
+
+    /// `G(x | C)` for states `[n, d]`.
+    pub fn predict(
+        &self,
+        context: &EncodedContext,
+        states: &[f32],
+    ) -> Result<Vec<f32>, CertifyError> {
+        let n = check_states("states", states, self.dim())?;
+        if n == 0 {
+            return Ok(Vec::new());
+        }
+        let x = tensor_from_f32(states, [1, n, self.dim()], &self.device());
+        Ok(tensor_to_vec(self.dynamics.query(
+            &context.dynamics,
+            x,
+            context.prefix,
+        )?))
+    }
+
+    /// `V(x | C)` for states `[n, d]`, in one batched query.
+    pub fn lyapunov_values(
+        &self,
+        context: &EncodedContext,
+        states: &[f32],
+    ) -> Result<Vec<f32>, CertifyError> {
+        let n = states.len() / self.dim().max(1);
+        if n == 0 {
+            return Ok(Vec::new());
+        }
+        let x: Tensor<3> = tensor_from_f32(states, [1, n, self.dim()], &self.device());
+        Ok(tensor_to_vec(self.lyapunov.values(
+            &context.lyapunov,
+            x,
+            context.prefix,
+        )?))
+    }
+
+    /// `V(g_i * p_i)` for a list of (scale, prediction index) pairs, in one batched query.
+    fn values_at_scaled(
+        &self,
+        context: &EncodedContext,
+        prediction: &[f32],
+        points: &[(f64, usize)],
+    ) -> Result<Vec<f32>, CertifyError> {
+        let d = self.dim();
+        let mut states = Vec::with_capacity(points.len() * d);
+        for &(g, i) in points {
+            states.extend(prediction[i * d..(i + 1) * d].iter().map(|&p| g as f32 * p));
+        }
+        self.lyapunov_values(context, &states)
+    }
+
+    /// `gamma(x)` for a batch of states `[n, d]` under one encoded context.
+    pub fn gamma(
+        &self,
+        context: &EncodedContext,
+        states: &[f32],
+    ) -> Result<GammaBatch, CertifyError> {
+        let d = self.dim();
+        let n = check_states("states", states, d)?;
+        if let Some(index) = states.iter().position(|v| !v.is_finite()) {
+            return Err(CertifyError::NonFinite {
+                what: "states",
+                index,
+                value: states[index],
+            });
+        }
+        let prediction = self.predict(context, states)?;
+        let v_state = self.lyapunov_values(context, states)?;
+        let v_full = self.lyapunov_values(context, &prediction)?;
+        let target: Vec<f64> = v_state
+            .iter()
+            .map(|&v| self.beta * (1.0 - self.config.margin) * v as f64)
+            .collect();
+
+        let mut out = GammaBatch {
+            gamma: vec![1.0; n],
+            gamma_upper: vec![1.0; n],
+            attenuated: vec![false; n],
+            fallback: vec![false; n],
+            iterations: vec![0; n],
+            next_states: prediction.clone(),
+            prediction,
+            v_next: v_full.clone(),
+            v_state,
+        };
+        let mut todo = Vec::new();
+        for i in 0..n {
+            let finite = out.prediction[i * d..(i + 1) * d]
+                .iter()
+                .all(|v| v.is_finite())
+                && out.v_state[i].is_finite()
+                && v_full[i].is_finite();
+            if !finite || out.v_state[i] <= 0.0 {
+                // The origin, or an overflow: the step to 0 is the only safe one.
+                out.fallback[i] = !finite;
+                out.attenuated[i] = true;
+                out.gamma[i] = 0.0;
+                out.gamma_upper[i] = 0.0;
+                out.v_next[i] = 0.0;
+            } else if (v_full[i] as f64) >= target[i] {
+                out.attenuated[i] = true;
+                todo.push(i);
+            }
+        }
+        if !todo.is_empty() {
+            let plain = self.bisect(
+                context,
+                &out.prediction,
+                &target,
+                &todo,
+                vec![(0.0, 1.0); todo.len()],
+            )?;
+            let result = match self.config.mode {
+                GammaMode::Bisection => plain,
+                GammaMode::LargestRoot { grid } => {
+                    let brackets =
+                        self.top_brackets(context, &out.prediction, &target, &todo, grid)?;
+                    let top = self.bisect(context, &out.prediction, &target, &todo, brackets)?;
+                    plain
+                        .into_iter()
+                        .zip(top)
+                        .map(|(p, t)| {
+                            if t.0 >= p.0 {
+                                (t.0, t.1, t.2, p.3 + t.3 + grid as u32 - 1)
+                            } else {
+                                (p.0, p.1, p.2, p.3 + t.3 + grid as u32 - 1)
+                            }
+                        })
+                        .collect()
+                }
+            };
+            for (&i, (lo, hi, v_lo, steps)) in todo.iter().zip(result) {
+                out.gamma[i] = lo;
+                out.gamma_upper[i] = hi;
+                out.v_next[i] = v_lo;
+                out.iterations[i] = steps;
+            }
+        }
+        for i in 0..n {
+            let g = out.gamma[i] as f32;
+            for v in &mut out.next_states[i * d..(i + 1) * d] {
+                *v *= g;
+            }
+        }
+        Ok(out)
+    }
+
+    /// Bisects every listed state inside its bracket `(lo, hi)` with `H(lo) < 0 <= H(hi)`.
+    /// Returns `(lo, hi, V(lo G(x)), steps)` per state.
+    fn bisect(
+        &self,
+        context: &EncodedContext,
+        prediction: &[f32],
+        target: &[f64],
+        todo: &[usize],
+        brackets: Vec<(f64, f64)>,
+    ) -> Result<Vec<(f64, f64, f32, u32)>, CertifyError> {
+        let width = brackets.iter().map(|(lo, hi)| hi - lo).fold(0.0, f64::max);
+        let steps = self.config.steps_for(width);
+        // V(lo G(x)) at the starting lo: exactly 0 where lo = 0.
+        let starts: Vec<(f64, usize)> =
+            todo.iter().zip(&brackets).map(|(&i, b)| (b.0, i)).collect();
+        let mut v_lo: Vec<f32> = if brackets.iter().all(|b| b.0 == 0.0) {
+            vec![0.0; todo.len()]
+        } else {
+            self.values_at_scaled(context, prediction, &starts)?
+        };
+        let mut brackets = brackets;
+        for _ in 0..steps {
+            let mids: Vec<(f64, usize)> = todo
+                .iter()
+                .zip(&brackets)
+                .map(|(&i, b)| (0.5 * (b.0 + b.1), i))
+                .collect();
+            let values = self.values_at_scaled(context, prediction, &mids)?;
+            for (k, ((mid, i), v)) in mids.iter().zip(values).enumerate() {
+                if v.is_finite() && (v as f64) < target[*i] {
+                    brackets[k].0 = *mid;
+                    v_lo[k] = v;
+                } else {
+                    brackets[k].1 = *mid;
+                }
+            }
+        }
+        Ok(brackets
+            .into_iter()
+            .zip(v_lo)
+            .map(|((lo, hi), v)| (lo, hi, v, steps as u32))
+            .collect())
+    }
+
+    /// For each state, the bracket below the largest grid point `1 - k / K` where `H < 0`.
+    fn top_brackets(
+        &self,
+        context: &EncodedContext,
+        prediction: &[f32],
+        target: &[f64],
+        todo: &[usize],
+        grid: usize,
+    ) -> Result<Vec<(f64, f64)>, CertifyError> {
+        let points: Vec<(f64, usize)> = todo
+            .iter()
+            .flat_map(|&i| (1..grid).map(move |k| (1.0 - k as f64 / grid as f64, i)))
+            .collect();
+        let values = self.values_at_scaled(context, prediction, &points)?;
+        Ok(todo
+            .iter()
+            .enumerate()
+            .map(|(s, &i)| {
+                let row = &values[s * (grid - 1)..(s + 1) * (grid - 1)];
+                // Scanning from 1 downward: the first grid point with H < 0.
+                match row
+                    .iter()
+                    .position(|&v| v.is_finite() && (v as f64) < target[i])
+                {
+                    Some(k) => (
+                        1.0 - (k + 1) as f64 / grid as f64,
+                        1.0 - k as f64 / grid as f64,
+                    ),
+                    None => (0.0, 1.0 / grid as f64),
+                }
+            })
+            .collect())
+    }
+}
+
+/// Number of states in a buffer, checking it is whole.
+pub(crate) fn check_states(
+    what: &'static str,
+    values: &[f32],
+    dim: usize,
+) -> Result<usize, CertifyError> {
+    if dim == 0 || !values.len().is_multiple_of(dim) {
+        return Err(CertifyError::Shape {
+            what,
+            len: values.len(),
+            dim,
+        });
+    }
+    if let Some(index) = values.iter().position(|v| !v.is_finite()) {
+        return Err(CertifyError::NonFinite {
+            what,
+            index,
+            value: values[index],
+        });
+    }
+    Ok(values.len() / dim)
+}

@@ -1,0 +1,213 @@
+//! Certified and plain rollouts, and the certificate of a rollout.
+//!
+//! A certified rollout is `x_{k+1} = gamma(x_k) G(x_k | C)`; a plain (ICL) rollout is
+//! `x_{k+1} = G(x_k | C)`. Rollouts from many initial states advance together: each step is
+//! one batched query of `G` and one batched bisection of `V` against the same encoded context.
+//!
+//! The [`Certificate`] does not trust the search: it evaluates `V` afresh at every state of
+//! the finished trajectory (one batched query) and checks
+//! - `V(x_{k+1} | C) <= beta V(x_k | C)` at every step, and
+//! - `|x_k|^2 <= beta^k V(x_0 | C) / eps` (the exponential bound that follows from it and
+//!   `V >= eps |x|^2`), up to a relative `1e-5` for `f32` rounding of `|x|^2` and `V`.
+
+use serde::Serialize;
+
+use crate::error::CertifyError;
+use crate::gamma::{CertifiedModel, EncodedContext, check_states};
+
+/// Relative slack of the exponential-bound check for `f32` rounding.
+const BOUND_SLACK: f64 = 1e-5;
+
+/// What a rollout proves about itself.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Certificate {
+    /// Steps in the rollout.
+    pub steps: usize,
+    /// Share of steps where `gamma < 1`.
+    pub attenuated_fraction: f64,
+    /// Steps where the safe fallback `gamma = 0` was taken for a non-finite model output.
+    pub fallback_steps: usize,
+    /// Smallest `gamma`.
+    pub min_gamma: f64,
+    /// Median `gamma`.
+    pub median_gamma: f64,
+    /// Largest observed `V(x_{k+1}) / V(x_k)` (0 / 0 counts as 0).
+    pub max_ratio: f64,
+    /// `beta`.
+    pub beta: f64,
+    /// Whether `V(x_{k+1}) <= beta V(x_k)` held at every step.
+    pub decrease_holds: bool,
+    /// Whether `|x_k|^2 <= beta^k V(x_0) / eps` held at every step.
+    pub exponential_bound_holds: bool,
+}
+
+impl Certificate {
+    /// Whether the rollout is certified: both checks hold.
+    pub fn holds(&self) -> bool {
+        self.decrease_holds && self.exponential_bound_holds
+    }
+}
+
+/// One certified rollout.
+///
+/// # Shapes
+/// `states`: `[steps + 1, d]`; `gamma`, `attenuated`: `[steps]`; `lyapunov`: `[steps + 1]`.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct CertifiedRollout {
+    /// The trajectory, `x_0` first.
+    pub states: Vec<f32>,
+    /// `gamma(x_k)` of each step.
+    pub gamma: Vec<f64>,
+    /// Whether step `k` was attenuated.
+    pub attenuated: Vec<bool>,
+    /// `V(x_k | C)`, evaluated afresh for the certificate.
+    pub lyapunov: Vec<f32>,
+    /// The certificate.
+    pub certificate: Certificate,
+}
+
+impl CertifiedModel<'_> {
+    /// Certified rollouts of `steps` steps from initial states `[S, d]`, advanced together.
+    pub fn rollout(
+        &self,
+        context: &EncodedContext,
+        initial_states: &[f32],
+        steps: usize,
+    ) -> Result<Vec<CertifiedRollout>, CertifyError> {
+        let d = self.dim();
+        let s = check_states("initial states", initial_states, d)?;
+        let mut trajectories: Vec<Vec<f32>> =
+            initial_states.chunks(d).map(<[f32]>::to_vec).collect();
+        let mut gammas = vec![Vec::with_capacity(steps); s];
+        let mut attenuated = vec![Vec::with_capacity(steps); s];
+        let mut fallbacks = vec![0usize; s];
+        let mut current = initial_states.to_vec();
+        for _ in 0..steps {
+            let batch = self.gamma(context, &current)?;
+            for r in 0..s {
+                trajectories[r].extend_from_slice(&batch.next_states[r * d..(r + 1) * d]);
+                gammas[r].push(batch.gamma[r]);
+                attenuated[r].push(batch.gamma[r] < 1.0);
+                fallbacks[r] += batch.fallback[r] as usize;
+            }
+            current = batch.next_states;
+        }
+        trajectories
+            .into_iter()
+            .zip(gammas)
+            .zip(attenuated)
+            .zip(fallbacks)
+            .map(|(((states, gamma), attenuated), fallback_steps)| {
+                let lyapunov = self.lyapunov_values(context, &states)?;
+                let certificate = self.certificate(&states, &lyapunov, &gamma, fallback_steps);
+                Ok(CertifiedRollout {
+                    states,
+                    gamma,
+                    attenuated,
+                    lyapunov,
+                    certificate,
+                })
+            })
+            .collect()
+    }
+
+    /// Plain rollouts `x_{k+1} = G(x_k | C)` from initial states `[S, d]`: `[S, steps + 1, d]`.
+    /// They may leave every bound (that is what the certificate is for); once a state is not
+    /// finite it stays so.
+    pub fn plain_rollout(
+        &self,
+        context: &EncodedContext,
+        initial_states: &[f32],
+        steps: usize,
+    ) -> Result<Vec<f32>, CertifyError> {
+        let d = self.dim();
+        let s = check_states("initial states", initial_states, d)?;
+        let mut out = vec![0f32; s * (steps + 1) * d];
+        let len = (steps + 1) * d;
+        for (r, x0) in initial_states.chunks(d).enumerate() {
+            out[r * len..r * len + d].copy_from_slice(x0);
+        }
+        let mut current = initial_states.to_vec();
+        for k in 1..=steps {
+            // Non-finite states are carried as NaN: G is only asked about finite ones.
+            let finite: Vec<usize> = (0..s)
+                .filter(|&r| current[r * d..(r + 1) * d].iter().all(|v| v.is_finite()))
+                .collect();
+            let queries: Vec<f32> = finite
+                .iter()
+                .flat_map(|&r| current[r * d..(r + 1) * d].to_vec())
+                .collect();
+            let predicted = self.predict(context, &queries)?;
+            let mut next = vec![f32::NAN; s * d];
+            for (j, &r) in finite.iter().enumerate() {
+                next[r * d..(r + 1) * d].copy_from_slice(&predicted[j * d..(j + 1) * d]);
+            }
+            for r in 0..s {
+                out[r * len + k * d..r * len + (k + 1) * d]
+                    .copy_from_slice(&next[r * d..(r + 1) * d]);
+            }
+            current = next;
+        }
+        Ok(out)
+    }
+
+    /// Checks a trajectory `[T + 1, d]` against `V` evaluated afresh.
+    pub fn certify_trajectory(
+        &self,
+        context: &EncodedContext,
+        states: &[f32],
+    ) -> Result<Certificate, CertifyError> {
+        check_states("trajectory", states, self.dim())?;
+        let lyapunov = self.lyapunov_values(context, states)?;
+        let steps = lyapunov.len().saturating_sub(1);
+        Ok(self.certificate(states, &lyapunov, &vec![1.0; steps], 0))
+    }
+
+    fn certificate(
+        &self,
+        states: &[f32],
+        lyapunov: &[f32],
+        gamma: &[f64],
+        fallback_steps: usize,
+    ) -> Certificate {
+        let d = self.dim();
+        let eps = self.lyapunov.warp().eps;
+        let steps = gamma.len();
+        let mut max_ratio: f64 = 0.0;
+        let mut decrease_holds = true;
+        for k in 0..steps {
+            let (now, next) = (lyapunov[k] as f64, lyapunov[k + 1] as f64);
+            let ratio = if now > 0.0 {
+                next / now
+            } else if next == 0.0 {
+                0.0
+            } else {
+                f64::INFINITY
+            };
+            max_ratio = max_ratio.max(ratio);
+            decrease_holds &= next <= self.beta * now && next.is_finite();
+        }
+        let v0 = lyapunov[0] as f64;
+        let exponential_bound_holds = states.chunks(d).enumerate().all(|(k, x)| {
+            let norm2: f64 = x.iter().map(|&v| (v as f64) * (v as f64)).sum();
+            norm2 <= self.beta.powi(k as i32) * v0 / eps * (1.0 + BOUND_SLACK)
+        });
+        let mut sorted = gamma.to_vec();
+        sorted.sort_by(f64::total_cmp);
+        Certificate {
+            steps,
+            attenuated_fraction: if steps == 0 {
+                0.0
+            } else {
+                gamma.iter().filter(|&&g| g < 1.0).count() as f64 / steps as f64
+            },
+            fallback_steps,
+            min_gamma: sorted.first().copied().unwrap_or(1.0),
+            median_gamma: if steps == 0 { 1.0 } else { sorted[steps / 2] },
+            max_ratio,
+            beta: self.beta,
+            decrease_holds,
+            exponential_bound_holds,
+        }
+    }
+}
