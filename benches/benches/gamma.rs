@@ -139,8 +139,9 @@ fn gamma_throughput(c: &mut Criterion) {
         );
         let encoded = model.encode(&cx, &cy).unwrap();
         for batch in [1usize, 64, 4096] {
-            // States far enough out that untrained models attenuate most of them.
-            let states = buffer(3 + batch as u32, batch * STATE_DIM, 5.0);
+            // Small states: there the untrained G's offset dominates, V grows along G and
+            // nearly every state needs bisection, which is what this benchmark measures.
+            let states = buffer(3 + batch as u32, batch * STATE_DIM, 0.02);
             let attenuated = model
                 .gamma(&encoded, &states)
                 .unwrap()
@@ -161,7 +162,7 @@ fn gamma_throughput(c: &mut Criterion) {
             context_y: cy.clone(),
             pairs: context,
         };
-        let states = buffer(99, 4 * STATE_DIM, 5.0);
+        let states = buffer(99, 4 * STATE_DIM, 0.02);
         group.throughput(Throughput::Elements(4));
         group.bench_function(
             BenchmarkId::new(format!("{name}/straightforward"), 4),
