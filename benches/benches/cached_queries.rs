@@ -7,6 +7,7 @@
 //! ```
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
+use lilad_benches::buffer;
 use lilad_icl_transformer::InContextTransformerConfig;
 use lilad_tensor::{BackendKind, tensor_from_f32, tensor_to_vec};
 use std::time::Duration;
@@ -14,17 +15,6 @@ use std::time::Duration;
 const STATE_DIM: usize = 2;
 const CONTEXT: usize = 128;
 const QUERIES: usize = 4096;
-
-/// Deterministic inputs in `[-1, 1)`.
-fn buffer(seed: u32, len: usize) -> Vec<f32> {
-    (0..len as u32)
-        .map(|i| {
-            ((i.wrapping_mul(2654435761).wrapping_add(seed * 40503)) >> 8) as f32
-                / (1u32 << 23) as f32
-                - 1.0
-        })
-        .collect()
-}
 
 fn cached_queries(c: &mut Criterion) {
     let mut group = c.benchmark_group("cached_queries");

@@ -30,14 +30,11 @@ const SIZES: [(&str, usize, usize, usize, usize); 2] = [
     ("paper-128x6x4-ctx128", 128, 6, 4, 128),
 ];
 
+/// The shared deterministic buffer, scaled.
 fn buffer(seed: u32, len: usize, scale: f32) -> Vec<f32> {
-    (0..len as u32)
-        .map(|i| {
-            let u = ((i.wrapping_mul(2654435761).wrapping_add(seed * 40503)) >> 8) as f32
-                / (1u32 << 23) as f32
-                - 1.0;
-            u * scale
-        })
+    lilad_benches::buffer(seed, len)
+        .into_iter()
+        .map(|v| v * scale)
         .collect()
 }
 

@@ -8,6 +8,7 @@
 
 use burn::optim::{AdamConfig, GradientsParams};
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
+use lilad_benches::buffer;
 use lilad_icl_transformer::{InContextTransformer, InContextTransformerConfig};
 use lilad_tensor::{BackendKind, Tensor, tensor_from_f32, tensor_to_vec};
 use std::time::Duration;
@@ -19,17 +20,6 @@ const SIZES: [(&str, usize, usize, usize, usize); 2] = [
 ];
 const BATCH: usize = 32;
 const STATE_DIM: usize = 2;
-
-/// Deterministic inputs in `[-1, 1)`.
-fn buffer(seed: u32, len: usize) -> Vec<f32> {
-    (0..len as u32)
-        .map(|i| {
-            ((i.wrapping_mul(2654435761).wrapping_add(seed * 40503)) >> 8) as f32
-                / (1u32 << 23) as f32
-                - 1.0
-        })
-        .collect()
-}
 
 fn train_step(c: &mut Criterion) {
     let mut group = c.benchmark_group("train_step");
