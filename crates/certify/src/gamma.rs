@@ -294,14 +294,8 @@ impl<'a> CertifiedModel<'a> {
         states: &[f32],
     ) -> Result<GammaBatch, CertifyError> {
         let d = self.dim();
+        // Also rejects non-finite states.
         let n = check_states("states", states, d)?;
-        if let Some(index) = states.iter().position(|v| !v.is_finite()) {
-            return Err(CertifyError::NonFinite {
-                what: "states",
-                index,
-                value: states[index],
-            });
-        }
         let prediction = self.predict(context, states)?;
         let v_state = self.lyapunov_values(context, states)?;
         let v_full = self.lyapunov_values(context, &prediction)?;

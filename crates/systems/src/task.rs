@@ -246,20 +246,12 @@ impl SystemSpec {
         match &self.initial_states {
             InitialStateSampler::Box { low, high } => {
                 for ((o, &lo), &hi) in out.iter_mut().zip(low).zip(high) {
-                    *o = if hi > lo {
-                        rng.random_range(lo..hi)
-                    } else {
-                        lo
-                    };
+                    *o = uniform(rng, lo, hi);
                 }
             }
             InitialStateSampler::Cube { low, high } => {
                 for o in out.iter_mut() {
-                    *o = if high > low {
-                        rng.random_range(*low..*high)
-                    } else {
-                        *low
-                    };
+                    *o = uniform(rng, *low, *high);
                 }
             }
             InitialStateSampler::SeirSimplex { max_total } => {
@@ -287,6 +279,15 @@ impl SystemSpec {
             self.sample_initial_state(&mut rng, x);
         }
         out
+    }
+}
+
+/// Uniform in `[low, high)`; `low` itself for a degenerate interval.
+fn uniform(rng: &mut impl Rng, low: f64, high: f64) -> f64 {
+    if high > low {
+        rng.random_range(low..high)
+    } else {
+        low
     }
 }
 
