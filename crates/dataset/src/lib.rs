@@ -8,6 +8,8 @@
 //! - [`TestProtocol`]: the paper's evaluation, the single source of truth for every method: test
 //!   tasks drawn with their own seed, fixed initial states, ground-truth rollouts and a test-time
 //!   context from each task's own data.
+//! - [`evaluation`]: the one path every method is scored through ([`DynamicsMethod`],
+//!   [`evaluate`]): adapt to each test context, roll out, MAE and RMSE against the truth.
 //! - [`StateScale`]: optional per-coordinate scaling for learning. Scale only, never shift: the
 //!   origin must stay the equilibrium.
 //!
@@ -15,6 +17,7 @@
 //! ([`lilad_systems::rng`]), so results are bit-identical whatever the number of threads.
 
 mod error;
+pub mod evaluation;
 mod format;
 mod pairs;
 mod pool;
@@ -23,6 +26,10 @@ mod protocol;
 mod scale;
 
 pub use error::PoolError;
+pub use evaluation::{
+    AdaptedDynamics, ContextPairs, DynamicsMethod, Evaluation, EvaluationError, MethodRollout,
+    RolloutScore, Summary, evaluate,
+};
 pub use pairs::task_pairs;
 pub use pool::{PoolConfig, TaskPool};
 pub use prompts::{PrefixLength, PromptBatch, PromptSampler};
