@@ -4,11 +4,16 @@
 //! - `cargo xtask simulate`: one ground-truth trajectory, as CSV or JSON on stdout.
 //! - `cargo xtask generate`: a multi-task pool file.
 //! - `cargo xtask fit-stable-linear`: the stable-linear baseline on a user's CSV of pairs.
+//! - `cargo xtask train`: one training run (ICL, LILAD, MAML, CVaR), resumable.
+//! - `cargo xtask predict`: a trained model adapted to a user's pairs, rolled out.
+//! - `cargo xtask reproduce-table1`: the paper's Table 1 and figures, end to end.
 
 mod generate;
+mod predict;
 mod simulate;
 mod stable_linear;
 mod systems;
+mod train;
 mod util;
 
 use std::process::ExitCode;
@@ -36,6 +41,10 @@ enum Command {
     Generate(generate::Args),
     /// Fit the stable-linear baseline (|A|_2 <= 1 - eta) to pairs from a CSV file.
     FitStableLinear(stable_linear::Args),
+    /// Train ICL or LILAD on a system's task pool (resumable, with checkpoints).
+    Train(train::Args),
+    /// Adapt a trained ICL or LILAD model to your own pairs and roll it out (certified for LILAD).
+    Predict(predict::Args),
 }
 
 fn main() -> ExitCode {
@@ -45,6 +54,8 @@ fn main() -> ExitCode {
         Command::Simulate(args) => simulate::run(args),
         Command::Generate(args) => generate::run(args),
         Command::FitStableLinear(args) => stable_linear::run(args),
+        Command::Train(args) => train::run(args),
+        Command::Predict(args) => predict::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -13,11 +13,14 @@
 //!   together (plain bisection, or the largest-root mode).
 //! - [`rollout`]: certified and plain rollouts, and the [`Certificate`] of a rollout, which
 //!   re-checks every step independently.
+//! - [`method`]: trained ICL and LILAD models as methods of the shared evaluation path.
 
 mod error;
 pub mod gamma;
+pub mod method;
 pub mod rollout;
 
 pub use error::CertifyError;
 pub use gamma::{CertifiedModel, CertifyConfig, EncodedContext, GammaBatch, GammaMode};
+pub use method::InContextMethod;
 pub use rollout::{Certificate, CertifiedRollout};

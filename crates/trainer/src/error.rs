@@ -1,0 +1,76 @@
+//! [`TrainError`]: what stops a training run.
+
+use std::path::PathBuf;
+
+use lilad_icl_transformer::ModelError;
+
+/// Why a run cannot start, continue or be saved.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// A configuration field is wrong.
+    #[error("training config: field `{field}` {message}")]
+    Config {
+        /// The field, dotted for nested tables (`dynamics.learning_rate`).
+        field: String,
+        /// What is wrong and what would be right.
+        message: String,
+    },
+    /// A configuration file cannot be parsed or is invalid.
+    #[error("{}: {message}", path.display())]
+    ConfigFile {
+        /// The file.
+        path: PathBuf,
+        /// The parser's or validator's message.
+        message: String,
+    },
+    /// The pool does not fit the configuration.
+    #[error("pool: {0}")]
+    Pool(String),
+    /// A model error (shapes, weights, saving).
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    /// A file-system error.
+    #[error("{action} {}: {source}", path.display())]
+    Io {
+        /// What was being done.
+        action: &'static str,
+        /// The path.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// A checkpoint that cannot be read or does not belong to this run.
+    #[error("checkpoint {}: {message}", path.display())]
+    Checkpoint {
+        /// The checkpoint.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// The loss became NaN or infinite.
+    #[error(
+        "step {step}: the {what} became {value}; the run stopped. The last good checkpoint is {}; lower the learning rate or enable grad_clip and rerun with --resume",
+        checkpoint.as_ref().map_or("none (no checkpoint written yet)".to_string(), |p| p.display().to_string())
+    )]
+    NonFinite {
+        /// The step whose loss is not finite.
+        step: u64,
+        /// Which quantity.
+        what: &'static str,
+        /// Its value.
+        value: f32,
+        /// The last checkpoint written, left intact.
+        checkpoint: Option<PathBuf>,
+    },
+}
+
+impl TrainError {
+    pub(crate) fn io(action: &'static str, path: impl Into<PathBuf>) -> impl FnOnce(std::io::Error) -> Self {
+        let path = path.into();
+        move |source| TrainError::Io {
+            action,
+            path,
+            source,
+        }
+    }
+}

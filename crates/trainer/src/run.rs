@@ -1,0 +1,260 @@
+//! [`run`]: a whole training run into a directory, resumable.
+//!
+//! ```text
+//! DIR/config.toml      the configuration
+//! DIR/metrics.jsonl    one JSON object per step (validation fields on validation steps)
+//! DIR/checkpoints/     see [`crate::checkpoint`]
+//! DIR/model/           the trained model (see [`TrainedModel`]), written when the run ends
+//! ```
+
+use std::fs::{self, OpenOptions};
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use lilad_dataset::TaskPool;
+use lilad_tensor::Device;
+use serde::{Deserialize, Serialize};
+
+use crate::checkpoint::{replace_dir, write_atomic};
+use crate::config::TrainConfig;
+use crate::error::TrainError;
+use crate::model::{TrainedInfo, TrainedModel};
+use crate::trainer::{Phase, StepMetrics, Trainer, ValidationMetrics};
+
+/// The configuration file of a run directory.
+pub const CONFIG_FILE: &str = "config.toml";
+/// The metrics file of a run directory.
+pub const METRICS_FILE: &str = "metrics.jsonl";
+/// The trained model inside a run directory.
+pub const MODEL_DIR: &str = "model";
+
+/// One line of `metrics.jsonl`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MetricsRecord {
+    /// The step's own metrics.
+    #[serde(flatten)]
+    pub step: StepMetrics,
+    /// Steps per second over this step.
+    pub steps_per_s: f64,
+    /// Held-out validation after this step, when it ran.
+    pub validation: Option<ValidationMetrics>,
+}
+
+/// What a run reports while it goes.
+#[derive(Debug)]
+pub enum Event<'a> {
+    /// The run starts (or resumes) at `first_step` of `steps`.
+    Started {
+        /// First step to run.
+        first_step: u64,
+        /// Total steps.
+        steps: u64,
+    },
+    /// A step ended.
+    Step(&'a MetricsRecord),
+    /// A checkpoint was written.
+    Checkpoint(&'a Path),
+}
+
+/// Where a run stands: finished, or where it stopped.
+#[derive(Debug)]
+pub struct RunOutcome {
+    /// The trained model (also saved in `DIR/model`).
+    pub model: TrainedModel,
+    /// Whether the model was already there and nothing ran.
+    pub already_done: bool,
+}
+
+/// Options of [`run`].
+#[derive(Clone, Debug)]
+pub struct RunOptions {
+    /// The run directory.
+    pub dir: PathBuf,
+    /// Continue from the latest checkpoint in `dir` (a fresh start when there is none).
+    pub resume: bool,
+    /// Stop after this many steps of this call (for tests of interrupted runs).
+    pub stop_after: Option<u64>,
+}
+
+/// Trains `config` on `pool` into `options.dir`.
+///
+/// - A directory holding a finished model of the same configuration returns it without
+///   training.
+/// - With `resume`, a run continues from its latest checkpoint and ends with the weights an
+///   uninterrupted run gets; without it, a directory holding another run is an error.
+/// - A NaN or infinite loss stops the run with [`TrainError::NonFinite`], naming the step and
+///   the last checkpoint, which stays intact.
+pub fn run(
+    config: &TrainConfig,
+    pool: &TaskPool,
+    beta: f64,
+    device: Device,
+    options: &RunOptions,
+    observer: &mut dyn FnMut(Event<'_>),
+) -> Result<RunOutcome, TrainError> {
+    config.validate()?;
+    let dir = &options.dir;
+    fs::create_dir_all(dir).map_err(TrainError::io("creating", dir))?;
+    let config_path = dir.join(CONFIG_FILE);
+    let toml = config.to_toml();
+    match fs::read_to_string(&config_path) {
+        Ok(existing) if existing != toml => {
+            return Err(TrainError::ConfigFile {
+                path: config_path,
+                message: "this directory holds a run of another configuration; choose another \
+                          --out (or delete the directory to start over)"
+                    .into(),
+            });
+        }
+        Ok(_) => {
+            let model_dir = dir.join(MODEL_DIR);
+            if model_dir.is_dir() {
+                let model = TrainedModel::load(&model_dir, &device.clone().inner())?;
+                return Ok(RunOutcome {
+                    model,
+                    already_done: true,
+                });
+            }
+            if !options.resume && Trainer::latest_checkpoint(dir).is_some() {
+                return Err(TrainError::Checkpoint {
+                    path: dir.clone(),
+                    message: "holds an unfinished run of this configuration; pass --resume to \
+                              continue it"
+                        .into(),
+                });
+            }
+        }
+        Err(_) => write_atomic(&config_path, toml.as_bytes())?,
+    }
+
+    let mut trainer = Trainer::new(config.clone(), pool, beta, device)?;
+    let mut last_checkpoint = None;
+    if options.resume
+        && let Some(checkpoint) = Trainer::latest_checkpoint(dir)
+    {
+        trainer.load_checkpoint(&checkpoint)?;
+        last_checkpoint = Some(checkpoint);
+    }
+    let metrics_path = dir.join(METRICS_FILE);
+    truncate_metrics(&metrics_path, trainer.step_index())?;
+    let mut metrics = OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&metrics_path)
+        .map_err(TrainError::io("opening", &metrics_path))?;
+
+    observer(Event::Started {
+        first_step: trainer.step_index(),
+        steps: config.steps,
+    });
+    let mut ran = 0;
+    while !trainer.is_done() {
+        if options.stop_after.is_some_and(|limit| ran >= limit) {
+            return Err(TrainError::Checkpoint {
+                path: dir.clone(),
+                message: format!("stopped after {ran} steps as asked"),
+            });
+        }
+        let started = Instant::now();
+        let step = trainer.train_step().map_err(|err| match err {
+            TrainError::NonFinite {
+                step, what, value, ..
+            } => TrainError::NonFinite {
+                step,
+                what,
+                value,
+                checkpoint: last_checkpoint.clone(),
+            },
+            other => other,
+        })?;
+        ran += 1;
+        let done = trainer.step_index();
+        let elapsed = started.elapsed().as_secs_f64();
+        let validation = if done % config.validate_every == 0 || trainer.is_done() {
+            Some(trainer.validate()?)
+        } else {
+            None
+        };
+        let record = MetricsRecord {
+            step,
+            steps_per_s: 1.0 / elapsed.max(1e-9),
+            validation,
+        };
+        let line = serde_json::to_string(&record).expect("always serialises");
+        writeln!(metrics, "{line}").map_err(TrainError::io("writing", &metrics_path))?;
+        observer(Event::Step(&record));
+        if done % config.checkpoint_every == 0 || trainer.is_done() {
+            metrics
+                .flush()
+                .map_err(TrainError::io("writing", &metrics_path))?;
+            let path = trainer.save_checkpoint(dir)?;
+            observer(Event::Checkpoint(&path));
+            last_checkpoint = Some(path);
+        }
+    }
+
+    let model = TrainedModel {
+        info: TrainedInfo {
+            method: config.method,
+            system: pool.system().to_string(),
+            beta,
+            steps: config.steps,
+            scale: trainer.scale().clone(),
+        },
+        dynamics: trainer.dynamics().clone(),
+        lyapunov: trainer.lyapunov().cloned(),
+    };
+    let staged = dir.join(".tmp-model");
+    let _ = fs::remove_dir_all(&staged);
+    model.save(&staged)?;
+    replace_dir(&staged, &dir.join(MODEL_DIR))?;
+    Ok(RunOutcome {
+        model,
+        already_done: false,
+    })
+}
+
+/// Keeps the metrics of steps before `next_step` (those a resumed run does not repeat).
+fn truncate_metrics(path: &Path, next_step: u64) -> Result<(), TrainError> {
+    let Ok(file) = fs::File::open(path) else {
+        return Ok(());
+    };
+    let mut kept = String::new();
+    for line in BufReader::new(file).lines() {
+        let line = line.map_err(TrainError::io("reading", path))?;
+        match serde_json::from_str::<MetricsRecord>(&line) {
+            Ok(record) if record.step.step < next_step => {
+                kept.push_str(&line);
+                kept.push('\n');
+            }
+            // A half-written last line of a killed run, or a step to be redone.
+            _ => {}
+        }
+    }
+    write_atomic(path, kept.as_bytes())
+}
+
+/// Reads a run's metrics.
+pub fn read_metrics(dir: &Path) -> Result<Vec<MetricsRecord>, TrainError> {
+    let path = dir.join(METRICS_FILE);
+    let text = fs::read_to_string(&path).map_err(TrainError::io("reading", &path))?;
+    text.lines()
+        .map(|line| {
+            serde_json::from_str(line).map_err(|err| TrainError::ConfigFile {
+                path: path.clone(),
+                message: err.to_string(),
+            })
+        })
+        .collect()
+}
+
+impl Phase {
+    /// The phase's name in logs.
+    pub fn name(self) -> &'static str {
+        match self {
+            Phase::Dynamics => "G",
+            Phase::Lyapunov => "V",
+        }
+    }
+}

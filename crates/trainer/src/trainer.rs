@@ -1,0 +1,334 @@
+//! [`Trainer`]: one training step of ICL or of Algorithm 1, and validation.
+//!
+//! A LILAD step `k` is one of two phases, switching every `K_sw = switch_every` steps (`G`
+//! first):
+//!
+//! - `G` phase: `loss = data(G) + lambda * violation(V, G)`. The gradient flows through `V` into
+//!   `G`, but only `G`'s optimiser steps: `V`'s parameters and its optimiser state do not change.
+//! - `V` phase: `loss = violation(V, G.detach())`. `G`'s output is detached, so no gradient
+//!   reaches `G`, and only `V`'s optimiser steps.
+//!
+//! `V` at the states, at `G`'s predictions and at the origin comes from one encoded context per
+//! step ([`LyapunovModel::training_values`]).
+//!
+//! States are divided by the pool's [`StateScale`] (when enabled) before they reach the models;
+//! a Lyapunov function in scaled coordinates is one in the original coordinates too (`V(S^-1 x)`).
+
+use burn::module::Module;
+use burn::optim::grad_clipping::GradientClippingConfig;
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use lilad_dataset::{PrefixLength, PromptBatch, PromptSampler, StateScale, TaskPool};
+use lilad_icl_transformer::InContextTransformer;
+use lilad_lyapunov::LyapunovModel;
+use lilad_tensor::{Device, Tensor, tensor_from_f32, tensor_to_vec};
+use serde::{Deserialize, Serialize};
+
+use crate::config::{Method, TrainConfig};
+use crate::error::TrainError;
+use crate::loss::data_loss;
+
+/// Which model a step trains.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Phase {
+    /// `G` (every ICL step).
+    Dynamics,
+    /// `V`.
+    Lyapunov,
+}
+
+/// What one step measured.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StepMetrics {
+    /// The step (0-based).
+    pub step: u64,
+    /// The model trained.
+    pub phase: Phase,
+    /// The data term.
+    pub data_loss: f32,
+    /// The mean decrease violation (LILAD).
+    pub violation: Option<f32>,
+    /// The loss that was minimised.
+    pub loss: f32,
+    /// Learning rate of `G` at this step.
+    pub lr_dynamics: f64,
+    /// Learning rate of `V` at this step (LILAD).
+    pub lr_lyapunov: Option<f64>,
+}
+
+/// Held-out validation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ValidationMetrics {
+    /// The data term (the configured loss) over the validation prompts, every prefix.
+    pub data_loss: f32,
+    /// Share of validation queries whose prediction violates `V(G(x)) < beta V(x)` (LILAD).
+    pub violation_rate: Option<f32>,
+}
+
+/// The models and optimisers of a run, and where it stands.
+pub struct Trainer<'p> {
+    pub(crate) config: TrainConfig,
+    pub(crate) beta: f64,
+    pub(crate) scale: StateScale,
+    pub(crate) device: Device,
+    pub(crate) dynamics: InContextTransformer,
+    pub(crate) lyapunov: Option<LyapunovModel>,
+    pub(crate) dynamics_optim: ModuleOptimizer,
+    pub(crate) lyapunov_optim: Option<ModuleOptimizer>,
+    /// The next step to run.
+    pub(crate) step: u64,
+    train_prompts: PromptSampler<'p>,
+    validation_prompts: PromptSampler<'p>,
+}
+
+/// Validation prompts come from their own stream, so they never coincide with training batches.
+const VALIDATION_SEED_OFFSET: u64 = 0x5eed_0f_7a11;
+
+impl<'p> Trainer<'p> {
+    /// A fresh run: models initialised from `config.seed` on `device` (an autodiff device).
+    ///
+    /// `beta` is the system's decrease rate.
+    pub fn new(
+        config: TrainConfig,
+        pool: &'p TaskPool,
+        beta: f64,
+        device: Device,
+    ) -> Result<Self, TrainError> {
+        config.validate()?;
+        if !(beta > 0.0 && beta < 1.0) {
+            return Err(TrainError::Config {
+                field: "beta".into(),
+                message: format!("the system's beta must lie in (0, 1), got {beta}"),
+            });
+        }
+        if pool.tasks() <= config.validation_tasks {
+            return Err(TrainError::Pool(format!(
+                "{} tasks cannot hold {} validation tasks and leave any for training",
+                pool.tasks(),
+                config.validation_tasks
+            )));
+        }
+        let prompt_pairs = config.model.context + 1;
+        if pool.pairs_per_task() < prompt_pairs {
+            return Err(TrainError::Pool(format!(
+                "prompts of {prompt_pairs} pairs need that many pairs per task; the pool has {}",
+                pool.pairs_per_task()
+            )));
+        }
+        let dim = pool.dim();
+        device.seed(config.seed);
+        let dynamics = config.dynamics_config(dim).try_init(&device)?;
+        let lyapunov = match config.method {
+            Method::Lilad => Some(config.lyapunov_config(dim).try_init(&device)?),
+            Method::Icl => None,
+        };
+        let optimiser = |clip: f64| {
+            AdamConfig::new()
+                .with_grad_clipping((clip > 0.0).then(|| GradientClippingConfig::Norm(clip as f32)))
+                .init()
+        };
+        let scale = if config.scale_states {
+            StateScale::from_pool(pool)
+        } else {
+            StateScale::identity(dim)
+        };
+        let (train_ids, validation_ids) = pool.train_validation_split(config.validation_tasks);
+        let length = PrefixLength::Fixed(prompt_pairs);
+        Ok(Self {
+            train_prompts: PromptSampler::new(pool, config.batch_tasks, length, config.seed)
+                .with_tasks(train_ids),
+            validation_prompts: PromptSampler::new(
+                pool,
+                config.batch_tasks,
+                length,
+                config.seed ^ VALIDATION_SEED_OFFSET,
+            )
+            .with_tasks(validation_ids),
+            dynamics_optim: optimiser(config.grad_clip),
+            lyapunov_optim: lyapunov.as_ref().map(|_| optimiser(config.grad_clip)),
+            dynamics,
+            lyapunov,
+            scale,
+            beta,
+            device,
+            step: 0,
+            config,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &TrainConfig {
+        &self.config
+    }
+
+    /// The next step to run (the number of steps done).
+    pub fn step_index(&self) -> u64 {
+        self.step
+    }
+
+    /// Whether every configured step has run.
+    pub fn is_done(&self) -> bool {
+        self.step >= self.config.steps
+    }
+
+    /// The dynamics model `G`.
+    pub fn dynamics(&self) -> &InContextTransformer {
+        &self.dynamics
+    }
+
+    /// The Lyapunov model `V` (LILAD).
+    pub fn lyapunov(&self) -> Option<&LyapunovModel> {
+        self.lyapunov.as_ref()
+    }
+
+    /// The state scale the models see states through.
+    pub fn scale(&self) -> &StateScale {
+        &self.scale
+    }
+
+    /// The system's decrease rate.
+    pub fn beta(&self) -> f64 {
+        self.beta
+    }
+
+    /// A prompt batch as scaled `[batch, pairs, dim]` tensors on `device`.
+    fn tensors(&self, mut batch: PromptBatch, device: &Device) -> (Tensor<3>, Tensor<3>) {
+        self.scale.apply(&mut batch.x);
+        self.scale.apply(&mut batch.y);
+        let shape = [batch.tasks, batch.pairs, batch.dim];
+        (
+            tensor_from_f32(&batch.x, shape, device),
+            tensor_from_f32(&batch.y, shape, device),
+        )
+    }
+
+    /// Runs step [`step_index`](Self::step_index) and advances.
+    pub fn train_step(&mut self) -> Result<StepMetrics, TrainError> {
+        let k = self.step;
+        let steps = self.config.steps;
+        let lr_dynamics = self.config.dynamics.at(k, steps);
+        let lr_lyapunov = self
+            .lyapunov
+            .as_ref()
+            .map(|_| self.config.lyapunov.at(k, steps));
+        let (x, y) = self.tensors(self.train_prompts.batch(k), &self.device);
+        let kind = self.config.data_loss;
+
+        let metrics = if self.config.is_lyapunov_step(k) {
+            let lyapunov = self.lyapunov.as_ref().expect("LILAD has a Lyapunov model");
+            // G's output as a constant: no gradient reaches G in V's phase.
+            let predictions = self.dynamics.forward(x.clone(), y.clone())?.detach();
+            let data = data_loss(predictions.clone(), y.clone(), kind);
+            let violation = lyapunov
+                .training_values(x, y, predictions)?
+                .decrease_violation(self.beta)
+                .mean();
+            let loss_value = scalar(&violation);
+            let data_value = scalar(&data);
+            self.check_finite(k, "Lyapunov violation", loss_value)?;
+            let grads = GradientsParams::from_grads(violation.backward(), lyapunov);
+            let optim = self.lyapunov_optim.as_mut().expect("LILAD has two optimisers");
+            let stepped = optim.step(lr_lyapunov.unwrap(), lyapunov.clone(), grads);
+            self.lyapunov = Some(stepped);
+            StepMetrics {
+                step: k,
+                phase: Phase::Lyapunov,
+                data_loss: data_value,
+                violation: Some(loss_value),
+                loss: loss_value,
+                lr_dynamics,
+                lr_lyapunov,
+            }
+        } else {
+            let predictions = self.dynamics.forward(x.clone(), y.clone())?;
+            let data = data_loss(predictions.clone(), y.clone(), kind);
+            let (loss, violation) = match &self.lyapunov {
+                Some(lyapunov) => {
+                    let violation = lyapunov
+                        .training_values(x, y, predictions)?
+                        .decrease_violation(self.beta)
+                        .mean();
+                    (
+                        data.clone() + violation.clone().mul_scalar(self.config.lambda),
+                        Some(violation),
+                    )
+                }
+                None => (data.clone(), None),
+            };
+            let loss_value = scalar(&loss);
+            self.check_finite(k, "loss", loss_value)?;
+            // Only G's parameters are read out of the gradients: V is frozen in this phase
+            // even though the gradient flowed through it.
+            let grads = GradientsParams::from_grads(loss.backward(), &self.dynamics);
+            self.dynamics = self
+                .dynamics_optim
+                .step(lr_dynamics, self.dynamics.clone(), grads);
+            StepMetrics {
+                step: k,
+                phase: Phase::Dynamics,
+                data_loss: scalar(&data),
+                violation: violation.as_ref().map(scalar),
+                loss: loss_value,
+                lr_dynamics,
+                lr_lyapunov,
+            }
+        };
+        self.step += 1;
+        Ok(metrics)
+    }
+
+    fn check_finite(&self, step: u64, what: &'static str, value: f32) -> Result<(), TrainError> {
+        if value.is_finite() {
+            Ok(())
+        } else {
+            Err(TrainError::NonFinite {
+                step,
+                what,
+                value,
+                checkpoint: None,
+            })
+        }
+    }
+
+    /// The data loss and violation rate on the held-out validation tasks (fixed prompts, the
+    /// same at every call).
+    pub fn validate(&self) -> Result<ValidationMetrics, TrainError> {
+        let dynamics = self.dynamics.valid();
+        let lyapunov = self.lyapunov.as_ref().map(|v| v.valid());
+        let device = dynamics.device();
+        let (mut data_sum, mut violations, mut queries) = (0f64, 0usize, 0usize);
+        let batches = self.config.validation_batches;
+        for k in 0..batches {
+            let (x, y) = self.tensors(self.validation_prompts.batch(k), &device);
+            let predictions = dynamics.forward(x.clone(), y.clone())?;
+            data_sum += scalar(&data_loss(
+                predictions.clone(),
+                y.clone(),
+                self.config.data_loss,
+            )) as f64;
+            if let Some(lyapunov) = &lyapunov {
+                let values = lyapunov.training_values(x, y, predictions)?;
+                let state = tensor_to_vec(values.at_state);
+                let next = tensor_to_vec(values.at_next);
+                queries += state.len();
+                violations += state
+                    .iter()
+                    .zip(&next)
+                    .filter(|&(&v, &n)| !(n < (self.beta * v as f64) as f32))
+                    .count();
+            }
+        }
+        Ok(ValidationMetrics {
+            data_loss: (data_sum / batches as f64) as f32,
+            violation_rate: lyapunov
+                .is_some()
+                .then(|| violations as f32 / queries.max(1) as f32),
+        })
+    }
+}
+
+/// The value of a one-element tensor.
+fn scalar(tensor: &Tensor<1>) -> f32 {
+    tensor_to_vec(tensor.clone())[0]
+}
+

@@ -1,0 +1,292 @@
+//! Training runs: LILAD learns, frozen means frozen, resume is exact, checkpoints are atomic,
+//! bad configurations and diverging runs stop with clear errors.
+
+use std::path::Path;
+
+use burn::module::{Module, ModuleVisitor, Param};
+use lilad_dataset::{PoolConfig, TaskPool};
+use lilad_systems::SystemSpec;
+use lilad_tensor::{BackendKind, Tensor, tensor_to_vec};
+use lilad_trainer::{
+    Event, Method, Phase, Profile, RunOptions, TrainConfig, TrainError, Trainer, read_metrics, run,
+};
+
+/// Every float parameter of a module, in visiting order.
+struct Collect(Vec<Vec<f32>>);
+
+impl ModuleVisitor for Collect {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        self.0.push(tensor_to_vec(param.val()));
+    }
+}
+
+fn parameters<M: Module>(module: &M) -> Vec<Vec<f32>> {
+    let mut collect = Collect(Vec::new());
+    module.visit(&mut collect);
+    collect.0
+}
+
+fn pendulum_pool(tasks: usize, pairs: usize) -> (TaskPool, f64) {
+    let spec = SystemSpec::builtin("sp").unwrap();
+    let config = PoolConfig {
+        tasks,
+        pairs_per_task: pairs,
+        rollout_steps: 20,
+        seed: 3,
+    };
+    (TaskPool::generate(&spec, &config, || {}), spec.beta)
+}
+
+/// A tiny LILAD configuration.
+fn tiny(method: Method, steps: u64) -> TrainConfig {
+    let mut config = TrainConfig::profile(Profile::Smoke, method, "sp", 2);
+    config.steps = steps;
+    config.pool_tasks = 12;
+    config.pairs_per_task = 100;
+    config.validation_tasks = 3;
+    config.validation_batches = 2;
+    config.batch_tasks = 8;
+    config.model.context = 12;
+    config.checkpoint_every = 5;
+    config.validate_every = 1000;
+    config
+}
+
+fn device() -> lilad_tensor::Device {
+    BackendKind::default().autodiff_device()
+}
+
+#[test]
+fn a_few_hundred_lilad_steps_lower_the_validation_loss_and_the_violation_rate() {
+    let (pool, beta) = pendulum_pool(12, 100);
+    let mut config = tiny(Method::Lilad, 300);
+    config.model.d_model = 32;
+    config.dynamics.learning_rate = 3e-3;
+    config.lyapunov.learning_rate = 3e-3;
+    let mut trainer = Trainer::new(config, &pool, beta, device()).unwrap();
+    let before = trainer.validate().unwrap();
+    while !trainer.is_done() {
+        trainer.train_step().unwrap();
+    }
+    let after = trainer.validate().unwrap();
+    assert!(
+        after.data_loss < 0.5 * before.data_loss,
+        "validation data loss went from {} to {}",
+        before.data_loss,
+        after.data_loss
+    );
+    let (rate_before, rate_after) = (
+        before.violation_rate.unwrap(),
+        after.violation_rate.unwrap(),
+    );
+    assert!(
+        rate_after < rate_before,
+        "violation rate went from {rate_before} to {rate_after}"
+    );
+}
+
+#[test]
+fn the_frozen_model_is_bit_identical_across_its_partners_phase() {
+    let (pool, beta) = pendulum_pool(12, 100);
+    let mut config = tiny(Method::Lilad, 40);
+    config.switch_every = 4;
+    let mut trainer = Trainer::new(config.clone(), &pool, beta, device()).unwrap();
+    let mut phases_seen = [false, false];
+    while !trainer.is_done() {
+        let k = trainer.step_index();
+        let dynamics_before = parameters(trainer.dynamics());
+        let lyapunov_before = parameters(trainer.lyapunov().unwrap());
+        let metrics = trainer.train_step().unwrap();
+        let dynamics_after = parameters(trainer.dynamics());
+        let lyapunov_after = parameters(trainer.lyapunov().unwrap());
+        let expected = if config.is_lyapunov_step(k) {
+            Phase::Lyapunov
+        } else {
+            Phase::Dynamics
+        };
+        assert_eq!(metrics.phase, expected, "step {k}");
+        match metrics.phase {
+            Phase::Dynamics => {
+                phases_seen[0] = true;
+                assert_eq!(lyapunov_before, lyapunov_after, "V changed in G's step {k}");
+                assert_ne!(dynamics_before, dynamics_after, "G did not move at step {k}");
+            }
+            Phase::Lyapunov => {
+                phases_seen[1] = true;
+                assert_eq!(dynamics_before, dynamics_after, "G changed in V's step {k}");
+                assert_ne!(lyapunov_before, lyapunov_after, "V did not move at step {k}");
+            }
+        }
+    }
+    assert_eq!(phases_seen, [true, true]);
+}
+
+#[test]
+fn icl_trains_no_lyapunov_model() {
+    let (pool, beta) = pendulum_pool(12, 100);
+    let mut trainer = Trainer::new(tiny(Method::Icl, 3), &pool, beta, device()).unwrap();
+    assert!(trainer.lyapunov().is_none());
+    for k in 0..3 {
+        let m = trainer.train_step().unwrap();
+        assert_eq!((m.step, m.phase, m.violation), (k, Phase::Dynamics, None));
+    }
+    assert_eq!(trainer.validate().unwrap().violation_rate, None);
+}
+
+fn options(dir: &Path, resume: bool, stop_after: Option<u64>) -> RunOptions {
+    RunOptions {
+        dir: dir.to_owned(),
+        resume,
+        stop_after,
+    }
+}
+
+#[test]
+fn a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one() {
+    let (pool, beta) = pendulum_pool(12, 100);
+    let config = tiny(Method::Lilad, 14);
+    let root = tempfile::tempdir().unwrap();
+    let (whole, split) = (root.path().join("whole"), root.path().join("split"));
+
+    let reference = run(&config, &pool, beta, device(), &options(&whole, false, None), &mut |_| {})
+        .unwrap()
+        .model;
+
+    // Killed after 8 steps: the checkpoint of step 5 survives, steps 5..8 are redone.
+    let err = run(&config, &pool, beta, device(), &options(&split, false, Some(8)), &mut |_| {})
+        .unwrap_err();
+    assert!(matches!(err, TrainError::Checkpoint { .. }), "{err}");
+    // Without --resume an unfinished run is not silently restarted.
+    let err = run(&config, &pool, beta, device(), &options(&split, false, None), &mut |_| {})
+        .unwrap_err();
+    assert!(err.to_string().contains("--resume"), "{err}");
+
+    let mut first = None;
+    let resumed = run(&config, &pool, beta, device(), &options(&split, true, None), &mut |e| {
+        if let Event::Started { first_step, .. } = e {
+            first = Some(first_step);
+        }
+    })
+    .unwrap()
+    .model;
+    assert_eq!(first, Some(5));
+    assert_eq!(parameters(&reference.dynamics), parameters(&resumed.dynamics));
+    assert_eq!(
+        parameters(reference.lyapunov.as_ref().unwrap()),
+        parameters(resumed.lyapunov.as_ref().unwrap())
+    );
+    // The metrics hold each step once, in order, as for the uninterrupted run.
+    let steps: Vec<u64> = read_metrics(&split).unwrap().iter().map(|r| r.step.step).collect();
+    assert_eq!(steps, (0..14).collect::<Vec<_>>());
+    let whole_losses: Vec<f32> = read_metrics(&whole).unwrap().iter().map(|r| r.step.loss).collect();
+    let split_losses: Vec<f32> = read_metrics(&split).unwrap().iter().map(|r| r.step.loss).collect();
+    assert_eq!(whole_losses, split_losses);
+
+    // A finished run is not trained again.
+    let again = run(&config, &pool, beta, device(), &options(&split, true, None), &mut |_| {}).unwrap();
+    assert!(again.already_done);
+}
+
+#[test]
+fn a_half_written_checkpoint_is_never_picked_up() {
+    let (pool, beta) = pendulum_pool(12, 100);
+    let config = tiny(Method::Lilad, 5);
+    let root = tempfile::tempdir().unwrap();
+    let dir = root.path();
+    let mut trainer = Trainer::new(config.clone(), &pool, beta, device()).unwrap();
+    for _ in 0..3 {
+        trainer.train_step().unwrap();
+    }
+    let good = trainer.save_checkpoint(dir).unwrap();
+    // A crash while writing the next one leaves a staging directory and a temporary LATEST.
+    let checkpoints = dir.join(lilad_trainer::CHECKPOINTS_DIR);
+    std::fs::create_dir_all(checkpoints.join(".tmp-step-00000004/dynamics")).unwrap();
+    std::fs::write(checkpoints.join(".tmp-step-00000004/dynamics/model.bpk"), b"trunc").unwrap();
+    std::fs::write(checkpoints.join("LATEST.tmp"), b"step-000").unwrap();
+    assert_eq!(Trainer::latest_checkpoint(dir).as_deref(), Some(good.as_path()));
+
+    let mut restored = Trainer::new(config, &pool, beta, device()).unwrap();
+    restored.load_checkpoint(&good).unwrap();
+    assert_eq!(restored.step_index(), 3);
+    assert_eq!(parameters(restored.dynamics()), parameters(trainer.dynamics()));
+}
+
+#[test]
+fn a_diverging_run_names_the_step_and_keeps_the_last_checkpoint() {
+    let (pool, beta) = pendulum_pool(12, 100);
+    let mut config = tiny(Method::Icl, 10);
+    config.checkpoint_every = 1;
+    config.grad_clip = 0.0;
+    config.dynamics.warmup_steps = 0;
+    config.dynamics.final_fraction = 1.0;
+    config.dynamics.learning_rate = 1e30;
+    let root = tempfile::tempdir().unwrap();
+    let err = run(&config, &pool, beta, device(), &options(root.path(), false, None), &mut |_| {})
+        .unwrap_err();
+    let TrainError::NonFinite {
+        step, checkpoint, ..
+    } = &err
+    else {
+        panic!("expected a non-finite loss, got {err}");
+    };
+    let checkpoint = checkpoint.clone().expect("a checkpoint was written before");
+    let message = err.to_string();
+    assert!(message.contains(&format!("step {step}")), "{message}");
+    assert!(message.contains(&checkpoint.display().to_string()), "{message}");
+    assert_eq!(Trainer::latest_checkpoint(root.path()), Some(checkpoint.clone()));
+    let mut restored = Trainer::new(config, &pool, beta, device()).unwrap();
+    restored.load_checkpoint(&checkpoint).unwrap();
+    assert_eq!(restored.step_index(), *step);
+}
+
+#[test]
+fn every_profile_is_valid_for_every_builtin_system() {
+    for name in lilad_systems::BUILTIN_SYSTEMS {
+        let spec = SystemSpec::builtin(name).unwrap();
+        for profile in [Profile::Smoke, Profile::Quick, Profile::Paper] {
+            for method in [Method::Icl, Method::Lilad] {
+                let config = TrainConfig::profile(profile, method, name, spec.dim());
+                config.validate().unwrap_or_else(|e| panic!("{name} {profile:?}: {e}"));
+                // A profile round-trips through its TOML.
+                assert_eq!(toml::from_str::<TrainConfig>(&config.to_toml()).unwrap(), config);
+            }
+        }
+    }
+}
+
+#[test]
+fn config_errors_name_the_file_and_the_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("train.toml");
+    let config = TrainConfig::profile(Profile::Quick, Method::Lilad, "sp", 2);
+
+    let text = config.to_toml().replace("switch_every = 10", "switch_evry = 10");
+    std::fs::write(&path, text).unwrap();
+    let message = TrainConfig::from_toml_file(&path).unwrap_err().to_string();
+    assert!(message.contains("train.toml") && message.contains("switch_evry"), "{message}");
+
+    let text = config.to_toml().replace("lambda = 1.0", "lambda = -2.0");
+    std::fs::write(&path, text).unwrap();
+    let message = TrainConfig::from_toml_file(&path).unwrap_err().to_string();
+    assert!(message.contains("train.toml") && message.contains("`lambda`"), "{message}");
+
+    let mut bad = config.clone();
+    bad.model.n_head = 3;
+    let message = bad.validate().unwrap_err().to_string();
+    assert!(message.contains("`model`") && message.contains("n_head"), "{message}");
+
+    let mut bad = config;
+    bad.model.context = bad.pairs_per_task;
+    let message = bad.validate().unwrap_err().to_string();
+    assert!(message.contains("model.context"), "{message}");
+}
+
+#[test]
+fn a_pool_too_small_for_the_prompts_is_an_error() {
+    let (pool, beta) = pendulum_pool(12, 10);
+    let config = tiny(Method::Icl, 1);
+    let Err(err) = Trainer::new(config, &pool, beta, device()) else {
+        panic!("a pool of 10 pairs per task cannot hold prompts of 13");
+    };
+    assert!(err.to_string().contains("pairs per task"), "{err}");
+}

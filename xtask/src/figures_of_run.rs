@@ -1,0 +1,195 @@
+//! The figures of a reproduction run, drawn from the trained models and the test protocol.
+//!
+//! - Figure 1 (pendulum): phase portraits of ICL, LILAD and the ground truth for test task 0,
+//!   each with its one-step vector field and the rollouts from the protocol's first two initial
+//!   states, all in one bounding box.
+//! - Figure 2 (PDE): heatmaps of the ground truth, LILAD and ICL at a few times of the rollout
+//!   of test task 0 from the first initial state.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use indicatif::MultiProgress;
+use lilad_certify::{CertifyConfig, InContextMethod};
+use lilad_dataset::{ContextPairs, DynamicsMethod, TestProtocol};
+use lilad_systems::SystemSpec;
+use lilad_trainer::TrainedModel;
+
+use crate::figures::{Bounds, HeatmapRow, PhasePanel, heatmap_sequence, phase_portraits, vector_field_grid};
+
+/// Arrows per side of the vector-field grid.
+const FIELD_GRID: usize = 15;
+
+/// Draws the figures `spec` has (Figure 1 for `sp`, Figure 2 for `pde`) when both ICL and LILAD
+/// were trained.
+pub fn draw(
+    spec: &SystemSpec,
+    protocol: &TestProtocol,
+    trained: &BTreeMap<&str, TrainedModel>,
+    root: &Path,
+    progress: &MultiProgress,
+) -> Result<()> {
+    let (Some(icl), Some(lilad)) = (trained.get("icl"), trained.get("lilad")) else {
+        return Ok(());
+    };
+    let figures = root.join("figures");
+    match spec.name.as_str() {
+        "sp" => {
+            std::fs::create_dir_all(&figures)?;
+            let paths = figure1(spec, protocol, icl, lilad, &figures.join("figure1"))?;
+            let _ = progress.println(format!("figure 1: {}", paths.join(", ")));
+        }
+        "pde" => {
+            std::fs::create_dir_all(&figures)?;
+            let paths = figure2(protocol, icl, lilad, &figures.join("figure2"))?;
+            let _ = progress.println(format!("figure 2: {}", paths.join(", ")));
+        }
+        _ => {}
+    }
+    Ok(())
+}
+
+fn context(protocol: &TestProtocol, task: usize) -> ContextPairs<'_> {
+    ContextPairs {
+        x: &protocol.tasks[task].context_x,
+        y: &protocol.tasks[task].context_y,
+        dim: protocol.dim,
+    }
+}
+
+/// Rollouts of a trained model on test task `task` from `initial_states`.
+fn model_rollouts(
+    model: &TrainedModel,
+    name: &str,
+    protocol: &TestProtocol,
+    task: usize,
+    initial_states: &[f64],
+    steps: usize,
+) -> Result<Vec<Vec<f64>>> {
+    let method = InContextMethod::new(model, name, CertifyConfig::default());
+    let adapted = method.adapt(context(protocol, task))?;
+    Ok(adapted
+        .rollout(initial_states, steps)?
+        .into_iter()
+        .map(|r| r.states)
+        .collect())
+}
+
+fn as_points(states: &[f64]) -> Vec<[f64; 2]> {
+    states
+        .chunks(2)
+        .filter(|s| s[0].is_finite() && s[1].is_finite())
+        .map(|s| [s[0], s[1]])
+        .collect()
+}
+
+fn figure1(
+    spec: &SystemSpec,
+    protocol: &TestProtocol,
+    icl: &TrainedModel,
+    lilad: &TrainedModel,
+    stem: &Path,
+) -> Result<Vec<String>> {
+    let task = 0;
+    let starts = &protocol.initial_states[..2 * protocol.dim];
+    let steps = protocol.horizon;
+    let truth: Vec<Vec<[f64; 2]>> = (0..2)
+        .map(|s| as_points(protocol.ground_truth(task, s)))
+        .collect();
+    let icl_rollouts = model_rollouts(icl, "icl", protocol, task, starts, steps)?;
+    let lilad_rollouts = model_rollouts(lilad, "lilad", protocol, task, starts, steps)?;
+
+    // One box for every panel: the ground truth's extent with a margin, so a diverging rollout
+    // leaves the frame instead of shrinking the others to a dot.
+    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+    for p in truth.iter().flatten() {
+        for k in 0..2 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+    }
+    let pad = |k: usize| 0.25 * (hi[k] - lo[k]).max(1e-3);
+    let bounds = Bounds {
+        x: (lo[0] - pad(0), hi[0] + pad(0)),
+        y: (lo[1] - pad(1), hi[1] + pad(1)),
+    };
+
+    let true_task = spec.task(&protocol.tasks[task].params)?;
+    let truth_field = vector_field_grid(bounds, FIELD_GRID, |x| {
+        let next = true_task.step(&x);
+        [next[0], next[1]]
+    });
+    let grid_points: Vec<f64> = vector_field_grid(bounds, FIELD_GRID, |x| x)
+        .iter()
+        .flat_map(|a| [a[0], a[1]])
+        .collect();
+    let model_field = |model: &TrainedModel, name: &str| -> Result<Vec<[f64; 4]>> {
+        let next = model_rollouts(model, name, protocol, task, &grid_points, 1)?;
+        Ok(next
+            .iter()
+            .map(|r| [r[0], r[1], r[2] - r[0], r[3] - r[1]])
+            .collect())
+    };
+    let panels = vec![
+        PhasePanel {
+            title: "ICL".into(),
+            field: model_field(icl, "icl")?,
+            rollouts: icl_rollouts.iter().map(|r| as_points(r)).collect(),
+        },
+        PhasePanel {
+            title: "LILAD".into(),
+            field: model_field(lilad, "lilad")?,
+            rollouts: lilad_rollouts.iter().map(|r| as_points(r)).collect(),
+        },
+        PhasePanel {
+            title: "Ground truth".into(),
+            field: truth_field,
+            rollouts: truth,
+        },
+    ];
+    let written = phase_portraits(stem, &panels, bounds).context("drawing figure 1")?;
+    Ok(written.iter().map(|p| p.display().to_string()).collect())
+}
+
+fn figure2(
+    protocol: &TestProtocol,
+    icl: &TrainedModel,
+    lilad: &TrainedModel,
+    stem: &Path,
+) -> Result<Vec<String>> {
+    let task = 0;
+    let d = protocol.dim;
+    let grid = (d as f64).sqrt().round() as usize;
+    anyhow::ensure!(grid * grid == d, "figure 2 needs a square grid, the state has {d} values");
+    let start = &protocol.initial_states[..d];
+    let steps = protocol.horizon;
+    let times: Vec<usize> = [0, steps / 10, steps / 4, steps / 2, steps]
+        .into_iter()
+        .collect();
+    let frames = |states: &[f64]| -> Vec<Vec<f64>> {
+        times
+            .iter()
+            .map(|&t| states[t * d..(t + 1) * d].to_vec())
+            .collect()
+    };
+    let truth = protocol.ground_truth(task, 0);
+    let lilad_states = model_rollouts(lilad, "lilad", protocol, task, start, steps)?.remove(0);
+    let icl_states = model_rollouts(icl, "icl", protocol, task, start, steps)?.remove(0);
+    let rows = vec![
+        HeatmapRow {
+            label: "Ground truth".into(),
+            frames: frames(truth),
+        },
+        HeatmapRow {
+            label: "LILAD".into(),
+            frames: frames(&lilad_states),
+        },
+        HeatmapRow {
+            label: "ICL".into(),
+            frames: frames(&icl_states),
+        },
+    ];
+    let written = heatmap_sequence(stem, &rows, &times, grid).context("drawing figure 2")?;
+    Ok(written.iter().map(|p| p.display().to_string()).collect())
+}

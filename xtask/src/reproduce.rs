@@ -1,0 +1,327 @@
+//! `cargo xtask reproduce-table1`: the whole experiment matrix, the table, the figures and the
+//! manifest.
+//!
+//! For each system: the pool, every method trained (cached by configuration hash, resumable),
+//! the test protocol with one test-time context size for all methods, every method evaluated
+//! through [`lilad_dataset::evaluate`], then `table1.{md,csv,json}`, `manifest.json` and the
+//! figures under `<out>/<profile>/`.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+use lilad_certify::{CertifyConfig, InContextMethod};
+use lilad_dataset::{DynamicsMethod, Evaluation, TestProtocol, evaluate};
+use lilad_systems::SystemSpec;
+use lilad_tensor::BackendKind;
+use lilad_trainer::{Method, Profile, TrainConfig, TrainedModel, write_atomic};
+use serde::Serialize;
+
+use crate::table::{self, METHODS, PaperTable, SystemResults};
+use crate::train::{pool_of_size, train_in_context};
+use crate::util::{load_system, workspace_root};
+
+/// Arguments of `cargo xtask reproduce-table1`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// smoke (minutes, checks the pipeline), quick (the CPU reproduction), paper (Table 2 sizes,
+    /// for a GPU through --backend wgpu).
+    #[arg(long, default_value = "quick")]
+    profile: Profile,
+    /// Backend: ndarray, flex or wgpu (when built with it).
+    #[arg(long, default_value_t = BackendKind::default())]
+    backend: BackendKind,
+    /// Systems, comma separated.
+    #[arg(long, value_delimiter = ',', default_value = "sp,dp,mg,seir,pde")]
+    systems: Vec<String>,
+    /// Methods, comma separated.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "icl,maml,cvar,stable-linear,lilad"
+    )]
+    methods: Vec<String>,
+    /// Seed of every training run (default: each profile's).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Results root; the run writes into <out>/<profile>/.
+    #[arg(long, default_value = "results")]
+    out: PathBuf,
+    /// Retrain every model instead of reusing finished ones.
+    #[arg(long)]
+    force: bool,
+}
+
+/// Wall time of one stage.
+#[derive(Clone, Debug, Serialize)]
+struct Stage {
+    system: String,
+    stage: String,
+    seconds: f64,
+}
+
+/// A trained model's place in the cache.
+#[derive(Clone, Debug, Serialize)]
+struct ModelEntry {
+    system: String,
+    method: String,
+    dir: PathBuf,
+    config_hash: String,
+    config: serde_json::Value,
+}
+
+#[derive(Serialize)]
+struct Manifest {
+    command: Vec<String>,
+    commit: String,
+    worktree_clean: Option<bool>,
+    profile: String,
+    backend: String,
+    seed: Option<u64>,
+    machine: Machine,
+    models: Vec<ModelEntry>,
+    stages: Vec<Stage>,
+    total_seconds: f64,
+}
+
+#[derive(Serialize)]
+struct Machine {
+    cpu: String,
+    threads: usize,
+    memory_gib: f64,
+    os: String,
+}
+
+fn machine() -> Machine {
+    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let cpu = cpuinfo
+        .lines()
+        .find_map(|l| l.strip_prefix("model name").map(|r| r.trim_start_matches([' ', '\t', ':']).to_string()))
+        .unwrap_or_else(|| std::env::consts::ARCH.to_string());
+    let meminfo = std::fs::read_to_string("/proc/meminfo").unwrap_or_default();
+    let memory_kib: f64 = meminfo
+        .lines()
+        .find_map(|l| l.strip_prefix("MemTotal:"))
+        .and_then(|r| r.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap_or(0.0);
+    Machine {
+        cpu,
+        threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        memory_gib: memory_kib / (1024.0 * 1024.0),
+        os: std::env::consts::OS.to_string(),
+    }
+}
+
+fn git(args: &[&str]) -> Option<String> {
+    let out = std::process::Command::new("git")
+        .args(args)
+        .current_dir(workspace_root())
+        .output()
+        .ok()?;
+    out.status
+        .success()
+        .then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
+}
+
+/// A short, stable hash of what determines a trained model.
+fn config_hash(parts: &[&str]) -> String {
+    let mut hasher = crc32fast::Hasher::new();
+    for part in parts {
+        hasher.update(part.as_bytes());
+        hasher.update(&[0]);
+    }
+    format!("{:08x}", hasher.finalize())
+}
+
+/// The training configuration of an in-context method under the profile and seed.
+fn in_context_config(profile: Profile, method: Method, spec: &SystemSpec, seed: Option<u64>) -> TrainConfig {
+    let mut config = TrainConfig::profile(profile, method, &spec.name, spec.dim());
+    if let Some(seed) = seed {
+        config.seed = seed;
+    }
+    config
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let started = Instant::now();
+    for m in &args.methods {
+        if !METHODS.contains(&m.as_str()) {
+            bail!("--methods: unknown method `{m}`; choose from {}", METHODS.join(","));
+        }
+    }
+    let methods: Vec<&str> = METHODS
+        .iter()
+        .copied()
+        .filter(|m| args.methods.iter().any(|a| a == m))
+        .collect();
+    let specs: Vec<SystemSpec> = args
+        .systems
+        .iter()
+        .map(|s| load_system(s).with_context(|| format!("--systems: `{s}`")))
+        .collect::<Result<_>>()?;
+    let root = args.out.join(args.profile.name());
+    let pools = args.out.join("pools");
+    std::fs::create_dir_all(&root).with_context(|| format!("creating {}", root.display()))?;
+    let paper = PaperTable::load(&workspace_root().join("data/paper-table1.json"))?;
+
+    let progress = MultiProgress::new();
+    let matrix = progress.add(
+        ProgressBar::new((specs.len() * methods.len()) as u64).with_style(
+            ProgressStyle::with_template(
+                "{prefix:>12} [{bar:30}] {pos}/{len} methods evaluated, {msg} ({elapsed})",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        ),
+    );
+    matrix.set_prefix("table 1");
+    let mut stages = Vec::new();
+    let mut models = Vec::new();
+    let mut results = Vec::new();
+    let inference = args.backend.device();
+    let certify = CertifyConfig::default();
+
+    for spec in &specs {
+        let icl_config = in_context_config(args.profile, Method::Icl, spec, args.seed);
+        let lilad_config = in_context_config(args.profile, Method::Lilad, spec, args.seed);
+        let mut stage = |name: &str, since: Instant| {
+            stages.push(Stage {
+                system: spec.name.clone(),
+                stage: name.to_string(),
+                seconds: since.elapsed().as_secs_f64(),
+            })
+        };
+        matrix.set_message(format!("{}: pool", spec.name));
+        let t = Instant::now();
+        let pool = pool_of_size(
+            spec,
+            lilad_config.pool_tasks,
+            lilad_config.pairs_per_task,
+            &pools,
+            &progress,
+        )?;
+        stage("pool", t);
+        // One test-time context size for every method: the in-context models' context.
+        let protocol = TestProtocol::with_context_pairs(spec, lilad_config.model.context);
+        let spec_json = serde_json::to_string(spec)?;
+
+        let mut trained: BTreeMap<&str, TrainedModel> = BTreeMap::new();
+        for (name, config) in [("icl", &icl_config), ("lilad", &lilad_config)] {
+            if !methods.contains(&name) {
+                continue;
+            }
+            matrix.set_message(format!("{}: training {name}", spec.name));
+            let toml = config.to_toml();
+            let hash = config_hash(&[&toml, &spec_json, args.backend.name()]);
+            let dir = root.join("models").join(format!("{}-{name}-{hash}", spec.name));
+            if args.force && dir.exists() {
+                std::fs::remove_dir_all(&dir)
+                    .with_context(|| format!("removing {} (--force)", dir.display()))?;
+            }
+            let t = Instant::now();
+            train_in_context(spec, config, &pool, args.backend, &dir, true, &progress)?;
+            stage(&format!("train {name}"), t);
+            let model = TrainedModel::load(&dir.join(lilad_trainer::MODEL_DIR), &inference)?;
+            models.push(ModelEntry {
+                system: spec.name.clone(),
+                method: name.to_string(),
+                dir: dir.clone(),
+                config_hash: hash,
+                config: serde_json::to_value(config)?,
+            });
+            trained.insert(name, model);
+        }
+
+        let mut evaluations: BTreeMap<String, Evaluation> = BTreeMap::new();
+        for &name in &methods {
+            matrix.set_message(format!("{}: evaluating {name}", spec.name));
+            let t = Instant::now();
+            let method: Box<dyn DynamicsMethod + '_> = match name {
+                "icl" | "lilad" => Box::new(InContextMethod::new(&trained[name], name, certify)),
+                other => match crate::baselines::method(other, spec, &pool, args.profile, args.seed, &root, args.force, args.backend, &progress, &mut models)? {
+                    Some(method) => method,
+                    None => continue,
+                },
+            };
+            let evaluation = evaluate(method.as_ref(), &protocol, spec.converged_radius)
+                .with_context(|| format!("evaluating {name} on {}", spec.name))?;
+            stage(&format!("evaluate {name}"), t);
+            evaluations.insert(name.to_string(), evaluation);
+            matrix.inc(1);
+        }
+        let paper_row = paper.systems.get(&table::paper_system_name(&spec.name));
+        let beyond_paper = methods
+            .iter()
+            .filter(|m| {
+                paper_row.is_some() && paper.value(&spec.name, table::Metric::Mae, m).is_none()
+            })
+            .map(|m| m.to_string())
+            .collect();
+        let system_results = SystemResults {
+            system: spec.name.clone(),
+            dim: spec.dim(),
+            converged_radius: spec.converged_radius,
+            evaluations,
+            beyond_paper,
+        };
+        let t = Instant::now();
+        crate::figures_of_run::draw(spec, &protocol, &trained, &root, &progress)?;
+        stage("figures", t);
+        results.push(system_results);
+        // The table so far, after every system: an interrupted run keeps what it finished.
+        write_tables(&root, &results, &paper, &methods)?;
+    }
+    matrix.finish_and_clear();
+
+    let manifest = Manifest {
+        command: std::env::args().collect(),
+        commit: git(&["rev-parse", "HEAD"]).unwrap_or_else(|| "unknown".into()),
+        worktree_clean: git(&["status", "--porcelain"]).map(|s| s.is_empty()),
+        profile: args.profile.name().into(),
+        backend: args.backend.name().into(),
+        seed: args.seed,
+        machine: machine(),
+        models,
+        stages,
+        total_seconds: started.elapsed().as_secs_f64(),
+    };
+    write_atomic(
+        &root.join("manifest.json"),
+        serde_json::to_string_pretty(&manifest)?.as_bytes(),
+    )?;
+    print!("{}", table::markdown(&results, &paper, &methods));
+    eprintln!(
+        "wrote {} in {:.1} min",
+        root.display(),
+        manifest.total_seconds / 60.0
+    );
+    Ok(())
+}
+
+fn write_tables(
+    root: &Path,
+    results: &[SystemResults],
+    paper: &PaperTable,
+    methods: &[&str],
+) -> Result<()> {
+    write_atomic(
+        &root.join("table1.md"),
+        table::markdown(results, paper, methods).as_bytes(),
+    )?;
+    write_atomic(
+        &root.join("table1.csv"),
+        table::csv(results, paper, methods)?.as_bytes(),
+    )?;
+    let json = serde_json::json!({
+        "paper_source": paper.source,
+        "metrics": "MAE and RMSE per rollout over steps 1..=horizon and all coordinates; mean and population std over tasks x initial states",
+        "systems": results,
+    });
+    write_atomic(
+        &root.join("table1.json"),
+        serde_json::to_string_pretty(&json)?.as_bytes(),
+    )?;
+    Ok(())
+}
