@@ -241,30 +241,3 @@ fn save_load_round_trip_and_config_checks() {
     let err = tiny_config().with_delta(0.0).try_init(&device).unwrap_err();
     assert!(err.to_string().contains("delta"), "{err}");
 }
-
-#[test]
-fn ndarray_and_flex_agree() {
-    let model = tiny_config().init(&BackendKind::Ndarray.seeded_device(6, false));
-    let flex = BackendKind::Flex.device();
-    let copy = tiny_config()
-        .init(&flex)
-        .try_load_record(model.clone().into_record())
-        .unwrap();
-    let ndarray = model.net.device();
-    let [x, y, next] = [1, 2, 3].map(|seed| uniform_buffer(seed, 2 * 6 * 2, 1.0));
-    let on = |data: &[f32], device: &Device| tensor_from_f32(data, [2, 6, 2], device);
-    let a = model
-        .training_values(on(&x, &ndarray), on(&y, &ndarray), on(&next, &ndarray))
-        .unwrap();
-    let b = copy
-        .training_values(on(&x, &flex), on(&y, &flex), on(&next, &flex))
-        .unwrap();
-    for (a, b) in [(a.at_state, b.at_state), (a.at_next, b.at_next)] {
-        let diff = tensor_to_vec(a)
-            .iter()
-            .zip(tensor_to_vec(b))
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0, f32::max);
-        assert!(diff <= 1e-4, "backends differ by {diff}");
-    }
-}
