@@ -58,7 +58,8 @@ fn time(mut run: impl FnMut() -> usize) -> (Duration, Duration) {
 
 fn report(backend: BackendKind, what: &str, (first, median): (Duration, Duration)) {
     println!(
-        "{backend:>8}  {what:<40} first {:>9.1} ms   median of {REPEATS} {:>9.1} ms",
+        "{:>8}  {what:<40} first {:>9.1} ms   median of {REPEATS} {:>9.1} ms",
+        backend.name(),
         first.as_secs_f64() * 1e3,
         median.as_secs_f64() * 1e3
     );
