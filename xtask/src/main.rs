@@ -5,6 +5,7 @@
 //! - `cargo xtask generate`: a multi-task pool file.
 //! - `cargo xtask fit-stable-linear`: the stable-linear baseline on a user's CSV of pairs.
 
+mod figures;
 mod generate;
 mod simulate;
 mod stable_linear;
