@@ -8,6 +8,7 @@
 //! - `cargo xtask predict`: a trained model adapted to a user's pairs, rolled out.
 //! - `cargo xtask reproduce-table1`: the paper's Table 1 and figures, end to end.
 
+mod figures;
 mod generate;
 mod predict;
 mod simulate;

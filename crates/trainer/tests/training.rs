@@ -64,24 +64,29 @@ fn a_few_hundred_lilad_steps_lower_the_validation_loss_and_the_violation_rate() 
     config.dynamics.learning_rate = 3e-3;
     config.lyapunov.learning_rate = 3e-3;
     let mut trainer = Trainer::new(config, &pool, beta, device()).unwrap();
-    let before = trainer.validate().unwrap();
+    let initial_loss = trainer.validate().unwrap().data_loss;
+    // Validation after every pair of phases (G then V, 10 steps each). The untrained G predicts
+    // almost 0, which no V can fault, so the violation rate is compared between the first and
+    // the last pairs of phases, once G predicts something.
+    let mut rates = Vec::new();
+    let mut last_loss = initial_loss;
     while !trainer.is_done() {
         trainer.train_step().unwrap();
+        if trainer.step_index() % 20 == 0 {
+            let v = trainer.validate().unwrap();
+            rates.push(v.violation_rate.unwrap());
+            last_loss = v.data_loss;
+        }
     }
-    let after = trainer.validate().unwrap();
     assert!(
-        after.data_loss < 0.5 * before.data_loss,
-        "validation data loss went from {} to {}",
-        before.data_loss,
-        after.data_loss
+        last_loss < 0.5 * initial_loss,
+        "validation data loss went from {initial_loss} to {last_loss}"
     );
-    let (rate_before, rate_after) = (
-        before.violation_rate.unwrap(),
-        after.violation_rate.unwrap(),
-    );
+    let mean = |r: &[f32]| r.iter().sum::<f32>() / r.len() as f32;
+    let (early, late) = (mean(&rates[..3]), mean(&rates[rates.len() - 3..]));
     assert!(
-        rate_after < rate_before,
-        "violation rate went from {rate_before} to {rate_after}"
+        late < 0.75 * early,
+        "violation rate went from {early} to {late} ({rates:?})"
     );
 }
 
@@ -108,17 +113,20 @@ fn the_frozen_model_is_bit_identical_across_its_partners_phase() {
         match metrics.phase {
             Phase::Dynamics => {
                 phases_seen[0] = true;
-                assert_eq!(lyapunov_before, lyapunov_after, "V changed in G's step {k}");
-                assert_ne!(dynamics_before, dynamics_after, "G did not move at step {k}");
+                assert!(lyapunov_before == lyapunov_after, "V changed in G's step {k}");
+                assert!(dynamics_before != dynamics_after, "G did not move at step {k}");
             }
             Phase::Lyapunov => {
-                phases_seen[1] = true;
-                assert_eq!(dynamics_before, dynamics_after, "G changed in V's step {k}");
-                assert_ne!(lyapunov_before, lyapunov_after, "V did not move at step {k}");
+                assert!(dynamics_before == dynamics_after, "G changed in V's step {k}");
+                // With no violation in the batch V has no gradient and rightly stays put.
+                if metrics.violation.unwrap() > 0.0 {
+                    phases_seen[1] = true;
+                    assert!(lyapunov_before != lyapunov_after, "V did not move at step {k}");
+                }
             }
         }
     }
-    assert_eq!(phases_seen, [true, true]);
+    assert_eq!(phases_seen, [true, true], "both models were trained");
 }
 
 #[test]
@@ -170,10 +178,10 @@ fn a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one() {
     .unwrap()
     .model;
     assert_eq!(first, Some(5));
-    assert_eq!(parameters(&reference.dynamics), parameters(&resumed.dynamics));
-    assert_eq!(
-        parameters(reference.lyapunov.as_ref().unwrap()),
-        parameters(resumed.lyapunov.as_ref().unwrap())
+    assert!(parameters(&reference.dynamics) == parameters(&resumed.dynamics));
+    assert!(
+        parameters(reference.lyapunov.as_ref().unwrap())
+            == parameters(resumed.lyapunov.as_ref().unwrap())
     );
     // The metrics hold each step once, in order, as for the uninterrupted run.
     let steps: Vec<u64> = read_metrics(&split).unwrap().iter().map(|r| r.step.step).collect();
@@ -208,7 +216,7 @@ fn a_half_written_checkpoint_is_never_picked_up() {
     let mut restored = Trainer::new(config, &pool, beta, device()).unwrap();
     restored.load_checkpoint(&good).unwrap();
     assert_eq!(restored.step_index(), 3);
-    assert_eq!(parameters(restored.dynamics()), parameters(trainer.dynamics()));
+    assert!(parameters(restored.dynamics()) == parameters(trainer.dynamics()));
 }
 
 #[test]
