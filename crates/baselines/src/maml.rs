@@ -62,10 +62,10 @@ pub const MAML_NAME: &str = "maml";
 #[serde(rename_all = "kebab-case")]
 pub enum MamlOrder {
     /// The exact meta-gradient, Hessian-vector products by finite differences (two extra
-    /// gradient evaluations per task and inner step).
+    /// gradient evaluations per task and inner step). The default, as in Finn et al.
+    #[default]
     Full,
     /// First-order MAML: the Hessian terms dropped.
-    #[default]
     FirstOrder,
 }
 
@@ -107,7 +107,7 @@ impl Default for MamlConfig {
     fn default() -> Self {
         Self {
             mlp: MlpConfig::default(),
-            order: MamlOrder::FirstOrder,
+            order: MamlOrder::Full,
             alpha: 0.05,
             inner_steps: 1,
             test_inner_steps: 1,

@@ -71,25 +71,41 @@ const TOLERANCE: f64 = 2e-2;
 
 #[test]
 fn per_task_taus_converge_to_the_sample_and_task_quantiles() {
-    // 5 tasks x 10 losses; a_1 n = 7.5 and a_2 M = 3.5 are not integers, so both quantiles
+    // 5 tasks x 10 losses; a_1 n = 7.5 and a_2 M = 1.5 are not integers, so both quantiles
     // are unique minimisers.
-    let (tasks, n, a1, a2) = (5, 10, 0.75, 0.7);
+    let (tasks, n, a1, a2) = (5, 10, 0.75, 0.3);
     let losses = random_losses(1, tasks * n);
     let (tau_1, tau_2) = fit_taus(&losses, tasks, true, a1, a2);
     let rows = rows(&losses, n);
-    for (i, (row, tau)) in rows.iter().zip(&tau_1).enumerate() {
-        let q = quantile(row, a1);
-        assert!(
-            (f64::from(*tau) - q).abs() < TOLERANCE,
-            "task {i}: tau_1 {tau}, quantile {q}"
-        );
-    }
     let risks: Vec<f64> = rows.iter().map(|row| cvar(row, a1)).collect();
     let q = quantile(&risks, a2);
     assert!(
         (f64::from(tau_2) - q).abs() < TOLERANCE,
         "tau_2 {tau_2}, quantile of the task CVaRs {q}"
     );
+    // A task in the task-level tail (risk above tau_2) has its tau_1 at its own
+    // a_1-quantile; the objective does not depend on the tau_1 of the others, as long as
+    // their risk stays out of the tail.
+    let mut in_tail = 0;
+    for (i, (row, tau)) in rows.iter().zip(&tau_1).enumerate() {
+        let tau = f64::from(*tau);
+        if risks[i] > q + TOLERANCE {
+            in_tail += 1;
+            let quantile = quantile(row, a1);
+            assert!(
+                (tau - quantile).abs() < TOLERANCE,
+                "task {i}: tau_1 {tau}, quantile {quantile}"
+            );
+        } else {
+            let risk =
+                tau + row.iter().map(|l| (l - tau).max(0.0)).sum::<f64>() / ((1.0 - a1) * n as f64);
+            assert!(
+                risk <= q + TOLERANCE,
+                "task {i}: risk {risk} entered the tail"
+            );
+        }
+    }
+    assert_eq!(in_tail, 3);
 }
 
 #[test]

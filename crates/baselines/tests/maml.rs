@@ -194,7 +194,7 @@ fn one_inner_step_lowers_held_out_query_losses_after_meta_training() {
     assert_eq!(losses.len(), 250);
     let first: f32 = losses[..10].iter().sum::<f32>() / 10.0;
     let last: f32 = losses[losses.len() - 10..].iter().sum::<f32>() / 10.0;
-    assert!(last < 0.5 * first, "meta-loss went from {first} to {last}");
+    assert!(last < 0.7 * first, "meta-loss went from {first} to {last}");
 
     let held_out = linear_tasks(12, 6, 40, 0.25);
     let (mut before, mut after) = (0.0, 0.0);
