@@ -271,7 +271,7 @@ fn adapts_rolls_out_saves_and_loads() {
         assert_eq!(&r.states[..2], &initial[2 * s..2 * s + 2]);
         assert!(r.states.iter().all(|v| v.is_finite()));
     }
-    // Adaptation changes the parameters, and more steps change them further.
+    // Adaptation changes the parameters.
     let meta = model.meta_params().to_vec();
     let adapted = model.adapt_params(context).unwrap().to_vec();
     assert_ne!(meta, adapted);
