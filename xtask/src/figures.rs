@@ -13,8 +13,6 @@
 //! Text is drawn with a subset of DejaVu Sans embedded in the binary (`xtask/assets`, with its
 //! licence), so the PNGs have their titles and labels on a machine without any fonts installed.
 //! The SVGs name the `sans-serif` family and leave the glyphs to the viewer.
-// The functions are wired into reproduce-table1; until then only the tests call them.
-#![allow(dead_code)]
 
 use std::ffi::OsString;
 use std::fs;

@@ -16,7 +16,9 @@ use lilad_dataset::{ContextPairs, DynamicsMethod, TestProtocol};
 use lilad_systems::SystemSpec;
 use lilad_trainer::TrainedModel;
 
-use crate::figures::{Bounds, HeatmapRow, PhasePanel, heatmap_sequence, phase_portraits, vector_field_grid};
+use crate::figures::{
+    HeatmapRow, PhasePanel, common_bounds, heatmap_sequence, phase_portraits, vector_field_grid,
+};
 
 /// Arrows per side of the vector-field grid.
 const FIELD_GRID: usize = 15;
@@ -102,18 +104,12 @@ fn figure1(
 
     // One box for every panel: the ground truth's extent with a margin, so a diverging rollout
     // leaves the frame instead of shrinking the others to a dot.
-    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
-    for p in truth.iter().flatten() {
-        for k in 0..2 {
-            lo[k] = lo[k].min(p[k]);
-            hi[k] = hi[k].max(p[k]);
-        }
-    }
-    let pad = |k: usize| 0.25 * (hi[k] - lo[k]).max(1e-3);
-    let bounds = Bounds {
-        x: (lo[0] - pad(0), hi[0] + pad(0)),
-        y: (lo[1] - pad(1), hi[1] + pad(1)),
-    };
+    let truth_only = [PhasePanel {
+        title: String::new(),
+        field: Vec::new(),
+        rollouts: truth.clone(),
+    }];
+    let bounds = common_bounds(&truth_only, 0.25)?;
 
     let true_task = spec.task(&protocol.tasks[task].params)?;
     let truth_field = vector_field_grid(bounds, FIELD_GRID, |x| {
@@ -148,7 +144,8 @@ fn figure1(
             rollouts: truth,
         },
     ];
-    let written = phase_portraits(stem, &panels, bounds).context("drawing figure 1")?;
+    let labels = [spec.state_names[0].as_str(), spec.state_names[1].as_str()];
+    let written = phase_portraits(stem, &panels, bounds, labels).context("drawing figure 1")?;
     Ok(written.iter().map(|p| p.display().to_string()).collect())
 }
 
@@ -161,7 +158,10 @@ fn figure2(
     let task = 0;
     let d = protocol.dim;
     let grid = (d as f64).sqrt().round() as usize;
-    anyhow::ensure!(grid * grid == d, "figure 2 needs a square grid, the state has {d} values");
+    anyhow::ensure!(
+        grid * grid == d,
+        "figure 2 needs a square grid, the state has {d} values"
+    );
     let start = &protocol.initial_states[..d];
     let steps = protocol.horizon;
     let times: Vec<usize> = [0, steps / 10, steps / 4, steps / 2, steps]

@@ -8,12 +8,16 @@
 //! - `cargo xtask predict`: a trained model adapted to a user's pairs, rolled out.
 //! - `cargo xtask reproduce-table1`: the paper's Table 1 and figures, end to end.
 
+mod baselines;
 mod figures;
+mod figures_of_run;
 mod generate;
 mod predict;
+mod reproduce;
 mod simulate;
 mod stable_linear;
 mod systems;
+mod table;
 mod train;
 mod util;
 
@@ -46,6 +50,9 @@ enum Command {
     Train(train::Args),
     /// Adapt a trained ICL or LILAD model to your own pairs and roll it out (certified for LILAD).
     Predict(predict::Args),
+    /// The paper's Table 1, Figure 1 and Figure 2: every system, every method, one command.
+    #[command(name = "reproduce-table1")]
+    ReproduceTable1(reproduce::Args),
 }
 
 fn main() -> ExitCode {
@@ -57,6 +64,7 @@ fn main() -> ExitCode {
         Command::FitStableLinear(args) => stable_linear::run(args),
         Command::Train(args) => train::run(args),
         Command::Predict(args) => predict::run(args),
+        Command::ReproduceTable1(args) => reproduce::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

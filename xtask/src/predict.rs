@@ -79,16 +79,25 @@ pub fn run(args: Args) -> Result<()> {
     let max_context = model.dynamics.config().max_context;
     let n = pairs.states.len() / d;
     if n > max_context {
-        eprintln!("note: the model conditions on at most {max_context} pairs; using the first {max_context} of {n}");
+        eprintln!(
+            "note: the model conditions on at most {max_context} pairs; using the first {max_context} of {n}"
+        );
     }
     let prediction = match &model.lyapunov {
         Some(lyapunov) => {
-            let certified =
-                CertifiedModel::new(&model.dynamics, lyapunov, model.info.beta, CertifyConfig::default())?;
+            let certified = CertifiedModel::new(
+                &model.dynamics,
+                lyapunov,
+                model.info.beta,
+                CertifyConfig::default(),
+            )?;
             let scale = model.scale();
             let used = n.min(max_context) * d;
             let mut cx: Vec<f32> = pairs.states[..used].iter().map(|&v| v as f32).collect();
-            let mut cy: Vec<f32> = pairs.next_states[..used].iter().map(|&v| v as f32).collect();
+            let mut cy: Vec<f32> = pairs.next_states[..used]
+                .iter()
+                .map(|&v| v as f32)
+                .collect();
             scale.apply(&mut cx);
             scale.apply(&mut cy);
             let context = certified.encode(&cx, &cy)?;
@@ -115,7 +124,8 @@ pub fn run(args: Args) -> Result<()> {
         None => {
             let cx: Vec<f32> = pairs.states.iter().map(|&v| v as f32).collect();
             let cy: Vec<f32> = pairs.next_states.iter().map(|&v| v as f32).collect();
-            let method = lilad_certify::InContextMethod::new(&model, "icl", CertifyConfig::default());
+            let method =
+                lilad_certify::InContextMethod::new(&model, "icl", CertifyConfig::default());
             let adapted = method.adapt(ContextPairs {
                 x: &cx,
                 y: &cy,
@@ -145,7 +155,12 @@ pub fn run(args: Args) -> Result<()> {
                 let mut row = vec![k.to_string()];
                 row.extend(state.iter().map(f64::to_string));
                 // gamma of step k maps state k to state k + 1; the last state has none.
-                row.push(prediction.gamma.get(k).map_or(String::new(), f64::to_string));
+                row.push(
+                    prediction
+                        .gamma
+                        .get(k)
+                        .map_or(String::new(), f64::to_string),
+                );
                 row.push(
                     prediction
                         .lyapunov
@@ -161,8 +176,16 @@ pub fn run(args: Args) -> Result<()> {
     if let Some(certificate) = &prediction.certificate {
         eprintln!(
             "certificate: decrease {} at every step, exponential bound {}; {:.1}% of steps attenuated",
-            if certificate.decrease_holds { "holds" } else { "FAILS" },
-            if certificate.exponential_bound_holds { "holds" } else { "FAILS" },
+            if certificate.decrease_holds {
+                "holds"
+            } else {
+                "FAILS"
+            },
+            if certificate.exponential_bound_holds {
+                "holds"
+            } else {
+                "FAILS"
+            },
             100.0 * certificate.attenuated_fraction
         );
     }

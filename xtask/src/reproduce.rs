@@ -98,7 +98,10 @@ fn machine() -> Machine {
     let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
     let cpu = cpuinfo
         .lines()
-        .find_map(|l| l.strip_prefix("model name").map(|r| r.trim_start_matches([' ', '\t', ':']).to_string()))
+        .find_map(|l| {
+            l.strip_prefix("model name")
+                .map(|r| r.trim_start_matches([' ', '\t', ':']).to_string())
+        })
         .unwrap_or_else(|| std::env::consts::ARCH.to_string());
     let meminfo = std::fs::read_to_string("/proc/meminfo").unwrap_or_default();
     let memory_kib: f64 = meminfo
@@ -136,7 +139,12 @@ fn config_hash(parts: &[&str]) -> String {
 }
 
 /// The training configuration of an in-context method under the profile and seed.
-fn in_context_config(profile: Profile, method: Method, spec: &SystemSpec, seed: Option<u64>) -> TrainConfig {
+fn in_context_config(
+    profile: Profile,
+    method: Method,
+    spec: &SystemSpec,
+    seed: Option<u64>,
+) -> TrainConfig {
     let mut config = TrainConfig::profile(profile, method, &spec.name, spec.dim());
     if let Some(seed) = seed {
         config.seed = seed;
@@ -148,7 +156,10 @@ pub fn run(args: Args) -> Result<()> {
     let started = Instant::now();
     for m in &args.methods {
         if !METHODS.contains(&m.as_str()) {
-            bail!("--methods: unknown method `{m}`; choose from {}", METHODS.join(","));
+            bail!(
+                "--methods: unknown method `{m}`; choose from {}",
+                METHODS.join(",")
+            );
         }
     }
     let methods: Vec<&str> = METHODS
@@ -215,7 +226,9 @@ pub fn run(args: Args) -> Result<()> {
             matrix.set_message(format!("{}: training {name}", spec.name));
             let toml = config.to_toml();
             let hash = config_hash(&[&toml, &spec_json, args.backend.name()]);
-            let dir = root.join("models").join(format!("{}-{name}-{hash}", spec.name));
+            let dir = root
+                .join("models")
+                .join(format!("{}-{name}-{hash}", spec.name));
             if args.force && dir.exists() {
                 std::fs::remove_dir_all(&dir)
                     .with_context(|| format!("removing {} (--force)", dir.display()))?;
@@ -234,17 +247,81 @@ pub fn run(args: Args) -> Result<()> {
             trained.insert(name, model);
         }
 
+        let (train_tasks, _) = pool.train_validation_split(lilad_config.validation_tasks);
         let mut evaluations: BTreeMap<String, Evaluation> = BTreeMap::new();
         for &name in &methods {
-            matrix.set_message(format!("{}: evaluating {name}", spec.name));
             let t = Instant::now();
             let method: Box<dyn DynamicsMethod + '_> = match name {
                 "icl" | "lilad" => Box::new(InContextMethod::new(&trained[name], name, certify)),
-                other => match crate::baselines::method(other, spec, &pool, args.profile, args.seed, &root, args.force, args.backend, &progress, &mut models)? {
-                    Some(method) => method,
-                    None => continue,
-                },
+                "stable-linear" => crate::baselines::stable_linear(),
+                "maml" | "cvar" => {
+                    matrix.set_message(format!("{}: training {name}", spec.name));
+                    let config = match name {
+                        "maml" => serde_json::to_value(crate::baselines::maml_config(
+                            args.profile,
+                            args.seed,
+                            train_tasks.len(),
+                        ))?,
+                        _ => serde_json::to_value(crate::baselines::cvar_config(
+                            args.profile,
+                            args.seed,
+                            train_tasks.len(),
+                        ))?,
+                    };
+                    let hash = config_hash(&[
+                        &config.to_string(),
+                        &spec_json,
+                        args.backend.name(),
+                        &lilad_config.to_toml(),
+                    ]);
+                    let dir = root
+                        .join("models")
+                        .join(format!("{}-{name}-{hash}", spec.name));
+                    if args.force && dir.exists() {
+                        std::fs::remove_dir_all(&dir)
+                            .with_context(|| format!("removing {} (--force)", dir.display()))?;
+                    }
+                    let run = crate::baselines::BaselineRun {
+                        spec,
+                        pool: &pool,
+                        train_tasks: &train_tasks,
+                        dir: dir.clone(),
+                        backend: args.backend,
+                        progress: &progress,
+                    };
+                    let method: Box<dyn DynamicsMethod> = if name == "maml" {
+                        Box::new(crate::baselines::maml(
+                            &run,
+                            &crate::baselines::maml_config(
+                                args.profile,
+                                args.seed,
+                                train_tasks.len(),
+                            ),
+                        )?)
+                    } else {
+                        Box::new(crate::baselines::cvar(
+                            &run,
+                            &crate::baselines::cvar_config(
+                                args.profile,
+                                args.seed,
+                                train_tasks.len(),
+                            ),
+                        )?)
+                    };
+                    stage(&format!("train {name}"), t);
+                    models.push(ModelEntry {
+                        system: spec.name.clone(),
+                        method: name.to_string(),
+                        dir,
+                        config_hash: hash,
+                        config,
+                    });
+                    method
+                }
+                other => bail!("no such method `{other}`"),
             };
+            matrix.set_message(format!("{}: evaluating {name}", spec.name));
+            let t = Instant::now();
             let evaluation = evaluate(method.as_ref(), &protocol, spec.converged_radius)
                 .with_context(|| format!("evaluating {name} on {}", spec.name))?;
             stage(&format!("evaluate {name}"), t);

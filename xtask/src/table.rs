@@ -70,7 +70,10 @@ impl PaperTable {
     /// The paper's `[mean, std]` for a system, metric and method, if reported.
     pub fn value(&self, system: &str, metric: Metric, method: &str) -> Option<[f64; 2]> {
         let row = self.systems.get(&paper_system_name(system))?;
-        let column = self.methods.iter().position(|m| m == method_title(method))?;
+        let column = self
+            .methods
+            .iter()
+            .position(|m| m == method_title(method))?;
         let values = match metric {
             Metric::Mae => &row.mae,
             Metric::Rmse => &row.rmse,
@@ -295,8 +298,14 @@ mod tests {
     #[test]
     fn the_paper_table_reads_back_its_own_numbers() {
         let paper = paper();
-        assert_eq!(paper.value("sp", Metric::Mae, "lilad"), Some([0.004, 0.020]));
-        assert_eq!(paper.value("dp", Metric::Rmse, "stable-linear"), Some([0.42, 0.25]));
+        assert_eq!(
+            paper.value("sp", Metric::Mae, "lilad"),
+            Some([0.004, 0.020])
+        );
+        assert_eq!(
+            paper.value("dp", Metric::Rmse, "stable-linear"),
+            Some([0.42, 0.25])
+        );
         assert_eq!(paper.value("pde", Metric::Mae, "maml"), None);
     }
 
@@ -321,6 +330,9 @@ mod tests {
         assert!(md.contains("| SP | 0.1 | 0/2 | 2/2 |"), "{md}");
         let csv = csv(&results, &paper(), &["icl", "lilad"]).unwrap();
         assert_eq!(csv.lines().count(), 1 + 4);
-        assert!(csv.contains("sp,2,MAE,lilad,0.02,0.01,0.004,0.02,1"), "{csv}");
+        assert!(
+            csv.contains("sp,2,MAE,lilad,0.02,0.01,0.004,0.02,1"),
+            "{csv}"
+        );
     }
 }

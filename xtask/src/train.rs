@@ -18,9 +18,9 @@ pub struct Args {
     /// System: sp, dp, mg, seir, pde, or a path to a system .toml file.
     #[arg(long)]
     system: String,
-    /// Method: icl or lilad.
-    #[arg(long)]
-    method: Method,
+    /// Method: icl, lilad, maml or cvar.
+    #[arg(long, value_enum)]
+    method: TrainMethod,
     /// Settings: smoke (seconds), quick (a 2-core CPU), paper (Table 2, for a GPU).
     #[arg(long, default_value = "quick")]
     profile: Profile,
@@ -41,16 +41,34 @@ pub struct Args {
     resume: bool,
 }
 
+/// The methods `train` runs.
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum TrainMethod {
+    /// G alone on the data term.
+    Icl,
+    /// Algorithm 1: G and V in alternation.
+    Lilad,
+    /// One-step MAML on an MLP.
+    Maml,
+    /// Nested-CVaR regression on an MLP.
+    Cvar,
+}
+
 pub fn run(args: Args) -> Result<()> {
     let spec = load_system(&args.system)?;
+    let method = match args.method {
+        TrainMethod::Icl => Method::Icl,
+        TrainMethod::Lilad => Method::Lilad,
+        TrainMethod::Maml | TrainMethod::Cvar => return run_baseline(&args, &spec),
+    };
     let config = match &args.config {
         Some(path) => TrainConfig::from_toml_file(path)?,
-        None => TrainConfig::profile(args.profile, args.method, &spec.name, spec.dim()),
+        None => TrainConfig::profile(args.profile, method, &spec.name, spec.dim()),
     };
     anyhow::ensure!(
-        config.method == args.method,
+        config.method == method,
         "--method {} but the config trains {}; make them agree",
-        args.method.name(),
+        method.name(),
         config.method.name()
     );
     if args.print_config {
@@ -62,12 +80,20 @@ pub fn run(args: Args) -> Result<()> {
             .join("results")
             .join(args.profile.name())
             .join("train")
-            .join(format!("{}-{}", spec.name, args.method.name()))
+            .join(format!("{}-{}", spec.name, method.name()))
     });
     let progress = MultiProgress::new();
     let pool = pool_for(&spec, &config, &pools_dir(), &progress)?;
     let start = Instant::now();
-    let model = train_in_context(&spec, &config, &pool, args.backend, &out, args.resume, &progress)?;
+    let model = train_in_context(
+        &spec,
+        &config,
+        &pool,
+        args.backend,
+        &out,
+        args.resume,
+        &progress,
+    )?;
     eprintln!(
         "trained {} on {} in {:.1} s: {}",
         config.method.name(),
@@ -92,7 +118,13 @@ pub fn pool_for(
     cache: &Path,
     progress: &MultiProgress,
 ) -> Result<TaskPool> {
-    pool_of_size(spec, config.pool_tasks, config.pairs_per_task, cache, progress)
+    pool_of_size(
+        spec,
+        config.pool_tasks,
+        config.pairs_per_task,
+        cache,
+        progress,
+    )
 }
 
 /// A pool of `tasks x pairs` with the system's pool seed, cached under `cache`.
@@ -120,10 +152,14 @@ pub fn pool_of_size(
         return Ok(pool);
     }
     std::fs::create_dir_all(cache).with_context(|| format!("creating {}", cache.display()))?;
-    let bar = progress.add(ProgressBar::new(tasks as u64).with_style(
-        ProgressStyle::with_template("{prefix:>12} pool {pos}/{len} tasks {wide_bar} {elapsed}")
+    let bar = progress.add(
+        ProgressBar::new(tasks as u64).with_style(
+            ProgressStyle::with_template(
+                "{prefix:>12} pool {pos}/{len} tasks {wide_bar} {elapsed}",
+            )
             .expect("valid template"),
-    ));
+        ),
+    );
     bar.set_prefix(spec.name.clone());
     TaskPool::generate_to_file(spec, &pool_config, &path, || bar.inc(1))?;
     bar.finish_and_clear();
@@ -142,13 +178,15 @@ pub fn train_in_context(
     progress: &MultiProgress,
 ) -> Result<TrainedModel> {
     let device = backend.autodiff_device();
-    let bar = progress.add(ProgressBar::new(config.steps).with_style(
-        ProgressStyle::with_template(
-            "{prefix:>12} [{bar:30}] {pos}/{len} {msg} ({per_sec}, eta {eta})",
-        )
-        .expect("valid template")
-        .progress_chars("=> "),
-    ));
+    let bar = progress.add(
+        ProgressBar::new(config.steps).with_style(
+            ProgressStyle::with_template(
+                "{prefix:>12} [{bar:30}] {pos}/{len} {msg} ({per_sec}, eta {eta})",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        ),
+    );
     bar.set_prefix(format!("{}-{}", spec.name, config.method.name()));
     let mut last_validation = String::new();
     let options = RunOptions {
@@ -156,32 +194,117 @@ pub fn train_in_context(
         resume,
         stop_after: None,
     };
-    let outcome = lilad_trainer::run(config, pool, spec.beta, device, &options, &mut |event| {
-        match event {
-            Event::Started { first_step, .. } => bar.set_position(first_step),
-            Event::Step(record) => {
-                if let Some(v) = &record.validation {
-                    last_validation = match v.violation_rate {
-                        Some(rate) => format!(" | val {:.4} viol {:.1}%", v.data_loss, 100.0 * rate),
-                        None => format!(" | val {:.4}", v.data_loss),
-                    };
+    let outcome =
+        lilad_trainer::run(
+            config,
+            pool,
+            spec.beta,
+            device,
+            &options,
+            &mut |event| match event {
+                Event::Started { first_step, .. } => bar.set_position(first_step),
+                Event::Step(record) => {
+                    if let Some(v) = &record.validation {
+                        last_validation = match v.violation_rate {
+                            Some(rate) => {
+                                format!(" | val {:.4} viol {:.1}%", v.data_loss, 100.0 * rate)
+                            }
+                            None => format!(" | val {:.4}", v.data_loss),
+                        };
+                    }
+                    let violation = record
+                        .step
+                        .violation
+                        .map_or(String::new(), |v| format!(" V-viol {v:.2e}"));
+                    bar.set_message(format!(
+                        "{} loss {:.4} data {:.4}{violation}{last_validation}",
+                        record.step.phase.name(),
+                        record.step.loss,
+                        record.step.data_loss,
+                    ));
+                    bar.set_position(record.step.step + 1);
                 }
-                let violation = record
-                    .step
-                    .violation
-                    .map_or(String::new(), |v| format!(" V-viol {v:.2e}"));
-                bar.set_message(format!(
-                    "{} loss {:.4} data {:.4}{violation}{last_validation}",
-                    record.step.phase.name(),
-                    record.step.loss,
-                    record.step.data_loss,
-                ));
-                bar.set_position(record.step.step + 1);
-            }
-            Event::Checkpoint(_) => {}
-        }
-    })
-    .with_context(|| format!("training {} on {} in {}", config.method.name(), spec.name, dir.display()))?;
+                Event::Checkpoint(_) => {}
+            },
+        )
+        .with_context(|| {
+            format!(
+                "training {} on {} in {}",
+                config.method.name(),
+                spec.name,
+                dir.display()
+            )
+        })?;
     bar.finish_and_clear();
     Ok(outcome.model)
+}
+
+/// `train --method maml|cvar`: the pool and split of the profile's in-context runs, the
+/// baseline's own configuration (`--config` as JSON is not offered; the profile decides).
+fn run_baseline(args: &Args, spec: &SystemSpec) -> Result<()> {
+    anyhow::ensure!(
+        args.config.is_none() && !args.resume,
+        "--config and --resume apply to icl and lilad; MAML and CVaR runs take seconds and restart"
+    );
+    let in_context = TrainConfig::profile(args.profile, Method::Lilad, &spec.name, spec.dim());
+    let train_tasks: Vec<usize> =
+        (0..in_context.pool_tasks - in_context.validation_tasks).collect();
+    let name = if args.method == TrainMethod::Maml {
+        "maml"
+    } else {
+        "cvar"
+    };
+    if args.print_config {
+        let json = if name == "maml" {
+            serde_json::to_string_pretty(&crate::baselines::maml_config(
+                args.profile,
+                None,
+                train_tasks.len(),
+            ))?
+        } else {
+            serde_json::to_string_pretty(&crate::baselines::cvar_config(
+                args.profile,
+                None,
+                train_tasks.len(),
+            ))?
+        };
+        println!("{json}");
+        return Ok(());
+    }
+    let out = args.out.clone().unwrap_or_else(|| {
+        workspace_root()
+            .join("results")
+            .join(args.profile.name())
+            .join("train")
+            .join(format!("{}-{name}", spec.name))
+    });
+    let progress = MultiProgress::new();
+    let pool = pool_for(spec, &in_context, &pools_dir(), &progress)?;
+    let run = crate::baselines::BaselineRun {
+        spec,
+        pool: &pool,
+        train_tasks: &train_tasks,
+        dir: out.clone(),
+        backend: args.backend,
+        progress: &progress,
+    };
+    let start = Instant::now();
+    if name == "maml" {
+        crate::baselines::maml(
+            &run,
+            &crate::baselines::maml_config(args.profile, None, train_tasks.len()),
+        )?;
+    } else {
+        crate::baselines::cvar(
+            &run,
+            &crate::baselines::cvar_config(args.profile, None, train_tasks.len()),
+        )?;
+    }
+    eprintln!(
+        "trained {name} on {} in {:.1} s: {}",
+        spec.name,
+        start.elapsed().as_secs_f64(),
+        out.display()
+    );
+    Ok(())
 }

@@ -10,7 +10,9 @@
 //! the system's own coordinates. A context longer than the model's `max_context` is cut to its
 //! first `max_context` pairs (pairs are shuffled, so any prefix is a fair sample).
 
-use lilad_dataset::{AdaptedDynamics, ContextPairs, DynamicsMethod, EvaluationError, MethodRollout};
+use lilad_dataset::{
+    AdaptedDynamics, ContextPairs, DynamicsMethod, EvaluationError, MethodRollout,
+};
 use lilad_icl_transformer::ContextCache;
 use lilad_tensor::{tensor_from_f32, tensor_to_vec};
 use lilad_trainer::TrainedModel;
@@ -40,7 +42,10 @@ impl<'m> InContextMethod<'m> {
     }
 
     /// The context scaled and cut to the model's size.
-    fn scaled_context(&self, context: ContextPairs<'_>) -> Result<(Vec<f32>, Vec<f32>), EvaluationError> {
+    fn scaled_context(
+        &self,
+        context: ContextPairs<'_>,
+    ) -> Result<(Vec<f32>, Vec<f32>), EvaluationError> {
         let d = self.model.dim();
         if context.dim != d {
             return Err(self.error(format!(
@@ -55,7 +60,12 @@ impl<'m> InContextMethod<'m> {
                 context.y.len()
             )));
         }
-        if let Some(bad) = context.x.iter().chain(context.y).position(|v| !v.is_finite()) {
+        if let Some(bad) = context
+            .x
+            .iter()
+            .chain(context.y)
+            .position(|v| !v.is_finite())
+        {
             return Err(self.error(format!("context value {bad} is not finite")));
         }
         let pairs = context.len().min(self.model.dynamics.config().max_context);

@@ -129,7 +129,8 @@ impl Trainer<'_> {
     /// written by a run of the same configuration.
     pub fn load_checkpoint(&mut self, checkpoint: &Path) -> Result<(), TrainError> {
         let state_path = checkpoint.join(STATE_FILE);
-        let json = fs::read_to_string(&state_path).map_err(TrainError::io("reading", &state_path))?;
+        let json =
+            fs::read_to_string(&state_path).map_err(TrainError::io("reading", &state_path))?;
         let state: CheckpointState =
             serde_json::from_str(&json).map_err(|err| TrainError::Checkpoint {
                 path: checkpoint.to_owned(),
@@ -149,13 +150,13 @@ impl Trainer<'_> {
         let record = OptimizerRecord::load(&path).map_err(record_error(&path))?;
         self.dynamics_optim = self.dynamics_optim.clone().load_record(record);
         if self.lyapunov.is_some() {
-            self.lyapunov = Some(LyapunovModel::load(
-                checkpoint.join(LYAPUNOV_DIR),
-                &device,
-            )?);
+            self.lyapunov = Some(LyapunovModel::load(checkpoint.join(LYAPUNOV_DIR), &device)?);
             let path = checkpoint.join(OPTIM_LYAPUNOV);
             let record = OptimizerRecord::load(&path).map_err(record_error(&path))?;
-            let optim = self.lyapunov_optim.take().expect("LILAD has two optimisers");
+            let optim = self
+                .lyapunov_optim
+                .take()
+                .expect("LILAD has two optimisers");
             self.lyapunov_optim = Some(optim.load_record(record));
         }
         self.step = state.step;

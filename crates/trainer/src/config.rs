@@ -195,7 +195,7 @@ impl TrainConfig {
         let base = TrainConfig {
             method,
             seed: 7,
-            steps: 1500,
+            steps: 4000,
             batch_tasks: 16,
             data_loss: DataLoss::Norm,
             lambda: 1.0,
@@ -226,8 +226,8 @@ impl TrainConfig {
             pairs_per_task: 2000,
             validation_tasks: 10,
             validation_batches: 4,
-            validate_every: 250,
-            checkpoint_every: 500,
+            validate_every: 500,
+            checkpoint_every: 1000,
             scale_states: true,
         };
         match profile {

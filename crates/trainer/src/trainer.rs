@@ -227,7 +227,10 @@ impl<'p> Trainer<'p> {
             let data_value = scalar(&data);
             self.check_finite(k, "Lyapunov violation", loss_value)?;
             let grads = GradientsParams::from_grads(violation.backward(), lyapunov);
-            let optim = self.lyapunov_optim.as_mut().expect("LILAD has two optimisers");
+            let optim = self
+                .lyapunov_optim
+                .as_mut()
+                .expect("LILAD has two optimisers");
             let stepped = optim.step(lr_lyapunov.unwrap(), lyapunov.clone(), grads);
             self.lyapunov = Some(stepped);
             StepMetrics {
@@ -331,4 +334,3 @@ impl<'p> Trainer<'p> {
 fn scalar(tensor: &Tensor<1>) -> f32 {
     tensor_to_vec(tensor.clone())[0]
 }
-

@@ -113,15 +113,27 @@ fn the_frozen_model_is_bit_identical_across_its_partners_phase() {
         match metrics.phase {
             Phase::Dynamics => {
                 phases_seen[0] = true;
-                assert!(lyapunov_before == lyapunov_after, "V changed in G's step {k}");
-                assert!(dynamics_before != dynamics_after, "G did not move at step {k}");
+                assert!(
+                    lyapunov_before == lyapunov_after,
+                    "V changed in G's step {k}"
+                );
+                assert!(
+                    dynamics_before != dynamics_after,
+                    "G did not move at step {k}"
+                );
             }
             Phase::Lyapunov => {
-                assert!(dynamics_before == dynamics_after, "G changed in V's step {k}");
+                assert!(
+                    dynamics_before == dynamics_after,
+                    "G changed in V's step {k}"
+                );
                 // With no violation in the batch V has no gradient and rightly stays put.
                 if metrics.violation.unwrap() > 0.0 {
                     phases_seen[1] = true;
-                    assert!(lyapunov_before != lyapunov_after, "V did not move at step {k}");
+                    assert!(
+                        lyapunov_before != lyapunov_after,
+                        "V did not move at step {k}"
+                    );
                 }
             }
         }
@@ -156,25 +168,53 @@ fn a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one() {
     let root = tempfile::tempdir().unwrap();
     let (whole, split) = (root.path().join("whole"), root.path().join("split"));
 
-    let reference = run(&config, &pool, beta, device(), &options(&whole, false, None), &mut |_| {})
-        .unwrap()
-        .model;
+    let reference = run(
+        &config,
+        &pool,
+        beta,
+        device(),
+        &options(&whole, false, None),
+        &mut |_| {},
+    )
+    .unwrap()
+    .model;
 
     // Killed after 8 steps: the checkpoint of step 5 survives, steps 5..8 are redone.
-    let err = run(&config, &pool, beta, device(), &options(&split, false, Some(8)), &mut |_| {})
-        .unwrap_err();
+    let err = run(
+        &config,
+        &pool,
+        beta,
+        device(),
+        &options(&split, false, Some(8)),
+        &mut |_| {},
+    )
+    .unwrap_err();
     assert!(matches!(err, TrainError::Checkpoint { .. }), "{err}");
     // Without --resume an unfinished run is not silently restarted.
-    let err = run(&config, &pool, beta, device(), &options(&split, false, None), &mut |_| {})
-        .unwrap_err();
+    let err = run(
+        &config,
+        &pool,
+        beta,
+        device(),
+        &options(&split, false, None),
+        &mut |_| {},
+    )
+    .unwrap_err();
     assert!(err.to_string().contains("--resume"), "{err}");
 
     let mut first = None;
-    let resumed = run(&config, &pool, beta, device(), &options(&split, true, None), &mut |e| {
-        if let Event::Started { first_step, .. } = e {
-            first = Some(first_step);
-        }
-    })
+    let resumed = run(
+        &config,
+        &pool,
+        beta,
+        device(),
+        &options(&split, true, None),
+        &mut |e| {
+            if let Event::Started { first_step, .. } = e {
+                first = Some(first_step);
+            }
+        },
+    )
     .unwrap()
     .model;
     assert_eq!(first, Some(5));
@@ -184,14 +224,34 @@ fn a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one() {
             == parameters(resumed.lyapunov.as_ref().unwrap())
     );
     // The metrics hold each step once, in order, as for the uninterrupted run.
-    let steps: Vec<u64> = read_metrics(&split).unwrap().iter().map(|r| r.step.step).collect();
+    let steps: Vec<u64> = read_metrics(&split)
+        .unwrap()
+        .iter()
+        .map(|r| r.step.step)
+        .collect();
     assert_eq!(steps, (0..14).collect::<Vec<_>>());
-    let whole_losses: Vec<f32> = read_metrics(&whole).unwrap().iter().map(|r| r.step.loss).collect();
-    let split_losses: Vec<f32> = read_metrics(&split).unwrap().iter().map(|r| r.step.loss).collect();
+    let whole_losses: Vec<f32> = read_metrics(&whole)
+        .unwrap()
+        .iter()
+        .map(|r| r.step.loss)
+        .collect();
+    let split_losses: Vec<f32> = read_metrics(&split)
+        .unwrap()
+        .iter()
+        .map(|r| r.step.loss)
+        .collect();
     assert_eq!(whole_losses, split_losses);
 
     // A finished run is not trained again.
-    let again = run(&config, &pool, beta, device(), &options(&split, true, None), &mut |_| {}).unwrap();
+    let again = run(
+        &config,
+        &pool,
+        beta,
+        device(),
+        &options(&split, true, None),
+        &mut |_| {},
+    )
+    .unwrap();
     assert!(again.already_done);
 }
 
@@ -209,9 +269,16 @@ fn a_half_written_checkpoint_is_never_picked_up() {
     // A crash while writing the next one leaves a staging directory and a temporary LATEST.
     let checkpoints = dir.join(lilad_trainer::CHECKPOINTS_DIR);
     std::fs::create_dir_all(checkpoints.join(".tmp-step-00000004/dynamics")).unwrap();
-    std::fs::write(checkpoints.join(".tmp-step-00000004/dynamics/model.bpk"), b"trunc").unwrap();
+    std::fs::write(
+        checkpoints.join(".tmp-step-00000004/dynamics/model.bpk"),
+        b"trunc",
+    )
+    .unwrap();
     std::fs::write(checkpoints.join("LATEST.tmp"), b"step-000").unwrap();
-    assert_eq!(Trainer::latest_checkpoint(dir).as_deref(), Some(good.as_path()));
+    assert_eq!(
+        Trainer::latest_checkpoint(dir).as_deref(),
+        Some(good.as_path())
+    );
 
     let mut restored = Trainer::new(config, &pool, beta, device()).unwrap();
     restored.load_checkpoint(&good).unwrap();
@@ -229,8 +296,15 @@ fn a_diverging_run_names_the_step_and_keeps_the_last_checkpoint() {
     config.dynamics.final_fraction = 1.0;
     config.dynamics.learning_rate = 1e30;
     let root = tempfile::tempdir().unwrap();
-    let err = run(&config, &pool, beta, device(), &options(root.path(), false, None), &mut |_| {})
-        .unwrap_err();
+    let err = run(
+        &config,
+        &pool,
+        beta,
+        device(),
+        &options(root.path(), false, None),
+        &mut |_| {},
+    )
+    .unwrap_err();
     let TrainError::NonFinite {
         step, checkpoint, ..
     } = &err
@@ -240,8 +314,14 @@ fn a_diverging_run_names_the_step_and_keeps_the_last_checkpoint() {
     let checkpoint = checkpoint.clone().expect("a checkpoint was written before");
     let message = err.to_string();
     assert!(message.contains(&format!("step {step}")), "{message}");
-    assert!(message.contains(&checkpoint.display().to_string()), "{message}");
-    assert_eq!(Trainer::latest_checkpoint(root.path()), Some(checkpoint.clone()));
+    assert!(
+        message.contains(&checkpoint.display().to_string()),
+        "{message}"
+    );
+    assert_eq!(
+        Trainer::latest_checkpoint(root.path()),
+        Some(checkpoint.clone())
+    );
     let mut restored = Trainer::new(config, &pool, beta, device()).unwrap();
     restored.load_checkpoint(&checkpoint).unwrap();
     assert_eq!(restored.step_index(), *step);
@@ -254,9 +334,14 @@ fn every_profile_is_valid_for_every_builtin_system() {
         for profile in [Profile::Smoke, Profile::Quick, Profile::Paper] {
             for method in [Method::Icl, Method::Lilad] {
                 let config = TrainConfig::profile(profile, method, name, spec.dim());
-                config.validate().unwrap_or_else(|e| panic!("{name} {profile:?}: {e}"));
+                config
+                    .validate()
+                    .unwrap_or_else(|e| panic!("{name} {profile:?}: {e}"));
                 // A profile round-trips through its TOML.
-                assert_eq!(toml::from_str::<TrainConfig>(&config.to_toml()).unwrap(), config);
+                assert_eq!(
+                    toml::from_str::<TrainConfig>(&config.to_toml()).unwrap(),
+                    config
+                );
             }
         }
     }
@@ -268,20 +353,31 @@ fn config_errors_name_the_file_and_the_field() {
     let path = dir.path().join("train.toml");
     let config = TrainConfig::profile(Profile::Quick, Method::Lilad, "sp", 2);
 
-    let text = config.to_toml().replace("switch_every = 10", "switch_evry = 10");
+    let text = config
+        .to_toml()
+        .replace("switch_every = 10", "switch_evry = 10");
     std::fs::write(&path, text).unwrap();
     let message = TrainConfig::from_toml_file(&path).unwrap_err().to_string();
-    assert!(message.contains("train.toml") && message.contains("switch_evry"), "{message}");
+    assert!(
+        message.contains("train.toml") && message.contains("switch_evry"),
+        "{message}"
+    );
 
     let text = config.to_toml().replace("lambda = 1.0", "lambda = -2.0");
     std::fs::write(&path, text).unwrap();
     let message = TrainConfig::from_toml_file(&path).unwrap_err().to_string();
-    assert!(message.contains("train.toml") && message.contains("`lambda`"), "{message}");
+    assert!(
+        message.contains("train.toml") && message.contains("`lambda`"),
+        "{message}"
+    );
 
     let mut bad = config.clone();
     bad.model.n_head = 3;
     let message = bad.validate().unwrap_err().to_string();
-    assert!(message.contains("`model`") && message.contains("n_head"), "{message}");
+    assert!(
+        message.contains("`model`") && message.contains("n_head"),
+        "{message}"
+    );
 
     let mut bad = config;
     bad.model.context = bad.pairs_per_task;

@@ -1,0 +1,147 @@
+//! The MAML, CVaR and stable-linear baselines as the table trains and evaluates them.
+//!
+//! MAML and CVaR train on the same pool and the same training split as ICL and LILAD, and are
+//! cached like them: `<root>/models/<system>-<method>-<hash>/` holds the saved model, written
+//! atomically.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+use lilad_baselines::{
+    CvarConfig, CvarModel, MamlConfig, MamlModel, StableLinearConfig, StableLinearMethod,
+    train_cvar, train_maml,
+};
+use lilad_dataset::{DynamicsMethod, TaskPool};
+use lilad_systems::SystemSpec;
+use lilad_tensor::BackendKind;
+use lilad_trainer::Profile;
+
+/// The configuration of MAML under a profile (batches of at most `train_tasks` tasks).
+pub fn maml_config(profile: Profile, seed: Option<u64>, train_tasks: usize) -> MamlConfig {
+    let base = MamlConfig::default();
+    let steps = match profile {
+        Profile::Smoke => 20,
+        Profile::Quick => base.steps,
+        Profile::Paper => 20_000,
+    };
+    MamlConfig {
+        steps,
+        tasks_per_batch: base.tasks_per_batch.min(train_tasks),
+        seed: seed.unwrap_or(base.seed),
+        ..base
+    }
+}
+
+/// The configuration of CVaR under a profile (batches of at most `train_tasks` tasks).
+pub fn cvar_config(profile: Profile, seed: Option<u64>, train_tasks: usize) -> CvarConfig {
+    let base = CvarConfig::default();
+    let steps = match profile {
+        Profile::Smoke => 20,
+        Profile::Quick => base.steps,
+        Profile::Paper => 20_000,
+    };
+    CvarConfig {
+        steps,
+        tasks_per_batch: base.tasks_per_batch.min(train_tasks),
+        seed: seed.unwrap_or(base.seed),
+        ..base
+    }
+}
+
+/// Where a trained baseline goes and what it trains on.
+pub struct BaselineRun<'a> {
+    /// The system.
+    pub spec: &'a SystemSpec,
+    /// The training pool.
+    pub pool: &'a TaskPool,
+    /// Training tasks (the validation tasks of the in-context runs are left out).
+    pub train_tasks: &'a [usize],
+    /// Model directory (cached: a finished model is loaded, not retrained).
+    pub dir: PathBuf,
+    /// Backend.
+    pub backend: BackendKind,
+    /// Progress display.
+    pub progress: &'a MultiProgress,
+}
+
+fn bar(run: &BaselineRun<'_>, name: &str, steps: usize) -> ProgressBar {
+    let bar = run.progress.add(
+        ProgressBar::new(steps as u64).with_style(
+            ProgressStyle::with_template(
+                "{prefix:>12} [{bar:30}] {pos}/{len} {msg} ({per_sec}, eta {eta})",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        ),
+    );
+    bar.set_prefix(format!("{}-{name}", run.spec.name));
+    bar
+}
+
+/// Saves into a staging directory, then renames it into place.
+fn save_atomically(dir: &Path, save: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    let staged = dir.with_extension("tmp");
+    let _ = std::fs::remove_dir_all(&staged);
+    save(&staged)?;
+    if dir.exists() {
+        std::fs::remove_dir_all(dir).with_context(|| format!("replacing {}", dir.display()))?;
+    }
+    std::fs::rename(&staged, dir).with_context(|| format!("writing {}", dir.display()))
+}
+
+/// Trains MAML (or loads it when `run.dir` holds a finished model).
+pub fn maml(run: &BaselineRun<'_>, config: &MamlConfig) -> Result<MamlModel> {
+    let device = run.backend.autodiff_device();
+    if run.dir.join(lilad_baselines::CONFIG_FILE).is_file() {
+        return Ok(MamlModel::load(&run.dir, &run.backend.device())?);
+    }
+    let bar = bar(run, "maml", config.steps);
+    let model = train_maml(run.pool, run.train_tasks, config, &device, |p| {
+        bar.set_position(p.step as u64 + 1);
+        bar.set_message(format!(
+            "support {:.4} query {:.4}",
+            p.support_loss, p.query_loss
+        ));
+    })
+    .with_context(|| format!("training MAML on {}", run.spec.name))?;
+    bar.finish_and_clear();
+    save_atomically(&run.dir, |dir| Ok(model.save(dir)?))?;
+    Ok(MamlModel::load(&run.dir, &run.backend.device())?)
+}
+
+/// Trains CVaR (or loads it when `run.dir` holds a finished model).
+pub fn cvar(run: &BaselineRun<'_>, config: &CvarConfig) -> Result<CvarModel> {
+    let device = run.backend.autodiff_device();
+    if run.dir.join(lilad_baselines::CONFIG_FILE).is_file() {
+        return Ok(CvarModel::load(&run.dir, &run.backend.device())?);
+    }
+    let bar = bar(run, "cvar", config.steps);
+    let model = train_cvar(run.pool, run.train_tasks, config, &device, |p| {
+        bar.set_position(p.step as u64 + 1);
+        bar.set_message(format!(
+            "objective {:.4} mean {:.4} tau {:.3}/{:.3}",
+            p.objective, p.mean_loss, p.tau_sample, p.tau_task
+        ));
+    })
+    .with_context(|| format!("training CVaR on {}", run.spec.name))?;
+    bar.finish_and_clear();
+    save_atomically(&run.dir, |dir| Ok(model.save(dir)?))?;
+    Ok(CvarModel::load(&run.dir, &run.backend.device())?)
+}
+
+/// The stable-linear baseline: nothing to train, fitted on each test-time context.
+///
+/// The table stops the solver at a relative duality gap of `1e-6` (the objective is within a
+/// millionth of the constrained optimum) or 5000 iterations: with fewer context pairs than
+/// dimensions (the PDE's 100) the least-squares problem is rank deficient and the default
+/// `1e-10` takes minutes per fit. Each rollout's details say whether the gap was met.
+pub fn stable_linear() -> Box<dyn DynamicsMethod> {
+    Box::new(StableLinearMethod {
+        config: StableLinearConfig {
+            tolerance: 1e-6,
+            max_iterations: 5000,
+            ..StableLinearConfig::default()
+        },
+    })
+}
