@@ -53,7 +53,10 @@ impl<'m> InContextMethod<'m> {
                 context.dim
             )));
         }
-        if context.x.len() != context.y.len() || context.x.len() % d != 0 || context.is_empty() {
+        if context.x.len() != context.y.len()
+            || !context.x.len().is_multiple_of(d)
+            || context.is_empty()
+        {
             return Err(self.error(format!(
                 "a context needs as many next states as states, a whole number of {d}-vectors, at least one pair (got {} and {} values)",
                 context.x.len(),

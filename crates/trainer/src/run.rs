@@ -171,7 +171,7 @@ pub fn run(
         ran += 1;
         let done = trainer.step_index();
         let elapsed = started.elapsed().as_secs_f64();
-        let validation = if done % config.validate_every == 0 || trainer.is_done() {
+        let validation = if done.is_multiple_of(config.validate_every) || trainer.is_done() {
             Some(trainer.validate()?)
         } else {
             None
@@ -184,7 +184,7 @@ pub fn run(
         let line = serde_json::to_string(&record).expect("always serialises");
         writeln!(metrics, "{line}").map_err(TrainError::io("writing", &metrics_path))?;
         observer(Event::Step(&record));
-        if done % config.checkpoint_every == 0 || trainer.is_done() {
+        if done.is_multiple_of(config.checkpoint_every) || trainer.is_done() {
             metrics
                 .flush()
                 .map_err(TrainError::io("writing", &metrics_path))?;

@@ -82,7 +82,7 @@ pub struct Trainer<'p> {
 }
 
 /// Validation prompts come from their own stream, so they never coincide with training batches.
-const VALIDATION_SEED_OFFSET: u64 = 0x5eed_0f_7a11;
+const VALIDATION_SEED_OFFSET: u64 = 0x005e_ed0f_7a11;
 
 impl<'p> Trainer<'p> {
     /// A fresh run: models initialised from `config.seed` on `device` (an autodiff device).
@@ -124,7 +124,9 @@ impl<'p> Trainer<'p> {
         };
         let optimiser = |clip: f64| {
             AdamConfig::new()
-                .with_grad_clipping((clip > 0.0).then(|| GradientClippingConfig::Norm(clip as f32)))
+                .with_grad_clipping(
+                    (clip > 0.0).then_some(GradientClippingConfig::Norm(clip as f32)),
+                )
                 .init()
         };
         let scale = if config.scale_states {
@@ -317,7 +319,11 @@ impl<'p> Trainer<'p> {
                 violations += state
                     .iter()
                     .zip(&next)
-                    .filter(|&(&v, &n)| !(n < (self.beta * v as f64) as f32))
+                    .filter(|&(&v, &n)| {
+                        // A NaN counts as a violation.
+                        let target = (self.beta * v as f64) as f32;
+                        n.partial_cmp(&target) != Some(std::cmp::Ordering::Less)
+                    })
                     .count();
             }
         }

@@ -72,7 +72,7 @@ fn a_few_hundred_lilad_steps_lower_the_validation_loss_and_the_violation_rate() 
     let mut last_loss = initial_loss;
     while !trainer.is_done() {
         trainer.train_step().unwrap();
-        if trainer.step_index() % 20 == 0 {
+        if trainer.step_index().is_multiple_of(20) {
             let v = trainer.validate().unwrap();
             rates.push(v.violation_rate.unwrap());
             last_loss = v.data_loss;
