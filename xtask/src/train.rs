@@ -39,6 +39,9 @@ pub struct Args {
     /// Continue the run in --out from its latest checkpoint.
     #[arg(long)]
     resume: bool,
+    /// Where generated pools are cached (default: results/pools).
+    #[arg(long)]
+    pools: Option<PathBuf>,
 }
 
 /// The methods `train` runs.
@@ -83,7 +86,12 @@ pub fn run(args: Args) -> Result<()> {
             .join(format!("{}-{}", spec.name, method.name()))
     });
     let progress = MultiProgress::new();
-    let pool = pool_for(&spec, &config, &pools_dir(), &progress)?;
+    let pool = pool_for(
+        &spec,
+        &config,
+        &args.pools.clone().unwrap_or_else(pools_dir),
+        &progress,
+    )?;
     let start = Instant::now();
     let model = train_in_context(
         &spec,
@@ -279,7 +287,12 @@ fn run_baseline(args: &Args, spec: &SystemSpec) -> Result<()> {
             .join(format!("{}-{name}", spec.name))
     });
     let progress = MultiProgress::new();
-    let pool = pool_for(spec, &in_context, &pools_dir(), &progress)?;
+    let pool = pool_for(
+        spec,
+        &in_context,
+        &args.pools.clone().unwrap_or_else(pools_dir),
+        &progress,
+    )?;
     let run = crate::baselines::BaselineRun {
         spec,
         pool: &pool,

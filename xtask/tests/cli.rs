@@ -214,3 +214,151 @@ fn fit_stable_linear_reads_a_csv_and_prints_json() {
         stderr(&out)
     );
 }
+
+#[test]
+fn a_trained_model_predicts_from_a_users_pairs_and_rejects_a_wrong_dimension() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("sp-lilad");
+    let pools = dir.path().join("pools");
+    let out = xtask(&[
+        "train",
+        "--system",
+        "sp",
+        "--method",
+        "lilad",
+        "--profile",
+        "smoke",
+        "--out",
+        run.to_str().unwrap(),
+        "--pools",
+        pools.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let model = run.join("model");
+    assert!(model.join("trained.json").is_file());
+    let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    assert_eq!(metrics.lines().count(), 20);
+
+    // A context from the true pendulum: x then f(x), via `simulate`.
+    let sim = xtask(&[
+        "simulate", "--system", "sp", "--x0", "0.6,0", "--steps", "12", "--format", "json",
+    ]);
+    let json: serde_json::Value = serde_json::from_slice(&sim.stdout).unwrap();
+    let states = json["states"].as_array().unwrap();
+    let mut csv = String::from("theta,theta_dot,next_theta,next_theta_dot\n");
+    for pair in states.windows(2) {
+        let (x, y) = (pair[0].as_array().unwrap(), pair[1].as_array().unwrap());
+        csv.push_str(&format!("{},{},{},{}\n", x[0], x[1], y[0], y[1]));
+    }
+    let context = dir.path().join("context.csv");
+    std::fs::write(&context, csv).unwrap();
+
+    let out = xtask(&[
+        "predict",
+        "--model",
+        model.to_str().unwrap(),
+        "--context",
+        context.to_str().unwrap(),
+        "--x0",
+        "0.5,-0.2",
+        "--steps",
+        "30",
+        "--format",
+        "json",
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let prediction: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(prediction["method"], "lilad");
+    assert_eq!(prediction["states"].as_array().unwrap().len(), 31);
+    assert_eq!(prediction["gamma"].as_array().unwrap().len(), 30);
+    assert_eq!(prediction["certificate"]["decrease_holds"], true);
+    // V decreases by beta at every step of the certified rollout.
+    let v: Vec<f64> = prediction["lyapunov"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    assert!(v.windows(2).all(|w| w[1] <= 0.995 * w[0] + 1e-9), "{v:?}");
+
+    // A three-dimensional context for a two-dimensional model.
+    let wrong = dir.path().join("wrong.csv");
+    std::fs::write(&wrong, "1,2,3,4,5,6\n0.1,0.2,0.3,0.4,0.5,0.6\n").unwrap();
+    let out = xtask(&[
+        "predict",
+        "--model",
+        model.to_str().unwrap(),
+        "--context",
+        wrong.to_str().unwrap(),
+        "--x0",
+        "0.5,-0.2",
+        "--steps",
+        "3",
+    ]);
+    assert!(!out.status.success());
+    let message = stderr(&out);
+    assert!(
+        message.contains("wrong.csv")
+            && message.contains("3-dimensional")
+            && message.contains("takes 2"),
+        "{message}"
+    );
+    assert!(!message.contains("panicked"), "{message}");
+
+    // Non-finite values in the context are named by row and column.
+    std::fs::write(&wrong, "0.1,0.2,0.3,NaN\n").unwrap();
+    let out = xtask(&[
+        "predict",
+        "--model",
+        model.to_str().unwrap(),
+        "--context",
+        wrong.to_str().unwrap(),
+        "--x0",
+        "0.5,-0.2",
+        "--steps",
+        "3",
+    ]);
+    let message = stderr(&out);
+    assert!(
+        !out.status.success() && message.contains("row 1, column 4"),
+        "{message}"
+    );
+}
+
+#[test]
+fn train_rejects_a_config_file_with_a_misspelt_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = xtask(&[
+        "train",
+        "--system",
+        "sp",
+        "--method",
+        "icl",
+        "--profile",
+        "smoke",
+        "--print-config",
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = String::from_utf8(out.stdout)
+        .unwrap()
+        .replace("batch_tasks", "batch_task");
+    let config = dir.path().join("bad.toml");
+    std::fs::write(&config, text).unwrap();
+    let out = xtask(&[
+        "train",
+        "--system",
+        "sp",
+        "--method",
+        "icl",
+        "--config",
+        config.to_str().unwrap(),
+        "--out",
+        dir.path().join("run").to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    let message = stderr(&out);
+    assert!(
+        message.contains("bad.toml") && message.contains("batch_task"),
+        "{message}"
+    );
+}

@@ -31,14 +31,20 @@ pub struct Certificate {
     pub min_gamma: f64,
     /// Median `gamma`.
     pub median_gamma: f64,
-    /// Largest observed `V(x_{k+1}) / V(x_k)` (0 / 0 counts as 0).
+    /// Largest observed `V(x_{k+1}) / V(x_k)` over resolved steps (0 / 0 counts as 0).
     pub max_ratio: f64,
     /// `beta`.
     pub beta: f64,
-    /// Whether `V(x_{k+1}) <= beta V(x_k)` held at every step.
+    /// Whether `V(x_{k+1}) <= beta V(x_k) + resolution` held at every step where `V` is
+    /// resolved (at least one of the two values above `resolution`).
     pub decrease_holds: bool,
     /// Whether `|x_k|^2 <= beta^k V(x_0) / eps` held at every step.
     pub exponential_bound_holds: bool,
+    /// The absolute `f32` resolution of `V` (see [`CertifiedModel::resolution`]).
+    pub resolution: f64,
+    /// Steps where both `V(x_k)` and `V(x_{k+1})` are below `resolution`: the state is in
+    /// the sublevel set `{V <= resolution}`, where `f32` cannot resolve a decrease.
+    pub unresolved_steps: usize,
 }
 
 impl Certificate {
@@ -175,8 +181,17 @@ impl CertifiedModel<'_> {
         let steps = gamma.len();
         let mut max_ratio: f64 = 0.0;
         let mut decrease_holds = true;
+        let resolution = self.resolution();
+        let mut unresolved_steps = 0;
         for k in 0..steps {
             let (now, next) = (lyapunov[k] as f64, lyapunov[k + 1] as f64);
+            if now <= resolution && next <= resolution {
+                // Both values are below what f32 resolves of V: the states lie in the
+                // sublevel set {V <= resolution}, a ratio of rounding errors says nothing.
+                unresolved_steps += 1;
+                decrease_holds &= next.is_finite();
+                continue;
+            }
             let ratio = if now > 0.0 {
                 next / now
             } else if next == 0.0 {
@@ -185,7 +200,7 @@ impl CertifiedModel<'_> {
                 f64::INFINITY
             };
             max_ratio = max_ratio.max(ratio);
-            decrease_holds &= next <= self.beta * now && next.is_finite();
+            decrease_holds &= next <= self.beta * now + resolution && next.is_finite();
         }
         let v0 = lyapunov[0] as f64;
         let exponential_bound_holds = states.chunks(d).enumerate().all(|(k, x)| {
@@ -208,6 +223,15 @@ impl CertifiedModel<'_> {
             beta: self.beta,
             decrease_holds,
             exponential_bound_holds,
+            resolution,
+            unresolved_steps,
         }
+    }
+
+    /// The absolute resolution of `V` in `f32`: the warp subtracts `c tanh(Vraw(0))` from
+    /// `c tanh(Vraw(x))`, two numbers up to `c` in size, so `V` carries an absolute rounding
+    /// error of a few `c * 2^-23`. `8 c eps_f32` bounds it with room for the sums after.
+    pub fn resolution(&self) -> f64 {
+        8.0 * self.lyapunov.warp().c * f64::from(f32::EPSILON)
     }
 }
