@@ -229,10 +229,7 @@ pub fn run(args: Args) -> Result<()> {
             let dir = root
                 .join("models")
                 .join(format!("{}-{name}-{hash}", spec.name));
-            if args.force && dir.exists() {
-                std::fs::remove_dir_all(&dir)
-                    .with_context(|| format!("removing {} (--force)", dir.display()))?;
-            }
+            forget_if_forced(&dir, args.force)?;
             let t = Instant::now();
             train_in_context(spec, config, &pool, args.backend, &dir, true, &progress)?;
             stage(&format!("train {name}"), t);
@@ -277,10 +274,7 @@ pub fn run(args: Args) -> Result<()> {
                     let dir = root
                         .join("models")
                         .join(format!("{}-{name}-{hash}", spec.name));
-                    if args.force && dir.exists() {
-                        std::fs::remove_dir_all(&dir)
-                            .with_context(|| format!("removing {} (--force)", dir.display()))?;
-                    }
+                    forget_if_forced(&dir, args.force)?;
                     let run = crate::baselines::BaselineRun {
                         spec,
                         pool: &pool,
@@ -374,6 +368,15 @@ pub fn run(args: Args) -> Result<()> {
         root.display(),
         manifest.total_seconds / 60.0
     );
+    Ok(())
+}
+
+/// With `--force`, removes a cached model so it is trained again.
+fn forget_if_forced(dir: &Path, force: bool) -> Result<()> {
+    if force && dir.exists() {
+        std::fs::remove_dir_all(dir)
+            .with_context(|| format!("removing {} (--force)", dir.display()))?;
+    }
     Ok(())
 }
 

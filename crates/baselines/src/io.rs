@@ -82,3 +82,29 @@ fn record_message(err: RecordError) -> String {
         RecordError::Io(message) | RecordError::Validation(message) => message,
     }
 }
+
+/// Checks that a saved model's description names the expected method and a scale that fits
+/// its dimension.
+pub(crate) fn check_meta(
+    dir: &Path,
+    method: &str,
+    expected: &str,
+    scale_len: usize,
+    dim: usize,
+) -> Result<(), BaselineError> {
+    let bad_file = |message: String| BaselineError::ConfigFile {
+        path: dir.join(CONFIG_FILE),
+        message,
+    };
+    if method != expected {
+        return Err(bad_file(format!(
+            "holds a `{method}` model, not `{expected}`"
+        )));
+    }
+    if scale_len != dim || dim == 0 {
+        return Err(bad_file(format!(
+            "the scale has {scale_len} coordinates for dimension {dim}"
+        )));
+    }
+    Ok(())
+}

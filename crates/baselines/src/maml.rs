@@ -477,23 +477,13 @@ impl MamlModel {
     pub fn load(dir: impl AsRef<Path>, device: &Device) -> Result<Self, BaselineError> {
         let dir = dir.as_ref();
         let meta: MamlMeta = io::load_meta(dir)?;
-        let bad_file = |message: String| BaselineError::ConfigFile {
-            path: dir.join(io::CONFIG_FILE),
-            message,
-        };
-        if meta.method != MAML_NAME {
-            return Err(bad_file(format!(
-                "holds a `{}` model, not `{MAML_NAME}`",
-                meta.method
-            )));
-        }
-        if meta.scale.scale.len() != meta.dim || meta.dim == 0 {
-            return Err(bad_file(format!(
-                "the scale has {} coordinates for dimension {}",
-                meta.scale.scale.len(),
-                meta.dim
-            )));
-        }
+        io::check_meta(
+            dir,
+            &meta.method,
+            MAML_NAME,
+            meta.scale.scale.len(),
+            meta.dim,
+        )?;
         meta.config.validate()?;
         let plain = device.clone().inner();
         let mlp = io::load_weights(dir, meta.config.mlp.init(meta.dim, &plain))?;
