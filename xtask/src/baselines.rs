@@ -79,15 +79,12 @@ fn bar(run: &BaselineRun<'_>, name: &str, steps: usize) -> ProgressBar {
     bar
 }
 
-/// Saves into a staging directory, then renames it into place.
+/// Saves into a staging directory, then moves it into place ([`lilad_trainer::replace_dir`]).
 fn save_atomically(dir: &Path, save: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
     let staged = dir.with_extension("tmp");
     let _ = std::fs::remove_dir_all(&staged);
     save(&staged)?;
-    if dir.exists() {
-        std::fs::remove_dir_all(dir).with_context(|| format!("replacing {}", dir.display()))?;
-    }
-    std::fs::rename(&staged, dir).with_context(|| format!("writing {}", dir.display()))
+    Ok(lilad_trainer::replace_dir(&staged, dir)?)
 }
 
 /// Trains MAML (or loads it when `run.dir` holds a finished model).

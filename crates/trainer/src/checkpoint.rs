@@ -48,8 +48,10 @@ pub fn write_atomic(path: &Path, contents: &[u8]) -> Result<(), TrainError> {
     fs::rename(&tmp, path).map_err(TrainError::io("renaming into", path))
 }
 
-/// Replaces directory `target` by the complete directory `staged`.
-pub(crate) fn replace_dir(staged: &Path, target: &Path) -> Result<(), TrainError> {
+/// Replaces directory `target` by the complete directory `staged`: the old one is moved aside
+/// first, so `target` is at every moment either the old directory, the new one, or (between two
+/// renames) absent, never half-written.
+pub fn replace_dir(staged: &Path, target: &Path) -> Result<(), TrainError> {
     if target.exists() {
         let old = target.with_extension("old");
         let _ = fs::remove_dir_all(&old);

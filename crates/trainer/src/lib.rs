@@ -17,7 +17,7 @@ mod model;
 mod run;
 mod trainer;
 
-pub use checkpoint::{CHECKPOINTS_DIR, write_atomic};
+pub use checkpoint::{CHECKPOINTS_DIR, replace_dir, write_atomic};
 pub use config::{DataLoss, Method, ModelSizes, Profile, Schedule, TrainConfig, WarpConfig};
 pub use error::TrainError;
 pub use loss::data_loss;
