@@ -6,8 +6,8 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use lilad_certify::{CertifiedModel, CertifyConfig};
-use lilad_dataset::{ContextPairs, DynamicsMethod};
+use lilad_certify::{CertifyConfig, InContextMethod};
+use lilad_dataset::ContextPairs;
 use lilad_tensor::BackendKind;
 use lilad_trainer::TrainedModel;
 use serde::Serialize;
@@ -83,64 +83,30 @@ pub fn run(args: Args) -> Result<()> {
             "note: the model conditions on at most {max_context} pairs; using the first {max_context} of {n}"
         );
     }
-    let prediction = match &model.lyapunov {
-        Some(lyapunov) => {
-            let certified = CertifiedModel::new(
-                &model.dynamics,
-                lyapunov,
-                model.info.beta,
-                CertifyConfig::default(),
-            )?;
-            let scale = model.scale();
-            let used = n.min(max_context) * d;
-            let mut cx: Vec<f32> = pairs.states[..used].iter().map(|&v| v as f32).collect();
-            let mut cy: Vec<f32> = pairs.next_states[..used]
-                .iter()
-                .map(|&v| v as f32)
-                .collect();
-            scale.apply(&mut cx);
-            scale.apply(&mut cy);
-            let context = certified.encode(&cx, &cy)?;
-            let mut start: Vec<f32> = x0.iter().map(|&v| v as f32).collect();
-            scale.apply(&mut start);
-            let mut rollout = certified
-                .rollout(&context, &start, args.steps)?
-                .pop()
-                .expect("one rollout per initial state");
-            scale.invert(&mut rollout.states);
-            Prediction {
-                method: "lilad",
-                context_pairs: used / d,
-                states: rollout
-                    .states
-                    .chunks(d)
-                    .map(|s| s.iter().map(|&v| f64::from(v)).collect())
-                    .collect(),
-                gamma: rollout.gamma,
-                lyapunov: Some(rollout.lyapunov),
-                certificate: Some(rollout.certificate),
-            }
-        }
-        None => {
-            let cx: Vec<f32> = pairs.states.iter().map(|&v| v as f32).collect();
-            let cy: Vec<f32> = pairs.next_states.iter().map(|&v| v as f32).collect();
-            let method =
-                lilad_certify::InContextMethod::new(&model, "icl", CertifyConfig::default());
-            let adapted = method.adapt(ContextPairs {
-                x: &cx,
-                y: &cy,
-                dim: d,
-            })?;
-            let rollout = adapted.rollout(&x0, args.steps)?.remove(0);
-            Prediction {
-                method: "icl",
-                context_pairs: n.min(max_context),
-                states: rollout.states.chunks(d).map(<[f64]>::to_vec).collect(),
-                gamma: vec![1.0; args.steps],
-                lyapunov: None,
-                certificate: None,
-            }
-        }
+    let name = if model.lyapunov.is_some() {
+        "lilad"
+    } else {
+        "icl"
+    };
+    let cx: Vec<f32> = pairs.states.iter().map(|&v| v as f32).collect();
+    let cy: Vec<f32> = pairs.next_states.iter().map(|&v| v as f32).collect();
+    let method = InContextMethod::new(&model, name, CertifyConfig::default());
+    let adapted = method.adapt_in_context(ContextPairs {
+        x: &cx,
+        y: &cy,
+        dim: d,
+    })?;
+    let rollout = adapted.rollouts(&x0, args.steps)?.remove(0);
+    let prediction = Prediction {
+        method: name,
+        context_pairs: adapted.context_pairs(),
+        states: rollout.states.chunks(d).map(<[f64]>::to_vec).collect(),
+        gamma: rollout
+            .certified
+            .as_ref()
+            .map_or_else(|| vec![1.0; args.steps], |c| c.gamma.clone()),
+        lyapunov: rollout.certified.as_ref().map(|c| c.lyapunov.clone()),
+        certificate: rollout.certified.map(|c| c.certificate),
     };
     match args.format {
         Format::Json => println!("{}", serde_json::to_string_pretty(&prediction)?),

@@ -70,6 +70,28 @@ struct ModelEntry {
     dir: PathBuf,
     config_hash: String,
     config: serde_json::Value,
+    /// Whether this run found the model finished in the cache and loaded it.
+    reused: bool,
+    /// Wall time of the training run that finished the model (kept beside it, so a rerun
+    /// that reuses the model still reports it; a resumed run counts only its own part).
+    training_seconds: Option<f64>,
+}
+
+/// The file beside a cached model that keeps its training wall time.
+const TRAINING_SECONDS_FILE: &str = "training-seconds.txt";
+
+/// The training time of the model in `dir`: measured now when this run trained it (and
+/// written beside it), read back when it was reused.
+fn training_seconds(dir: &Path, reused: bool, since: Instant) -> Result<Option<f64>> {
+    let file = dir.join(TRAINING_SECONDS_FILE);
+    if reused {
+        return Ok(std::fs::read_to_string(&file)
+            .ok()
+            .and_then(|s| s.trim().parse().ok()));
+    }
+    let seconds = since.elapsed().as_secs_f64();
+    write_atomic(&file, format!("{seconds:.3}\n").as_bytes())?;
+    Ok(Some(seconds))
 }
 
 #[derive(Serialize)]
@@ -230,9 +252,11 @@ pub fn run(args: Args) -> Result<()> {
                 .join("models")
                 .join(format!("{}-{name}-{hash}", spec.name));
             forget_if_forced(&dir, args.force)?;
+            let reused = dir.join(lilad_trainer::MODEL_DIR).is_dir();
             let t = Instant::now();
             train_in_context(spec, config, &pool, args.backend, &dir, true, &progress)?;
             stage(&format!("train {name}"), t);
+            let training_seconds = training_seconds(&dir, reused, t)?;
             let model = TrainedModel::load(&dir.join(lilad_trainer::MODEL_DIR), &inference)?;
             models.push(ModelEntry {
                 system: spec.name.clone(),
@@ -240,6 +264,8 @@ pub fn run(args: Args) -> Result<()> {
                 dir: dir.clone(),
                 config_hash: hash,
                 config: serde_json::to_value(config)?,
+                reused,
+                training_seconds,
             });
             trained.insert(name, model);
         }
@@ -275,6 +301,7 @@ pub fn run(args: Args) -> Result<()> {
                         .join("models")
                         .join(format!("{}-{name}-{hash}", spec.name));
                     forget_if_forced(&dir, args.force)?;
+                    let reused = dir.join(lilad_baselines::CONFIG_FILE).is_file();
                     let run = crate::baselines::BaselineRun {
                         spec,
                         pool: &pool,
@@ -303,12 +330,15 @@ pub fn run(args: Args) -> Result<()> {
                         )?)
                     };
                     stage(&format!("train {name}"), t);
+                    let training_seconds = training_seconds(&dir, reused, t)?;
                     models.push(ModelEntry {
                         system: spec.name.clone(),
                         method: name.to_string(),
                         dir,
                         config_hash: hash,
                         config,
+                        reused,
+                        training_seconds,
                     });
                     method
                 }

@@ -362,3 +362,48 @@ fn train_rejects_a_config_file_with_a_misspelt_field() {
         "{message}"
     );
 }
+
+#[test]
+fn a_rerun_reuses_the_cached_models_gives_the_same_table_and_keeps_training_times() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = [
+        "reproduce-table1",
+        "--profile",
+        "smoke",
+        "--systems",
+        "sp",
+        "--methods",
+        "icl,stable-linear",
+        "--out",
+        dir.path().to_str().unwrap(),
+    ];
+    let root = dir.path().join("smoke");
+    let manifest = || -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(root.join("manifest.json")).unwrap()).unwrap()
+    };
+    let first = xtask(&args);
+    assert!(first.status.success(), "{}", stderr(&first));
+    let table = std::fs::read_to_string(root.join("table1.csv")).unwrap();
+    let trained = manifest();
+    let model = &trained["models"][0];
+    assert_eq!(model["method"], "icl");
+    assert_eq!(model["reused"], false);
+    let seconds = model["training_seconds"].as_f64().unwrap();
+    assert!(seconds > 0.0, "{model}");
+
+    let second = xtask(&args);
+    assert!(second.status.success(), "{}", stderr(&second));
+    let rerun = manifest();
+    let model = &rerun["models"][0];
+    assert_eq!(model["reused"], true);
+    // Written with millisecond precision beside the model, read back as written.
+    assert!(
+        (model["training_seconds"].as_f64().unwrap() - seconds).abs() < 1e-3,
+        "{model}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(root.join("table1.csv")).unwrap(),
+        table,
+        "a cached rerun must give the same numbers"
+    );
+}

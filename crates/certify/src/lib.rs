@@ -22,5 +22,5 @@ pub mod rollout;
 
 pub use error::CertifyError;
 pub use gamma::{CertifiedModel, CertifyConfig, EncodedContext, GammaBatch, GammaMode};
-pub use method::InContextMethod;
+pub use method::{AdaptedInContext, InContextMethod, InContextRollout};
 pub use rollout::{Certificate, CertifiedRollout};

@@ -18,6 +18,7 @@ use lilad_tensor::{tensor_from_f32, tensor_to_vec};
 use lilad_trainer::TrainedModel;
 
 use crate::gamma::{CertifiedModel, CertifyConfig, EncodedContext};
+use crate::rollout::CertifiedRollout;
 
 /// A trained in-context model (ICL or LILAD) as a comparison method.
 pub struct InContextMethod<'m> {
@@ -89,10 +90,22 @@ impl DynamicsMethod for InContextMethod<'_> {
         &'a self,
         context: ContextPairs<'_>,
     ) -> Result<Box<dyn AdaptedDynamics + 'a>, EvaluationError> {
+        Ok(Box::new(self.adapt_in_context(context)?))
+    }
+}
+
+impl InContextMethod<'_> {
+    /// Encodes `context` once (its first `max_context` pairs): the adapted model, whose
+    /// rollouts keep LILAD's `gamma`, `V` and certificate (the table path, through
+    /// [`DynamicsMethod::adapt`], keeps only the certificate).
+    pub fn adapt_in_context(
+        &self,
+        context: ContextPairs<'_>,
+    ) -> Result<AdaptedInContext<'_>, EvaluationError> {
         let (x, y) = self.scaled_context(context)?;
         let d = self.model.dim();
         let pairs = x.len() / d;
-        match &self.model.lyapunov {
+        let encoded = match &self.model.lyapunov {
             Some(lyapunov) => {
                 let certified = CertifiedModel::new(
                     &self.model.dynamics,
@@ -102,11 +115,7 @@ impl DynamicsMethod for InContextMethod<'_> {
                 )
                 .map_err(|e| self.error(e))?;
                 let encoded = certified.encode(&x, &y).map_err(|e| self.error(e))?;
-                Ok(Box::new(AdaptedLilad {
-                    method: self,
-                    certified,
-                    encoded,
-                }))
+                Encoded::Lilad { certified, encoded }
             }
             None => {
                 let device = self.model.dynamics.device();
@@ -118,13 +127,14 @@ impl DynamicsMethod for InContextMethod<'_> {
                         tensor_from_f32(&y, [1, pairs, d], &device),
                     )
                     .map_err(|e| self.error(e))?;
-                Ok(Box::new(AdaptedIcl {
-                    method: self,
-                    cache,
-                    prefix: pairs,
-                }))
+                Encoded::Icl { cache }
             }
-        }
+        };
+        Ok(AdaptedInContext {
+            method: self,
+            context_pairs: pairs,
+            encoded,
+        })
     }
 }
 
@@ -141,70 +151,112 @@ fn unscaled(method: &InContextMethod<'_>, mut states: Vec<f32>) -> Vec<f64> {
     states.into_iter().map(f64::from).collect()
 }
 
-struct AdaptedIcl<'a> {
-    method: &'a InContextMethod<'a>,
-    cache: ContextCache,
-    prefix: usize,
+/// One rollout of an adapted in-context model.
+///
+/// # Shapes
+/// `states`: `[steps + 1, d]`.
+#[derive(Clone, Debug)]
+pub struct InContextRollout {
+    /// The trajectory in the system's coordinates, `x_0` first.
+    pub states: Vec<f64>,
+    /// LILAD's certified rollout: `gamma` of each step, `V` at each state and the
+    /// certificate. Its `states` and `V` are in the model's (scaled) coordinates, where the
+    /// certificate holds. `None` for ICL.
+    pub certified: Option<CertifiedRollout>,
 }
 
-impl AdaptedDynamics for AdaptedIcl<'_> {
-    fn rollout(
+/// An in-context model adapted to one context: the context encoded once, for any number of
+/// rollouts.
+pub struct AdaptedInContext<'a> {
+    method: &'a InContextMethod<'a>,
+    context_pairs: usize,
+    encoded: Encoded<'a>,
+}
+
+// One value per adapted model, never in a collection: the variants' sizes do not matter.
+#[allow(clippy::large_enum_variant)]
+enum Encoded<'a> {
+    Icl {
+        cache: ContextCache,
+    },
+    Lilad {
+        certified: CertifiedModel<'a>,
+        encoded: EncodedContext,
+    },
+}
+
+impl AdaptedInContext<'_> {
+    /// The pairs the model conditions on: the context's, cut to the model's `max_context`.
+    pub fn context_pairs(&self) -> usize {
+        self.context_pairs
+    }
+
+    /// Rollouts of `steps` steps from initial states `[S, d]` (system coordinates), advanced
+    /// together: certified for LILAD, plain for ICL.
+    pub fn rollouts(
         &self,
         initial_states: &[f64],
         steps: usize,
-    ) -> Result<Vec<MethodRollout>, EvaluationError> {
-        let d = self.method.model.dim();
-        let s = initial_states.len() / d;
-        let g = &self.method.model.dynamics;
-        let device = g.device();
-        let mut state = scaled_initial_states(self.method, initial_states);
-        let mut trajectories: Vec<Vec<f32>> = state.chunks(d).map(<[f32]>::to_vec).collect();
-        for _ in 0..steps {
-            let queries = tensor_from_f32(&state, [1, s, d], &device);
-            let next = g
-                .query(&self.cache, queries, self.prefix)
-                .map_err(|e| self.method.error(e))?;
-            state = tensor_to_vec(next);
-            for (trajectory, x) in trajectories.iter_mut().zip(state.chunks(d)) {
-                trajectory.extend_from_slice(x);
+    ) -> Result<Vec<InContextRollout>, EvaluationError> {
+        let method = self.method;
+        let x0 = scaled_initial_states(method, initial_states);
+        match &self.encoded {
+            Encoded::Lilad { certified, encoded } => Ok(certified
+                .rollout(encoded, &x0, steps)
+                .map_err(|e| method.error(e))?
+                .into_iter()
+                .map(|r| InContextRollout {
+                    states: unscaled(method, r.states.clone()),
+                    certified: Some(r),
+                })
+                .collect()),
+            Encoded::Icl { cache } => {
+                let d = method.model.dim();
+                let s = x0.len() / d;
+                let g = &method.model.dynamics;
+                let device = g.device();
+                let mut trajectories: Vec<Vec<f32>> = x0.chunks(d).map(<[f32]>::to_vec).collect();
+                let mut state = x0;
+                for _ in 0..steps {
+                    let queries = tensor_from_f32(&state, [1, s, d], &device);
+                    let next = g
+                        .query(cache, queries, self.context_pairs)
+                        .map_err(|e| method.error(e))?;
+                    state = tensor_to_vec(next);
+                    for (trajectory, x) in trajectories.iter_mut().zip(state.chunks(d)) {
+                        trajectory.extend_from_slice(x);
+                    }
+                }
+                Ok(trajectories
+                    .into_iter()
+                    .map(|t| InContextRollout {
+                        states: unscaled(method, t),
+                        certified: None,
+                    })
+                    .collect())
             }
         }
-        Ok(trajectories
-            .into_iter()
-            .map(|t| MethodRollout {
-                states: unscaled(self.method, t),
-                details: None,
-            })
-            .collect())
     }
 }
 
-struct AdaptedLilad<'a> {
-    method: &'a InContextMethod<'a>,
-    certified: CertifiedModel<'a>,
-    encoded: EncodedContext,
-}
-
-impl AdaptedDynamics for AdaptedLilad<'_> {
+impl AdaptedDynamics for AdaptedInContext<'_> {
     fn rollout(
         &self,
         initial_states: &[f64],
         steps: usize,
     ) -> Result<Vec<MethodRollout>, EvaluationError> {
-        let x0 = scaled_initial_states(self.method, initial_states);
-        let rollouts = self
-            .certified
-            .rollout(&self.encoded, &x0, steps)
-            .map_err(|e| self.method.error(e))?;
-        Ok(rollouts
+        Ok(self
+            .rollouts(initial_states, steps)?
             .into_iter()
             .map(|r| MethodRollout {
-                details: Some(serde_json::json!({
-                    "certificate": r.certificate,
-                    "certified": r.certificate.holds(),
-                    "attenuated_steps": r.attenuated.iter().filter(|&&a| a).count(),
-                })),
-                states: unscaled(self.method, r.states),
+                details: r.certified.map(|c| {
+                    serde_json::json!({
+                        "certificate": c.certificate,
+                        "certified": c.certificate.holds(),
+                        "attenuated_steps": c.attenuated.iter().filter(|&&a| a).count(),
+                    })
+                }),
+                states: r.states,
             })
             .collect())
     }
