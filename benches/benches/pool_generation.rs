@@ -7,6 +7,7 @@
 //! Run with `cargo bench -p lilad-benches --bench pool_generation`.
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
+use lilad_benches as _; // the benchmarks' allocator (see the crate docs)
 use lilad_dataset::{PoolConfig, TaskPool, task_pairs};
 use lilad_systems::{BUILTIN_SYSTEMS, SystemSpec};
 

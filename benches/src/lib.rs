@@ -1,14 +1,15 @@
 //! Shared helpers of the criterion benchmarks in `benches/`.
 //!
-//! With the default `jemalloc` feature every benchmark runs on jemalloc, the allocator of the
-//! `xtask` binary, so the numbers are those a user's training and certification runs see.
+//! With the default `mimalloc` feature every benchmark runs on mimalloc, the allocator of the
+//! `xtask` binary, so the numbers are those a user's training and certification runs see;
+//! `--no-default-features` measures with the system allocator.
 
 // Training and bisection allocate and free megabyte-sized tensors at every operation. glibc
 // hands such blocks back to the kernel and the next operation faults them in again, zeroed
-// page by page; jemalloc keeps freed pages for reuse (docs/performance.md).
-#[cfg(all(feature = "jemalloc", not(target_env = "msvc")))]
+// page by page; mimalloc keeps freed pages for reuse (docs/performance.md).
+#[cfg(feature = "mimalloc")]
 #[global_allocator]
-static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 /// Deterministic inputs in `[-1, 1)`: the same buffer for the same `(seed, len)` on every run
 /// and machine, so benchmark inputs do not depend on a random number generator.

@@ -25,11 +25,10 @@ use std::process::ExitCode;
 
 // Training and bisection allocate and free megabyte-sized tensors at every operation. glibc
 // hands such blocks back to the kernel and the next operation faults them in again, zeroed
-// page by page (a fifth of a paper-size training step); jemalloc keeps freed pages for reuse
-// (docs/performance.md).
-#[cfg(not(target_env = "msvc"))]
+// page by page; mimalloc keeps freed pages for reuse (docs/performance.md).
+#[cfg(feature = "mimalloc")]
 #[global_allocator]
-static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 use clap::{Parser, Subcommand};
 
