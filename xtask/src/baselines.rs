@@ -87,10 +87,50 @@ fn save_atomically(dir: &Path, save: impl FnOnce(&Path) -> Result<()>) -> Result
     Ok(lilad_trainer::replace_dir(&staged, dir)?)
 }
 
+/// A trained baseline's configuration: MAML's or CVaR's.
+///
+/// Serialised as the inner configuration alone, the form its cache hash is taken of.
+#[derive(Clone, Debug, serde::Serialize)]
+#[serde(untagged)]
+pub enum BaselineConfig {
+    /// MAML.
+    Maml(MamlConfig),
+    /// CVaR.
+    Cvar(CvarConfig),
+}
+
+impl BaselineConfig {
+    /// The profile's configuration of the trained baseline `name` (`maml` or `cvar`; `None`
+    /// for any other name), in batches of at most `train_tasks` tasks.
+    pub fn of(name: &str, profile: Profile, seed: Option<u64>, train_tasks: usize) -> Option<Self> {
+        match name {
+            "maml" => Some(Self::Maml(maml_config(profile, seed, train_tasks))),
+            "cvar" => Some(Self::Cvar(cvar_config(profile, seed, train_tasks))),
+            _ => None,
+        }
+    }
+
+    /// Trains the baseline, or loads it when `run.dir` holds a finished model
+    /// ([`BaselineRun::is_finished`]).
+    pub fn train(&self, run: &BaselineRun<'_>) -> Result<Box<dyn DynamicsMethod>> {
+        Ok(match self {
+            Self::Maml(config) => Box::new(maml(run, config)?),
+            Self::Cvar(config) => Box::new(cvar(run, config)?),
+        })
+    }
+}
+
+impl BaselineRun<'_> {
+    /// Whether `dir` holds a finished model, which is then loaded instead of trained.
+    pub fn is_finished(&self) -> bool {
+        self.dir.join(lilad_baselines::CONFIG_FILE).is_file()
+    }
+}
+
 /// Trains MAML (or loads it when `run.dir` holds a finished model).
-pub fn maml(run: &BaselineRun<'_>, config: &MamlConfig) -> Result<MamlModel> {
+fn maml(run: &BaselineRun<'_>, config: &MamlConfig) -> Result<MamlModel> {
     let device = run.backend.autodiff_device();
-    if run.dir.join(lilad_baselines::CONFIG_FILE).is_file() {
+    if run.is_finished() {
         return Ok(MamlModel::load(&run.dir, &run.backend.device())?);
     }
     let bar = bar(run, "maml", config.steps);
@@ -108,9 +148,9 @@ pub fn maml(run: &BaselineRun<'_>, config: &MamlConfig) -> Result<MamlModel> {
 }
 
 /// Trains CVaR (or loads it when `run.dir` holds a finished model).
-pub fn cvar(run: &BaselineRun<'_>, config: &CvarConfig) -> Result<CvarModel> {
+fn cvar(run: &BaselineRun<'_>, config: &CvarConfig) -> Result<CvarModel> {
     let device = run.backend.autodiff_device();
-    if run.dir.join(lilad_baselines::CONFIG_FILE).is_file() {
+    if run.is_finished() {
         return Ok(CvarModel::load(&run.dir, &run.backend.device())?);
     }
     let bar = bar(run, "cvar", config.steps);

@@ -213,7 +213,6 @@ pub fn run(args: Args) -> Result<()> {
     let mut stages = Vec::new();
     let mut models = Vec::new();
     let mut results = Vec::new();
-    let inference = args.backend.device();
     let certify = CertifyConfig::default();
 
     for spec in &specs {
@@ -252,12 +251,12 @@ pub fn run(args: Args) -> Result<()> {
                 .join("models")
                 .join(format!("{}-{name}-{hash}", spec.name));
             forget_if_forced(&dir, args.force)?;
-            let reused = dir.join(lilad_trainer::MODEL_DIR).is_dir();
             let t = Instant::now();
-            train_in_context(spec, config, &pool, args.backend, &dir, true, &progress)?;
+            let outcome =
+                train_in_context(spec, config, &pool, args.backend, &dir, true, &progress)?;
             stage(&format!("train {name}"), t);
+            let reused = outcome.already_done;
             let training_seconds = training_seconds(&dir, reused, t)?;
-            let model = TrainedModel::load(&dir.join(lilad_trainer::MODEL_DIR), &inference)?;
             models.push(ModelEntry {
                 system: spec.name.clone(),
                 method: name.to_string(),
@@ -267,7 +266,7 @@ pub fn run(args: Args) -> Result<()> {
                 reused,
                 training_seconds,
             });
-            trained.insert(name, model);
+            trained.insert(name, outcome.model);
         }
 
         let (train_tasks, _) = pool.train_validation_split(lilad_config.validation_tasks);
@@ -279,18 +278,14 @@ pub fn run(args: Args) -> Result<()> {
                 "stable-linear" => crate::baselines::stable_linear(),
                 "maml" | "cvar" => {
                     matrix.set_message(format!("{}: training {name}", spec.name));
-                    let config = match name {
-                        "maml" => serde_json::to_value(crate::baselines::maml_config(
-                            args.profile,
-                            args.seed,
-                            train_tasks.len(),
-                        ))?,
-                        _ => serde_json::to_value(crate::baselines::cvar_config(
-                            args.profile,
-                            args.seed,
-                            train_tasks.len(),
-                        ))?,
-                    };
+                    let baseline = crate::baselines::BaselineConfig::of(
+                        name,
+                        args.profile,
+                        args.seed,
+                        train_tasks.len(),
+                    )
+                    .expect("maml and cvar are trained baselines");
+                    let config = serde_json::to_value(&baseline)?;
                     let hash = config_hash(&[
                         &config.to_string(),
                         &spec_json,
@@ -301,7 +296,6 @@ pub fn run(args: Args) -> Result<()> {
                         .join("models")
                         .join(format!("{}-{name}-{hash}", spec.name));
                     forget_if_forced(&dir, args.force)?;
-                    let reused = dir.join(lilad_baselines::CONFIG_FILE).is_file();
                     let run = crate::baselines::BaselineRun {
                         spec,
                         pool: &pool,
@@ -310,25 +304,8 @@ pub fn run(args: Args) -> Result<()> {
                         backend: args.backend,
                         progress: &progress,
                     };
-                    let method: Box<dyn DynamicsMethod> = if name == "maml" {
-                        Box::new(crate::baselines::maml(
-                            &run,
-                            &crate::baselines::maml_config(
-                                args.profile,
-                                args.seed,
-                                train_tasks.len(),
-                            ),
-                        )?)
-                    } else {
-                        Box::new(crate::baselines::cvar(
-                            &run,
-                            &crate::baselines::cvar_config(
-                                args.profile,
-                                args.seed,
-                                train_tasks.len(),
-                            ),
-                        )?)
-                    };
+                    let reused = run.is_finished();
+                    let method = baseline.train(&run)?;
                     stage(&format!("train {name}"), t);
                     let training_seconds = training_seconds(&dir, reused, t)?;
                     models.push(ModelEntry {

@@ -8,7 +8,7 @@ use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use lilad_dataset::{PoolConfig, TaskPool};
 use lilad_systems::SystemSpec;
 use lilad_tensor::BackendKind;
-use lilad_trainer::{Event, Method, Profile, RunOptions, TrainConfig, TrainedModel};
+use lilad_trainer::{Event, Method, Profile, RunOptions, RunOutcome, TrainConfig};
 
 use crate::util::{load_system, workspace_root};
 
@@ -93,7 +93,7 @@ pub fn run(args: Args) -> Result<()> {
         &progress,
     )?;
     let start = Instant::now();
-    let model = train_in_context(
+    train_in_context(
         &spec,
         &config,
         &pool,
@@ -109,7 +109,6 @@ pub fn run(args: Args) -> Result<()> {
         start.elapsed().as_secs_f64(),
         out.join(lilad_trainer::MODEL_DIR).display()
     );
-    drop(model);
     Ok(())
 }
 
@@ -184,7 +183,7 @@ pub fn train_in_context(
     dir: &Path,
     resume: bool,
     progress: &MultiProgress,
-) -> Result<TrainedModel> {
+) -> Result<RunOutcome> {
     let device = backend.autodiff_device();
     let bar = progress.add(
         ProgressBar::new(config.steps).with_style(
@@ -244,7 +243,7 @@ pub fn train_in_context(
             )
         })?;
     bar.finish_and_clear();
-    Ok(outcome.model)
+    Ok(outcome)
 }
 
 /// `train --method maml|cvar`: the pool and split of the profile's in-context runs, the
@@ -262,21 +261,11 @@ fn run_baseline(args: &Args, spec: &SystemSpec) -> Result<()> {
     } else {
         "cvar"
     };
+    let baseline =
+        crate::baselines::BaselineConfig::of(name, args.profile, None, train_tasks.len())
+            .expect("maml and cvar are trained baselines");
     if args.print_config {
-        let json = if name == "maml" {
-            serde_json::to_string_pretty(&crate::baselines::maml_config(
-                args.profile,
-                None,
-                train_tasks.len(),
-            ))?
-        } else {
-            serde_json::to_string_pretty(&crate::baselines::cvar_config(
-                args.profile,
-                None,
-                train_tasks.len(),
-            ))?
-        };
-        println!("{json}");
+        println!("{}", serde_json::to_string_pretty(&baseline)?);
         return Ok(());
     }
     let out = args.out.clone().unwrap_or_else(|| {
@@ -302,17 +291,7 @@ fn run_baseline(args: &Args, spec: &SystemSpec) -> Result<()> {
         progress: &progress,
     };
     let start = Instant::now();
-    if name == "maml" {
-        crate::baselines::maml(
-            &run,
-            &crate::baselines::maml_config(args.profile, None, train_tasks.len()),
-        )?;
-    } else {
-        crate::baselines::cvar(
-            &run,
-            &crate::baselines::cvar_config(args.profile, None, train_tasks.len()),
-        )?;
-    }
+    baseline.train(&run)?;
     eprintln!(
         "trained {name} on {} in {:.1} s: {}",
         spec.name,

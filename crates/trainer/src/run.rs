@@ -12,6 +12,7 @@ use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use burn::module::Module;
 use lilad_dataset::TaskPool;
 use lilad_tensor::Device;
 use serde::{Deserialize, Serialize};
@@ -60,7 +61,8 @@ pub enum Event<'a> {
 /// Where a run stands: finished, or where it stopped.
 #[derive(Debug)]
 pub struct RunOutcome {
-    /// The trained model (also saved in `DIR/model`).
+    /// The trained model (also saved in `DIR/model`), on the inference device (`device`
+    /// without autodiff) whether it was trained now or loaded.
     pub model: TrainedModel,
     /// Whether the model was already there and nothing ran.
     pub already_done: bool,
@@ -202,8 +204,8 @@ pub fn run(
             steps: config.steps,
             scale: trainer.scale().clone(),
         },
-        dynamics: trainer.dynamics().clone(),
-        lyapunov: trainer.lyapunov().cloned(),
+        dynamics: trainer.dynamics().valid(),
+        lyapunov: trainer.lyapunov().map(Module::valid),
     };
     let staged = dir.join(".tmp-model");
     let _ = fs::remove_dir_all(&staged);
