@@ -281,20 +281,25 @@ fn a_trained_model_predicts_from_a_users_pairs_and_rejects_a_wrong_dimension() {
         .collect();
     assert!(v.windows(2).all(|w| w[1] <= 0.995 * w[0] + 1e-9), "{v:?}");
 
-    // A three-dimensional context for a two-dimensional model.
+    // Three steps from the model with the context in `wrong`.
     let wrong = dir.path().join("wrong.csv");
+    let predict_with_wrong_context = || {
+        xtask(&[
+            "predict",
+            "--model",
+            model.to_str().unwrap(),
+            "--context",
+            wrong.to_str().unwrap(),
+            "--x0",
+            "0.5,-0.2",
+            "--steps",
+            "3",
+        ])
+    };
+
+    // A three-dimensional context for a two-dimensional model.
     std::fs::write(&wrong, "1,2,3,4,5,6\n0.1,0.2,0.3,0.4,0.5,0.6\n").unwrap();
-    let out = xtask(&[
-        "predict",
-        "--model",
-        model.to_str().unwrap(),
-        "--context",
-        wrong.to_str().unwrap(),
-        "--x0",
-        "0.5,-0.2",
-        "--steps",
-        "3",
-    ]);
+    let out = predict_with_wrong_context();
     assert!(!out.status.success());
     let message = stderr(&out);
     assert!(
@@ -307,17 +312,7 @@ fn a_trained_model_predicts_from_a_users_pairs_and_rejects_a_wrong_dimension() {
 
     // Non-finite values in the context are named by row and column.
     std::fs::write(&wrong, "0.1,0.2,0.3,NaN\n").unwrap();
-    let out = xtask(&[
-        "predict",
-        "--model",
-        model.to_str().unwrap(),
-        "--context",
-        wrong.to_str().unwrap(),
-        "--x0",
-        "0.5,-0.2",
-        "--steps",
-        "3",
-    ]);
+    let out = predict_with_wrong_context();
     let message = stderr(&out);
     assert!(
         !out.status.success() && message.contains("row 1, column 4"),
