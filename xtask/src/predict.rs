@@ -83,11 +83,7 @@ pub fn run(args: Args) -> Result<()> {
             "note: the model conditions on at most {max_context} pairs; using the first {max_context} of {n}"
         );
     }
-    let name = if model.lyapunov.is_some() {
-        "lilad"
-    } else {
-        "icl"
-    };
+    let name = model.info.method.name();
     let cx: Vec<f32> = pairs.states.iter().map(|&v| v as f32).collect();
     let cy: Vec<f32> = pairs.next_states.iter().map(|&v| v as f32).collect();
     let method = InContextMethod::new(&model, name, CertifyConfig::default());
