@@ -11,8 +11,8 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 use indicatif::MultiProgress;
-use lilad_certify::{CertifyConfig, InContextMethod};
-use lilad_dataset::{ContextPairs, DynamicsMethod, TestProtocol};
+use lilad_certify::{AdaptedInContext, CertifyConfig, InContextMethod};
+use lilad_dataset::{ContextPairs, TestProtocol};
 use lilad_systems::SystemSpec;
 use lilad_trainer::TrainedModel;
 
@@ -60,7 +60,26 @@ fn context(protocol: &TestProtocol, task: usize) -> ContextPairs<'_> {
     }
 }
 
-/// Rollouts of a trained model on test task `task` from `initial_states`.
+/// A trained model's method, under the name the table gives it.
+fn method_of<'m>(model: &'m TrainedModel, name: &str) -> InContextMethod<'m> {
+    InContextMethod::new(model, name, CertifyConfig::default())
+}
+
+/// Rollouts of an adapted model from `initial_states`, in the system's coordinates.
+fn rollouts(
+    adapted: &AdaptedInContext<'_>,
+    initial_states: &[f64],
+    steps: usize,
+) -> Result<Vec<Vec<f64>>> {
+    Ok(adapted
+        .rollouts(initial_states, steps)?
+        .into_iter()
+        .map(|r| r.states)
+        .collect())
+}
+
+/// Rollouts of a trained model on test task `task` from `initial_states`, its context encoded
+/// for this one use.
 fn model_rollouts(
     model: &TrainedModel,
     name: &str,
@@ -69,13 +88,12 @@ fn model_rollouts(
     initial_states: &[f64],
     steps: usize,
 ) -> Result<Vec<Vec<f64>>> {
-    let method = InContextMethod::new(model, name, CertifyConfig::default());
-    let adapted = method.adapt(context(protocol, task))?;
-    Ok(adapted
-        .rollout(initial_states, steps)?
-        .into_iter()
-        .map(|r| r.states)
-        .collect())
+    let method = method_of(model, name);
+    rollouts(
+        &method.adapt_in_context(context(protocol, task))?,
+        initial_states,
+        steps,
+    )
 }
 
 fn as_points(states: &[f64]) -> Vec<[f64; 2]> {
@@ -99,8 +117,12 @@ fn figure1(
     let truth: Vec<Vec<[f64; 2]>> = (0..2)
         .map(|s| as_points(protocol.ground_truth(task, s)))
         .collect();
-    let icl_rollouts = model_rollouts(icl, "icl", protocol, task, starts, steps)?;
-    let lilad_rollouts = model_rollouts(lilad, "lilad", protocol, task, starts, steps)?;
+    // Each model's context is encoded once, for its rollouts and its vector field.
+    let (icl_method, lilad_method) = (method_of(icl, "icl"), method_of(lilad, "lilad"));
+    let icl_adapted = icl_method.adapt_in_context(context(protocol, task))?;
+    let lilad_adapted = lilad_method.adapt_in_context(context(protocol, task))?;
+    let icl_rollouts = rollouts(&icl_adapted, starts, steps)?;
+    let lilad_rollouts = rollouts(&lilad_adapted, starts, steps)?;
 
     // One box for every panel: the ground truth's extent with a margin, so a diverging rollout
     // leaves the frame instead of shrinking the others to a dot.
@@ -120,8 +142,8 @@ fn figure1(
         .iter()
         .flat_map(|a| [a[0], a[1]])
         .collect();
-    let model_field = |model: &TrainedModel, name: &str| -> Result<Vec<[f64; 4]>> {
-        let next = model_rollouts(model, name, protocol, task, &grid_points, 1)?;
+    let model_field = |adapted: &AdaptedInContext<'_>| -> Result<Vec<[f64; 4]>> {
+        let next = rollouts(adapted, &grid_points, 1)?;
         Ok(next
             .iter()
             .map(|r| [r[0], r[1], r[2] - r[0], r[3] - r[1]])
@@ -130,12 +152,12 @@ fn figure1(
     let panels = vec![
         PhasePanel {
             title: "ICL".into(),
-            field: model_field(icl, "icl")?,
+            field: model_field(&icl_adapted)?,
             rollouts: icl_rollouts.iter().map(|r| as_points(r)).collect(),
         },
         PhasePanel {
             title: "LILAD".into(),
-            field: model_field(lilad, "lilad")?,
+            field: model_field(&lilad_adapted)?,
             rollouts: lilad_rollouts.iter().map(|r| as_points(r)).collect(),
         },
         PhasePanel {
