@@ -147,6 +147,13 @@ pub struct TrainConfig {
     pub steps: u64,
     /// Prompts (tasks) per batch.
     pub batch_tasks: usize,
+    /// Shards each batch is cut into for the step's gradient, computed in parallel and summed
+    /// (the same gradient up to rounding, see [`crate::shard`]). It is part of the
+    /// configuration, not taken from the machine, so a run gives the same numbers everywhere;
+    /// the number of CPU cores is a good value on a CPU, 1 on a GPU. A configuration file
+    /// without it gets 1: one graph per step.
+    #[serde(default = "one_shard")]
+    pub batch_shards: usize,
     /// Data term.
     pub data_loss: DataLoss,
     /// Weight `lambda` of the Lyapunov term in `G`'s loss (LILAD).
@@ -197,6 +204,8 @@ impl TrainConfig {
             seed: 7,
             steps: 4000,
             batch_tasks: 16,
+            // The reference machine's two cores (docs/performance.md).
+            batch_shards: 2,
             data_loss: DataLoss::Norm,
             lambda: 1.0,
             switch_every: 10,
@@ -272,6 +281,9 @@ impl TrainConfig {
                 TrainConfig {
                     steps: paper_steps,
                     batch_tasks: 32,
+                    // A GPU's kernels take the whole batch at once; shards pay on CPUs, whose
+                    // element-wise kernels run on one thread per graph.
+                    batch_shards: 1,
                     // Table 2: 5e-7 for the pendulum's G, 1e-8 otherwise.
                     dynamics: lr(if system == "sp" { 5e-7 } else { 1e-8 }),
                     lyapunov: lr(1e-8),
@@ -331,6 +343,16 @@ impl TrainConfig {
         }
         if self.batch_tasks == 0 {
             return bad("batch_tasks", "must be at least 1".into());
+        }
+        if self.batch_shards == 0 || self.batch_shards > self.batch_tasks {
+            return bad(
+                "batch_shards",
+                format!(
+                    "must lie in 1..=batch_tasks ({}), got {}; 1 computes each step's gradient \
+                     in one graph",
+                    self.batch_tasks, self.batch_shards
+                ),
+            );
         }
         if !(self.lambda.is_finite() && self.lambda >= 0.0) {
             return bad(
@@ -430,6 +452,11 @@ impl TrainConfig {
     pub fn is_lyapunov_step(&self, step: u64) -> bool {
         self.method == Method::Lilad && (step / self.switch_every) % 2 == 1
     }
+}
+
+/// A configuration file without `batch_shards` computes each step in one graph.
+fn one_shard() -> usize {
+    1
 }
 
 impl Schedule {

@@ -8,6 +8,8 @@
 //!   `G` frozen, switching every `K_sw` steps), and validation on held-out tasks.
 //! - [`run`]: a whole run into a directory, with metrics, atomic checkpoints, exact resume and
 //!   the trained model ([`TrainedModel`]).
+//! - [`shard`]: a step's gradient as the sum of its batch shards' gradients, computed in
+//!   parallel.
 
 mod checkpoint;
 mod config;
@@ -15,6 +17,7 @@ mod error;
 mod loss;
 mod model;
 mod run;
+pub mod shard;
 mod trainer;
 
 pub use checkpoint::{CHECKPOINTS_DIR, replace_dir, write_atomic};

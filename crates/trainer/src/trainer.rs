@@ -11,6 +11,9 @@
 //! `V` at the states, at `G`'s predictions and at the origin comes from one encoded context per
 //! step ([`LyapunovModel::training_values`]).
 //!
+//! Each step's gradient is the sum over `batch_shards` shards of the batch, computed in
+//! parallel on forks of the models ([`crate::shard`]).
+//!
 //! States are divided by the pool's [`StateScale`] (when enabled) before they reach the models;
 //! a Lyapunov function in scaled coordinates is one in the original coordinates too (`V(S^-1 x)`).
 
@@ -26,6 +29,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::{Method, TrainConfig};
 use crate::error::TrainError;
 use crate::loss::data_loss;
+use crate::shard::{BatchShard, batch_shards, sum_gradients};
 
 /// Which model a step trains.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -206,6 +210,33 @@ impl<'p> Trainer<'p> {
 
     /// Runs step [`step_index`](Self::step_index) and advances.
     pub fn train_step(&mut self) -> Result<StepMetrics, TrainError> {
+        let (grads, metrics) = self.next_step_gradients()?;
+        match metrics.phase {
+            Phase::Lyapunov => {
+                let lyapunov = self.lyapunov.take().expect("LILAD has a Lyapunov model");
+                let optim = self
+                    .lyapunov_optim
+                    .as_mut()
+                    .expect("LILAD has two optimisers");
+                let lr = metrics.lr_lyapunov.expect("LILAD has V's schedule");
+                self.lyapunov = Some(optim.step(lr, lyapunov, grads));
+            }
+            Phase::Dynamics => {
+                self.dynamics =
+                    self.dynamics_optim
+                        .step(metrics.lr_dynamics, self.dynamics.clone(), grads);
+            }
+        }
+        self.step += 1;
+        Ok(metrics)
+    }
+
+    /// The gradient step [`step_index`](Self::step_index) applies to the model of its phase
+    /// (`metrics.phase`), and what it measures, without stepping.
+    ///
+    /// The batch is cut into `batch_shards` shards whose gradients are computed in parallel
+    /// and summed ([`crate::shard`]). A non-finite loss is an error.
+    pub fn next_step_gradients(&self) -> Result<(GradientsParams, StepMetrics), TrainError> {
         let k = self.step;
         let steps = self.config.steps;
         let lr_dynamics = self.config.dynamics.at(k, steps);
@@ -214,72 +245,74 @@ impl<'p> Trainer<'p> {
             .as_ref()
             .map(|_| self.config.lyapunov.at(k, steps));
         let (x, y) = self.tensors(self.train_prompts.batch(k), &self.device);
-        let kind = self.config.data_loss;
+        let shards = batch_shards(x.dims()[0], self.config.batch_shards);
+        let (kind, beta, lambda) = (self.config.data_loss, self.beta, self.config.lambda);
+        let (device, dynamics) = (&self.device, &self.dynamics);
 
-        let metrics = if self.config.is_lyapunov_step(k) {
+        if self.config.is_lyapunov_step(k) {
             let lyapunov = self.lyapunov.as_ref().expect("LILAD has a Lyapunov model");
-            // G's output as a constant: no gradient reaches G in V's phase.
-            let predictions = self.dynamics.forward(x.clone(), y.clone())?.detach();
-            let data = data_loss(predictions.clone(), y.clone(), kind);
-            let violation = lyapunov
-                .training_values(x, y, predictions)?
-                .decrease_violation(self.beta)
-                .mean();
-            let loss_value = scalar(&violation);
-            let data_value = scalar(&data);
-            self.check_finite(k, "Lyapunov violation", loss_value)?;
-            let grads = GradientsParams::from_grads(violation.backward(), lyapunov);
-            let optim = self
-                .lyapunov_optim
-                .as_mut()
-                .expect("LILAD has two optimisers");
-            let stepped = optim.step(lr_lyapunov.unwrap(), lyapunov.clone(), grads);
-            self.lyapunov = Some(stepped);
-            StepMetrics {
-                step: k,
-                phase: Phase::Lyapunov,
-                data_loss: data_value,
-                violation: Some(loss_value),
-                loss: loss_value,
-                lr_dynamics,
-                lr_lyapunov,
-            }
+            let (grads, shard_values) = sum_gradients(lyapunov, &shards, |shard| {
+                let dynamics = dynamics.clone().fork(device);
+                let lyapunov = lyapunov.clone().fork(device);
+                let (x, y) = (shard.of(&x), shard.of(&y));
+                // G's output as a constant: no gradient reaches G in V's phase.
+                let predictions = dynamics.forward(x.clone(), y.clone())?.detach();
+                let data = data_loss(predictions.clone(), y.clone(), kind);
+                let violation = lyapunov
+                    .training_values(x, y, predictions)?
+                    .decrease_violation(beta)
+                    .mean();
+                let values = ShardValues::of(shard, &data, Some(&violation), &violation);
+                let grads = GradientsParams::from_grads(
+                    violation.mul_scalar(shard.weight).backward(),
+                    &lyapunov,
+                );
+                Ok::<_, TrainError>((grads, values))
+            })?;
+            let values = ShardValues::sum(&shard_values);
+            self.check_finite(k, "Lyapunov violation", values.loss)?;
+            Ok((
+                grads,
+                values.metrics(k, Phase::Lyapunov, lr_dynamics, lr_lyapunov),
+            ))
         } else {
-            let predictions = self.dynamics.forward(x.clone(), y.clone())?;
-            let data = data_loss(predictions.clone(), y.clone(), kind);
-            let (loss, violation) = match &self.lyapunov {
-                Some(lyapunov) => {
-                    let violation = lyapunov
-                        .training_values(x, y, predictions)?
-                        .decrease_violation(self.beta)
-                        .mean();
-                    (
-                        data.clone() + violation.clone().mul_scalar(self.config.lambda),
-                        Some(violation),
-                    )
-                }
-                None => (data.clone(), None),
-            };
-            let loss_value = scalar(&loss);
-            self.check_finite(k, "loss", loss_value)?;
-            // Only G's parameters are read out of the gradients: V is frozen in this phase
-            // even though the gradient flowed through it.
-            let grads = GradientsParams::from_grads(loss.backward(), &self.dynamics);
-            self.dynamics = self
-                .dynamics_optim
-                .step(lr_dynamics, self.dynamics.clone(), grads);
-            StepMetrics {
-                step: k,
-                phase: Phase::Dynamics,
-                data_loss: scalar(&data),
-                violation: violation.as_ref().map(scalar),
-                loss: loss_value,
-                lr_dynamics,
-                lr_lyapunov,
-            }
-        };
-        self.step += 1;
-        Ok(metrics)
+            let lyapunov = self.lyapunov.as_ref();
+            let (grads, shard_values) = sum_gradients(dynamics, &shards, |shard| {
+                let dynamics = dynamics.clone().fork(device);
+                let (x, y) = (shard.of(&x), shard.of(&y));
+                let predictions = dynamics.forward(x.clone(), y.clone())?;
+                let data = data_loss(predictions.clone(), y.clone(), kind);
+                let (loss, violation) = match lyapunov {
+                    Some(lyapunov) => {
+                        let violation = lyapunov
+                            .clone()
+                            .fork(device)
+                            .training_values(x, y, predictions)?
+                            .decrease_violation(beta)
+                            .mean();
+                        (
+                            data.clone() + violation.clone().mul_scalar(lambda),
+                            Some(violation),
+                        )
+                    }
+                    None => (data.clone(), None),
+                };
+                let values = ShardValues::of(shard, &data, violation.as_ref(), &loss);
+                // Only G's parameters are read out of the gradients: V is frozen in this phase
+                // even though the gradient flowed through it.
+                let grads = GradientsParams::from_grads(
+                    loss.mul_scalar(shard.weight).backward(),
+                    &dynamics,
+                );
+                Ok::<_, TrainError>((grads, values))
+            })?;
+            let values = ShardValues::sum(&shard_values);
+            self.check_finite(k, "loss", values.loss)?;
+            Ok((
+                grads,
+                values.metrics(k, Phase::Dynamics, lr_dynamics, lr_lyapunov),
+            ))
+        }
     }
 
     fn check_finite(&self, step: u64, what: &'static str, value: f32) -> Result<(), TrainError> {
@@ -333,6 +366,65 @@ impl<'p> Trainer<'p> {
                 .is_some()
                 .then(|| violations as f32 / queries.max(1) as f32),
         })
+    }
+}
+
+/// A step's loss terms: one shard's, weighted by its share of the batch, or their sum.
+#[derive(Clone, Copy, Debug)]
+struct ShardValues {
+    data: f32,
+    violation: Option<f32>,
+    loss: f32,
+}
+
+impl ShardValues {
+    /// The shard's terms times its weight.
+    fn of(
+        shard: &BatchShard,
+        data: &Tensor<1>,
+        violation: Option<&Tensor<1>>,
+        loss: &Tensor<1>,
+    ) -> Self {
+        let weighted = |tensor: &Tensor<1>| (shard.weight * scalar(tensor) as f64) as f32;
+        Self {
+            data: weighted(data),
+            violation: violation.map(weighted),
+            loss: weighted(loss),
+        }
+    }
+
+    /// The batch's terms: the sum of the weighted shard terms, in shard order.
+    fn sum(shards: &[ShardValues]) -> Self {
+        let total = |term: fn(&ShardValues) -> Option<f32>| {
+            shards
+                .iter()
+                .map(term)
+                .try_fold(0f64, |sum, value| Some(sum + value? as f64))
+                .map(|sum| sum as f32)
+        };
+        Self {
+            data: total(|s| Some(s.data)).unwrap_or(0.0),
+            violation: total(|s| s.violation),
+            loss: total(|s| Some(s.loss)).unwrap_or(0.0),
+        }
+    }
+
+    fn metrics(
+        self,
+        step: u64,
+        phase: Phase,
+        lr_dynamics: f64,
+        lr_lyapunov: Option<f64>,
+    ) -> StepMetrics {
+        StepMetrics {
+            step,
+            phase,
+            data_loss: self.data,
+            violation: self.violation,
+            loss: self.loss,
+            lr_dynamics,
+            lr_lyapunov,
+        }
     }
 }
 

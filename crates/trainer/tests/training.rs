@@ -136,6 +136,123 @@ fn the_frozen_model_is_bit_identical_across_its_partners_phase() {
     assert_eq!(phases_seen, [true, true], "G moved in its phases, V in its");
 }
 
+/// Every float parameter's gradient in `grads`, in `module`'s visiting order.
+struct CollectGradients<'g>(&'g burn::optim::GradientsParams, Vec<Vec<f32>>);
+
+impl ModuleVisitor for CollectGradients<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let grad = self
+            .0
+            .get::<D>(param.id)
+            .expect("every parameter has a gradient");
+        self.1.push(tensor_to_vec(grad));
+    }
+}
+
+fn gradients<M: Module>(module: &M, grads: &burn::optim::GradientsParams) -> Vec<Vec<f32>> {
+    let mut collect = CollectGradients(grads, Vec::new());
+    module.visit(&mut collect);
+    collect.1
+}
+
+/// The Euclidean norm.
+fn norm<'a>(values: impl Iterator<Item = &'a f32>) -> f64 {
+    values.map(|&x| (x as f64).powi(2)).sum::<f64>().sqrt()
+}
+
+#[test]
+fn a_step_cut_into_uneven_shards_has_the_gradient_and_the_losses_of_one_graph() {
+    let (pool, beta) = pendulum_pool(12, 100);
+    for method in [Method::Icl, Method::Lilad] {
+        let mut config = tiny(method, 10);
+        config.batch_shards = 1;
+        // Steps too small to move an f32 weight of the initial scale (only weights at 0 move,
+        // by about 1e-15): both runs keep the same models to that, so the gradients of V's
+        // phase (steps 5..10) are compared on the same weights too.
+        config.dynamics.learning_rate = 1e-15;
+        config.lyapunov.learning_rate = 1e-15;
+        let mut whole = Trainer::new(config.clone(), &pool, beta, device()).unwrap();
+        // burn initialises parameters lazily, from the backend's one seeded generator: read
+        // them now, before the second trainer seeds it again.
+        let initial = (
+            parameters(whole.dynamics()),
+            whole.lyapunov().map(parameters),
+        );
+        // 8 prompts in shards of 3, 3 and 2.
+        config.batch_shards = 3;
+        let mut sharded = Trainer::new(config.clone(), &pool, beta, device()).unwrap();
+        let sharded_initial = (
+            parameters(sharded.dynamics()),
+            sharded.lyapunov().map(parameters),
+        );
+        assert!(
+            initial == sharded_initial,
+            "both runs start from the same weights"
+        );
+        for k in 0..config.steps {
+            let (whole_grads, whole_metrics) = whole.next_step_gradients().unwrap();
+            let (sharded_grads, sharded_metrics) = sharded.next_step_gradients().unwrap();
+            assert_eq!(
+                whole_metrics.phase, sharded_metrics.phase,
+                "{method:?} step {k}"
+            );
+            let close = |a: f32, b: f32| (a - b).abs() <= 1e-5 * b.abs().max(1e-6);
+            assert!(
+                close(sharded_metrics.loss, whole_metrics.loss)
+                    && close(sharded_metrics.data_loss, whole_metrics.data_loss),
+                "{method:?} step {k}: {sharded_metrics:?} against {whole_metrics:?}"
+            );
+            match (sharded_metrics.violation, whole_metrics.violation) {
+                (Some(a), Some(b)) => assert!(close(a, b), "{method:?} step {k}: {a} against {b}"),
+                (a, b) => assert_eq!(a, b),
+            }
+            let (a, b) = match whole_metrics.phase {
+                Phase::Dynamics => (
+                    gradients(sharded.dynamics(), &sharded_grads),
+                    gradients(whole.dynamics(), &whole_grads),
+                ),
+                Phase::Lyapunov => (
+                    gradients(sharded.lyapunov().unwrap(), &sharded_grads),
+                    gradients(whole.lyapunov().unwrap(), &whole_grads),
+                ),
+            };
+            assert_eq!(a.len(), b.len());
+            // Per tensor, relative to its own size and (for gradients that nearly cancel, a
+            // few 1e-9 against 1e-4 elsewhere) to the size of the whole gradient.
+            let whole_norm = norm(b.iter().flatten());
+            for (i, (a, b)) in a.iter().zip(&b).enumerate() {
+                let difference = norm(
+                    a.iter()
+                        .zip(b)
+                        .map(|(x, y)| x - y)
+                        .collect::<Vec<_>>()
+                        .iter(),
+                );
+                let bound = 1e-4 * norm(b.iter()) + 1e-6 * whole_norm;
+                assert!(
+                    difference <= bound,
+                    "{method:?} step {k}, parameter {i}: the gradients differ by {difference:e} > {bound:e}"
+                );
+            }
+            whole.train_step().unwrap();
+            sharded.train_step().unwrap();
+            let largest_difference = |a: Vec<Vec<f32>>, b: Vec<Vec<f32>>| {
+                a.iter()
+                    .flatten()
+                    .zip(b.iter().flatten())
+                    .map(|(x, y)| (x - y).abs())
+                    .fold(0f32, f32::max)
+            };
+            let moved =
+                largest_difference(parameters(whole.dynamics()), parameters(sharded.dynamics()));
+            assert!(
+                moved < 1e-12,
+                "{method:?} step {k}: G's weights differ by {moved}"
+            );
+        }
+    }
+}
+
 #[test]
 fn icl_trains_no_lyapunov_model() {
     let (pool, beta) = pendulum_pool(12, 100);
