@@ -26,7 +26,7 @@ use lilad_lyapunov::LyapunovModel;
 use lilad_tensor::{Device, Tensor, tensor_from_f32, tensor_to_vec};
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Method, TrainConfig};
+use crate::config::{DataLoss, Method, TrainConfig};
 use crate::error::TrainError;
 use crate::loss::data_loss;
 use crate::shard::{BatchShard, batch_shards, sum_gradients};
@@ -246,73 +246,42 @@ impl<'p> Trainer<'p> {
             .map(|_| self.config.lyapunov.at(k, steps));
         let (x, y) = self.tensors(self.train_prompts.batch(k), &self.device);
         let shards = batch_shards(x.dims()[0], self.config.batch_shards);
-        let (kind, beta, lambda) = (self.config.data_loss, self.beta, self.config.lambda);
-        let (device, dynamics) = (&self.device, &self.dynamics);
-
-        if self.config.is_lyapunov_step(k) {
-            let lyapunov = self.lyapunov.as_ref().expect("LILAD has a Lyapunov model");
-            let (grads, shard_values) = sum_gradients(lyapunov, &shards, |shard| {
-                let dynamics = dynamics.clone().fork(device);
-                let lyapunov = lyapunov.clone().fork(device);
-                let (x, y) = (shard.of(&x), shard.of(&y));
-                // G's output as a constant: no gradient reaches G in V's phase.
-                let predictions = dynamics.forward(x.clone(), y.clone())?.detach();
-                let data = data_loss(predictions.clone(), y.clone(), kind);
-                let violation = lyapunov
-                    .training_values(x, y, predictions)?
-                    .decrease_violation(beta)
-                    .mean();
-                let values = ShardValues::of(shard, &data, Some(&violation), &violation);
-                let grads = GradientsParams::from_grads(
-                    violation.mul_scalar(shard.weight).backward(),
-                    &lyapunov,
-                );
-                Ok::<_, TrainError>((grads, values))
-            })?;
-            let values = ShardValues::sum(&shard_values);
-            self.check_finite(k, "Lyapunov violation", values.loss)?;
-            Ok((
-                grads,
-                values.metrics(k, Phase::Lyapunov, lr_dynamics, lr_lyapunov),
-            ))
+        let phase = if self.config.is_lyapunov_step(k) {
+            Phase::Lyapunov
         } else {
-            let lyapunov = self.lyapunov.as_ref();
-            let (grads, shard_values) = sum_gradients(dynamics, &shards, |shard| {
-                let dynamics = dynamics.clone().fork(device);
-                let (x, y) = (shard.of(&x), shard.of(&y));
-                let predictions = dynamics.forward(x.clone(), y.clone())?;
-                let data = data_loss(predictions.clone(), y.clone(), kind);
-                let (loss, violation) = match lyapunov {
-                    Some(lyapunov) => {
-                        let violation = lyapunov
-                            .clone()
-                            .fork(device)
-                            .training_values(x, y, predictions)?
-                            .decrease_violation(beta)
-                            .mean();
-                        (
-                            data.clone() + violation.clone().mul_scalar(lambda),
-                            Some(violation),
-                        )
-                    }
-                    None => (data.clone(), None),
-                };
-                let values = ShardValues::of(shard, &data, violation.as_ref(), &loss);
+            Phase::Dynamics
+        };
+        let step = StepModels {
+            dynamics: &self.dynamics,
+            lyapunov: self.lyapunov.as_ref(),
+            device: &self.device,
+            data_loss: self.config.data_loss,
+            beta: self.beta,
+            lambda: self.config.lambda,
+            phase,
+        };
+        let (grads, shard_values) = match (phase, &self.lyapunov) {
+            (Phase::Lyapunov, Some(lyapunov)) => sum_gradients(lyapunov, &shards, |shard| {
+                let pass = step.shard_pass(&x, &y, shard)?;
+                let trained = pass.lyapunov.expect("LILAD has a Lyapunov model");
+                let grads = GradientsParams::from_grads(pass.loss.backward(), &trained);
+                Ok::<_, TrainError>((grads, pass.values))
+            })?,
+            _ => sum_gradients(&self.dynamics, &shards, |shard| {
+                let pass = step.shard_pass(&x, &y, shard)?;
                 // Only G's parameters are read out of the gradients: V is frozen in this phase
                 // even though the gradient flowed through it.
-                let grads = GradientsParams::from_grads(
-                    loss.mul_scalar(shard.weight).backward(),
-                    &dynamics,
-                );
-                Ok::<_, TrainError>((grads, values))
-            })?;
-            let values = ShardValues::sum(&shard_values);
-            self.check_finite(k, "loss", values.loss)?;
-            Ok((
-                grads,
-                values.metrics(k, Phase::Dynamics, lr_dynamics, lr_lyapunov),
-            ))
-        }
+                let grads = GradientsParams::from_grads(pass.loss.backward(), &pass.dynamics);
+                Ok::<_, TrainError>((grads, pass.values))
+            })?,
+        };
+        let values = ShardValues::sum(&shard_values);
+        let what = match phase {
+            Phase::Lyapunov => "Lyapunov violation",
+            Phase::Dynamics => "loss",
+        };
+        self.check_finite(k, what, values.loss)?;
+        Ok((grads, values.metrics(k, phase, lr_dynamics, lr_lyapunov)))
     }
 
     fn check_finite(&self, step: u64, what: &'static str, value: f32) -> Result<(), TrainError> {
@@ -365,6 +334,70 @@ impl<'p> Trainer<'p> {
             violation_rate: lyapunov
                 .is_some()
                 .then(|| violations as f32 / queries.max(1) as f32),
+        })
+    }
+}
+
+/// What a step's shards share: the models, the loss settings and the phase.
+struct StepModels<'a> {
+    dynamics: &'a InContextTransformer,
+    lyapunov: Option<&'a LyapunovModel>,
+    device: &'a Device,
+    data_loss: DataLoss,
+    beta: f64,
+    lambda: f64,
+    phase: Phase,
+}
+
+/// One shard's forward pass, on its own forks of the models.
+struct ShardPass {
+    dynamics: InContextTransformer,
+    lyapunov: Option<LyapunovModel>,
+    /// What the phase minimises, times the shard's weight: `data + lambda * violation` in
+    /// `G`'s phase (`data` for ICL), `violation` in `V`'s.
+    loss: Tensor<1>,
+    values: ShardValues,
+}
+
+impl StepModels<'_> {
+    /// The shard's loss terms on fresh forks of the models.
+    fn shard_pass(
+        &self,
+        x: &Tensor<3>,
+        y: &Tensor<3>,
+        shard: &BatchShard,
+    ) -> Result<ShardPass, TrainError> {
+        let dynamics = self.dynamics.clone().fork(self.device);
+        let lyapunov = self.lyapunov.map(|v| v.clone().fork(self.device));
+        let (x, y) = (shard.of(x), shard.of(y));
+        let mut predictions = dynamics.forward(x.clone(), y.clone())?;
+        if self.phase == Phase::Lyapunov {
+            // G's output as a constant: no gradient reaches G in V's phase.
+            predictions = predictions.detach();
+        }
+        let data = data_loss(predictions.clone(), y.clone(), self.data_loss);
+        let violation = match &lyapunov {
+            Some(lyapunov) => Some(
+                lyapunov
+                    .training_values(x, y, predictions)?
+                    .decrease_violation(self.beta)
+                    .mean(),
+            ),
+            None => None,
+        };
+        let loss = match (self.phase, &violation) {
+            (Phase::Lyapunov, Some(violation)) => violation.clone(),
+            (Phase::Dynamics, Some(violation)) => {
+                data.clone() + violation.clone().mul_scalar(self.lambda)
+            }
+            (_, None) => data.clone(),
+        };
+        let values = ShardValues::of(shard, &data, violation.as_ref(), &loss);
+        Ok(ShardPass {
+            dynamics,
+            lyapunov,
+            loss: loss.mul_scalar(shard.weight),
+            values,
         })
     }
 }
