@@ -428,17 +428,18 @@ impl ShardValues {
 
     /// The batch's terms: the sum of the weighted shard terms, in shard order.
     fn sum(shards: &[ShardValues]) -> Self {
-        let total = |term: fn(&ShardValues) -> Option<f32>| {
-            shards
-                .iter()
-                .map(term)
-                .try_fold(0f64, |sum, value| Some(sum + value? as f64))
-                .map(|sum| sum as f32)
+        let total = |term: fn(&ShardValues) -> f32| {
+            shards.iter().map(|s| term(s) as f64).sum::<f64>() as f32
         };
         Self {
-            data: total(|s| Some(s.data)).unwrap_or(0.0),
-            violation: total(|s| s.violation),
-            loss: total(|s| Some(s.loss)).unwrap_or(0.0),
+            data: total(|s| s.data),
+            // Some only when every shard measured it (LILAD).
+            violation: shards
+                .iter()
+                .map(|s| s.violation.map(f64::from))
+                .sum::<Option<f64>>()
+                .map(|sum| sum as f32),
+            loss: total(|s| s.loss),
         }
     }
 
