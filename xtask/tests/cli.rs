@@ -1,5 +1,6 @@
 //! The command line as a user meets it: outputs and error messages.
 
+use std::path::Path;
 use std::process::{Command, Output};
 
 fn xtask(args: &[&str]) -> Output {
@@ -253,19 +254,22 @@ fn a_trained_model_predicts_from_a_users_pairs_and_rejects_a_wrong_dimension() {
     let context = dir.path().join("context.csv");
     std::fs::write(&context, csv).unwrap();
 
-    let out = xtask(&[
-        "predict",
-        "--model",
-        model.to_str().unwrap(),
-        "--context",
-        context.to_str().unwrap(),
-        "--x0",
-        "0.5,-0.2",
-        "--steps",
-        "30",
-        "--format",
-        "json",
-    ]);
+    // `predict` from the model and the initial state (0.5, -0.2), with the context in the file
+    // `context` and further arguments `rest`.
+    let predict = |context: &Path, rest: &[&str]| {
+        let mut args = vec![
+            "predict",
+            "--model",
+            model.to_str().unwrap(),
+            "--context",
+            context.to_str().unwrap(),
+            "--x0",
+            "0.5,-0.2",
+        ];
+        args.extend_from_slice(rest);
+        xtask(&args)
+    };
+    let out = predict(&context, &["--steps", "30", "--format", "json"]);
     assert!(out.status.success(), "{}", stderr(&out));
     let prediction: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(prediction["method"], "lilad");
@@ -281,21 +285,9 @@ fn a_trained_model_predicts_from_a_users_pairs_and_rejects_a_wrong_dimension() {
         .collect();
     assert!(v.windows(2).all(|w| w[1] <= 0.995 * w[0] + 1e-9), "{v:?}");
 
-    // Three steps from the model with the context in `wrong`.
+    // Three steps with the context in `wrong`.
     let wrong = dir.path().join("wrong.csv");
-    let predict_with_wrong_context = || {
-        xtask(&[
-            "predict",
-            "--model",
-            model.to_str().unwrap(),
-            "--context",
-            wrong.to_str().unwrap(),
-            "--x0",
-            "0.5,-0.2",
-            "--steps",
-            "3",
-        ])
-    };
+    let predict_with_wrong_context = || predict(&wrong, &["--steps", "3"]);
 
     // A three-dimensional context for a two-dimensional model.
     std::fs::write(&wrong, "1,2,3,4,5,6\n0.1,0.2,0.3,0.4,0.5,0.6\n").unwrap();
