@@ -2,20 +2,22 @@
 //!
 //! MAML and CVaR train on the same pool and the same training split as ICL and LILAD, and are
 //! cached like them: `<root>/models/<system>-<method>-<hash>/` holds the saved model, written
-//! atomically.
+//! atomically. A cached model that fails to load is named on stderr with the reason and
+//! trained again.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use lilad_baselines::{
-    CvarConfig, CvarModel, MamlConfig, MamlModel, StableLinearConfig, StableLinearMethod,
-    train_cvar, train_maml,
+    BaselineError, CvarConfig, CvarModel, MamlConfig, MamlModel, StableLinearConfig,
+    StableLinearMethod, train_cvar, train_maml,
 };
 use lilad_dataset::{DynamicsMethod, TaskPool};
 use lilad_systems::SystemSpec;
 use lilad_tensor::BackendKind;
 use lilad_trainer::Profile;
+
+use crate::report::Reporter;
 
 /// The configuration of MAML under a profile (batches of at most `train_tasks` tasks).
 pub fn maml_config(profile: Profile, seed: Option<u64>, train_tasks: usize) -> MamlConfig {
@@ -62,21 +64,7 @@ pub struct BaselineRun<'a> {
     /// Backend.
     pub backend: BackendKind,
     /// Progress display.
-    pub progress: &'a MultiProgress,
-}
-
-fn bar(run: &BaselineRun<'_>, name: &str, steps: usize) -> ProgressBar {
-    let bar = run.progress.add(
-        ProgressBar::new(steps as u64).with_style(
-            ProgressStyle::with_template(
-                "{prefix:>12} [{bar:30}] {pos}/{len} {msg} ({per_sec}, eta {eta})",
-            )
-            .expect("valid template")
-            .progress_chars("=> "),
-        ),
-    );
-    bar.set_prefix(format!("{}-{name}", run.spec.name));
-    bar
+    pub progress: &'a Reporter,
 }
 
 /// Saves into a staging directory, then moves it into place ([`lilad_trainer::replace_dir`]).
@@ -121,48 +109,92 @@ impl BaselineConfig {
 }
 
 impl BaselineRun<'_> {
-    /// Whether `dir` holds a finished model, which is then loaded instead of trained.
+    /// Whether `dir` holds a finished model that loads, which is then loaded instead of
+    /// trained.
     pub fn is_finished(&self) -> bool {
+        let device = self.backend.device();
         self.dir.join(lilad_baselines::CONFIG_FILE).is_file()
+            && (MamlModel::load(&self.dir, &device).is_ok()
+                || CvarModel::load(&self.dir, &device).is_ok())
+    }
+
+    /// `<system>-<method>`, the label of the bar and the lines.
+    fn label(&self, method: &str) -> String {
+        format!("{}-{method}", self.spec.name)
+    }
+
+    /// The model cached in `dir`, loaded with `load`: `None` when there is none, or when the
+    /// one there fails to load, which is then named on stderr with the reason and removed so
+    /// that it is trained again.
+    fn cached<M>(
+        &self,
+        method: &str,
+        load: impl FnOnce(&Path) -> Result<M, BaselineError>,
+    ) -> Result<Option<M>> {
+        if !self.dir.join(lilad_baselines::CONFIG_FILE).is_file() {
+            return Ok(None);
+        }
+        match load(&self.dir) {
+            Ok(model) => {
+                self.progress.line(format!(
+                    "{}: finished model in {} reused",
+                    self.label(method),
+                    self.dir.display()
+                ));
+                Ok(Some(model))
+            }
+            Err(err) => {
+                self.progress.warn(format!(
+                    "rejected the cached model {}: {err}; training it again",
+                    self.dir.display()
+                ));
+                std::fs::remove_dir_all(&self.dir)
+                    .with_context(|| format!("removing the rejected {}", self.dir.display()))?;
+                Ok(None)
+            }
+        }
     }
 }
 
 /// Trains MAML (or loads it when `run.dir` holds a finished model).
 fn maml(run: &BaselineRun<'_>, config: &MamlConfig) -> Result<MamlModel> {
-    let device = run.backend.autodiff_device();
-    if run.is_finished() {
-        return Ok(MamlModel::load(&run.dir, &run.backend.device())?);
+    if let Some(model) = run.cached("maml", |dir| MamlModel::load(dir, &run.backend.device()))? {
+        return Ok(model);
     }
-    let bar = bar(run, "maml", config.steps);
+    let device = run.backend.autodiff_device();
+    let mut bar = run
+        .progress
+        .training(&run.label("maml"), config.steps as u64);
+    bar.start(0);
     let model = train_maml(run.pool, run.train_tasks, config, &device, |p| {
-        bar.set_position(p.step as u64 + 1);
-        bar.set_message(format!(
-            "support {:.4} query {:.4}",
-            p.support_loss, p.query_loss
-        ));
+        let message = format!("support {:.4} query {:.4}", p.support_loss, p.query_loss);
+        bar.update(p.step as u64, message, false);
     })
     .with_context(|| format!("training MAML on {}", run.spec.name))?;
-    bar.finish_and_clear();
+    bar.finish();
     save_atomically(&run.dir, |dir| Ok(model.save(dir)?))?;
     Ok(MamlModel::load(&run.dir, &run.backend.device())?)
 }
 
 /// Trains CVaR (or loads it when `run.dir` holds a finished model).
 fn cvar(run: &BaselineRun<'_>, config: &CvarConfig) -> Result<CvarModel> {
-    let device = run.backend.autodiff_device();
-    if run.is_finished() {
-        return Ok(CvarModel::load(&run.dir, &run.backend.device())?);
+    if let Some(model) = run.cached("cvar", |dir| CvarModel::load(dir, &run.backend.device()))? {
+        return Ok(model);
     }
-    let bar = bar(run, "cvar", config.steps);
+    let device = run.backend.autodiff_device();
+    let mut bar = run
+        .progress
+        .training(&run.label("cvar"), config.steps as u64);
+    bar.start(0);
     let model = train_cvar(run.pool, run.train_tasks, config, &device, |p| {
-        bar.set_position(p.step as u64 + 1);
-        bar.set_message(format!(
+        let message = format!(
             "objective {:.4} mean {:.4} tau {:.3}/{:.3}",
             p.objective, p.mean_loss, p.tau_sample, p.tau_task
-        ));
+        );
+        bar.update(p.step as u64, message, false);
     })
     .with_context(|| format!("training CVaR on {}", run.spec.name))?;
-    bar.finish_and_clear();
+    bar.finish();
     save_atomically(&run.dir, |dir| Ok(model.save(dir)?))?;
     Ok(CvarModel::load(&run.dir, &run.backend.device())?)
 }

@@ -3,22 +3,25 @@
 //! - Figure 1 (pendulum): phase portraits of ICL, LILAD and the ground truth for test task 0,
 //!   each with its one-step vector field and the rollouts from the protocol's first two initial
 //!   states, all in one bounding box.
-//! - Figure 2 (PDE): heatmaps of the ground truth, LILAD and ICL at a few times of the rollout
-//!   of test task 0 from the first initial state.
+//! - Figure 2 (PDE): heatmaps of the ground truth, LILAD and ICL at the steps where the ground
+//!   truth still moves (see [`FIGURE2_LAST_SHARE`]) of the rollout of test task 0 from the
+//!   first initial state, and below them the errors |LILAD - truth| and |ICL - truth| on a
+//!   scale of their own.
 
 use std::collections::BTreeMap;
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use indicatif::MultiProgress;
 use lilad_certify::{AdaptedInContext, CertifyConfig, InContextMethod};
 use lilad_dataset::{ContextPairs, TestProtocol};
 use lilad_systems::SystemSpec;
 use lilad_trainer::TrainedModel;
 
 use crate::figures::{
-    HeatmapRow, PhasePanel, common_bounds, heatmap_sequence, phase_portraits, vector_field_grid,
+    HeatmapGroup, HeatmapRow, HeatmapScale, PhasePanel, common_bounds, heatmap_sequence,
+    phase_portraits, vector_field_grid,
 };
+use crate::report::Reporter;
 
 /// Arrows per side of the vector-field grid.
 const FIELD_GRID: usize = 15;
@@ -30,7 +33,7 @@ pub fn draw(
     protocol: &TestProtocol,
     trained: &BTreeMap<&str, TrainedModel>,
     root: &Path,
-    progress: &MultiProgress,
+    progress: &Reporter,
 ) -> Result<()> {
     let (Some(icl), Some(lilad)) = (trained.get("icl"), trained.get("lilad")) else {
         return Ok(());
@@ -40,12 +43,12 @@ pub fn draw(
         "sp" => {
             std::fs::create_dir_all(&figures)?;
             let paths = figure1(spec, protocol, icl, lilad, &figures.join("figure1"))?;
-            let _ = progress.println(format!("figure 1: {}", paths.join(", ")));
+            progress.note(format!("figure 1: {}", paths.join(", ")));
         }
         "pde" => {
             std::fs::create_dir_all(&figures)?;
-            let paths = figure2(protocol, icl, lilad, &figures.join("figure2"))?;
-            let _ = progress.println(format!("figure 2: {}", paths.join(", ")));
+            let paths = figure2(spec, protocol, icl, lilad, &figures.join("figure2"))?;
+            progress.note(format!("figure 2: {}", paths.join(", ")));
         }
         _ => {}
     }
@@ -171,7 +174,48 @@ fn figure1(
     Ok(written.iter().map(|p| p.display().to_string()).collect())
 }
 
+/// Frames of Figure 2: step 0 and the first steps at which the ground truth's root-mean-square
+/// value is down by equal factors to this share of its start (`8^(-k/4)`: 59%, 35%, 21%,
+/// 12.5%). The field of a dissipative PDE decays fast, so evenly spaced steps would show a
+/// flat field in most columns; these show it while it still moves, whatever `dt` is.
+const FIGURE2_LAST_SHARE: f64 = 0.125;
+/// Columns of Figure 2.
+const FIGURE2_FRAMES: usize = 5;
+
+/// The steps Figure 2 shows for a ground-truth rollout `states` of `d` values per step (see
+/// [`FIGURE2_LAST_SHARE`]): strictly increasing, at most `FIGURE2_FRAMES` of them, the last at
+/// most the horizon. A level the rollout never falls to takes the horizon.
+fn figure2_steps(states: &[f64], d: usize) -> Vec<usize> {
+    let horizon = states.len() / d - 1;
+    let rms = |t: usize| {
+        let frame = &states[t * d..(t + 1) * d];
+        (frame.iter().map(|v| v * v).sum::<f64>() / d as f64).sqrt()
+    };
+    let start = rms(0);
+    let mut steps = vec![0];
+    for k in 1..FIGURE2_FRAMES {
+        let share = FIGURE2_LAST_SHARE.powf(k as f64 / (FIGURE2_FRAMES - 1) as f64);
+        let reached = (1..=horizon)
+            .find(|&t| rms(t) <= share * start)
+            .unwrap_or(horizon);
+        // Two levels reached at one step: the later frame moves on by one.
+        let previous = *steps.last().expect("step 0 is there");
+        let step = reached.max(previous + 1);
+        if step > horizon {
+            break;
+        }
+        steps.push(step);
+    }
+    steps
+}
+
+/// A column title of Figure 2: the step, and the time it stands for.
+fn figure2_title(step: usize, dt: f64) -> String {
+    format!("step {step}\nt = {:.2}", step as f64 * dt)
+}
+
 fn figure2(
+    spec: &SystemSpec,
     protocol: &TestProtocol,
     icl: &TrainedModel,
     lilad: &TrainedModel,
@@ -186,32 +230,88 @@ fn figure2(
     );
     let start = &protocol.initial_states[..d];
     let steps = protocol.horizon;
-    let times: Vec<usize> = [0, steps / 10, steps / 4, steps / 2, steps]
-        .into_iter()
-        .collect();
+    let truth = protocol.ground_truth(task, 0);
+    let times = figure2_steps(truth, d);
     let frames = |states: &[f64]| -> Vec<Vec<f64>> {
         times
             .iter()
             .map(|&t| states[t * d..(t + 1) * d].to_vec())
             .collect()
     };
-    let truth = protocol.ground_truth(task, 0);
+    let errors = |states: &[f64]| -> Vec<Vec<f64>> {
+        times
+            .iter()
+            .map(|&t| {
+                let range = t * d..(t + 1) * d;
+                states[range.clone()]
+                    .iter()
+                    .zip(&truth[range])
+                    .map(|(model, truth)| (model - truth).abs())
+                    .collect()
+            })
+            .collect()
+    };
     let lilad_states = model_rollouts(lilad, "lilad", protocol, task, start, steps)?.remove(0);
     let icl_states = model_rollouts(icl, "icl", protocol, task, start, steps)?.remove(0);
-    let rows = vec![
-        HeatmapRow {
-            label: "Ground truth".into(),
-            frames: frames(truth),
+    let row = |label: &str, frames: Vec<Vec<f64>>| HeatmapRow {
+        label: label.into(),
+        frames,
+    };
+    let groups = [
+        HeatmapGroup {
+            rows: vec![
+                row("Ground truth", frames(truth)),
+                row("LILAD", frames(&lilad_states)),
+                row("ICL", frames(&icl_states)),
+            ],
+            scale: HeatmapScale::Diverging,
         },
-        HeatmapRow {
-            label: "LILAD".into(),
-            frames: frames(&lilad_states),
-        },
-        HeatmapRow {
-            label: "ICL".into(),
-            frames: frames(&icl_states),
+        HeatmapGroup {
+            rows: vec![
+                row("|LILAD - truth|", errors(&lilad_states)),
+                row("|ICL - truth|", errors(&icl_states)),
+            ],
+            scale: HeatmapScale::Sequential,
         },
     ];
-    let written = heatmap_sequence(stem, &rows, &times, grid).context("drawing figure 2")?;
+    let columns: Vec<String> = times
+        .iter()
+        .map(|&t| figure2_title(t, spec.discretisation.dt))
+        .collect();
+    let written = heatmap_sequence(stem, &groups, &columns, grid).context("drawing figure 2")?;
     Ok(written.iter().map(|p| p.display().to_string()).collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A rollout of `d` equal values per step, `value(t)` at step `t`.
+    fn rollout(d: usize, horizon: usize, value: impl Fn(usize) -> f64) -> Vec<f64> {
+        (0..=horizon)
+            .flat_map(|t| std::iter::repeat_n(value(t), d))
+            .collect()
+    }
+
+    #[test]
+    fn figure2_shows_the_field_while_it_decays() {
+        // Halving every step: 59% at step 1, 35% at 2, 21% and 12.5% both at 3, so the last
+        // frame moves on to 4.
+        let steps = figure2_steps(&rollout(4, 100, |t| 0.5f64.powi(t as i32)), 4);
+        assert_eq!(steps, [0, 1, 2, 3, 4]);
+        // Decaying by 5% a step, as the PDE's slow mode does.
+        let steps = figure2_steps(&rollout(4, 100, |t| 0.95f64.powi(t as i32)), 4);
+        assert_eq!(steps, [0, 11, 21, 31, 41]);
+        // A field that does not decay: the horizon, once.
+        let steps = figure2_steps(&rollout(4, 100, |_| 1.0), 4);
+        assert_eq!(steps, [0, 100]);
+        // A short rollout holds at most horizon + 1 frames.
+        let steps = figure2_steps(&rollout(4, 2, |t| 0.5f64.powi(t as i32)), 4);
+        assert_eq!(steps, [0, 1, 2]);
+    }
+
+    #[test]
+    fn figure2_titles_give_step_and_time() {
+        assert_eq!(figure2_title(10, 0.05), "step 10\nt = 0.50");
+    }
 }

@@ -7,12 +7,15 @@
 //! - `cargo xtask train`: one training run (ICL, LILAD, MAML, CVaR), resumable.
 //! - `cargo xtask predict`: a trained model adapted to a user's pairs, rolled out.
 //! - `cargo xtask reproduce-table1`: the paper's Table 1 and figures, end to end.
+//!
+//! Progress goes to stderr (module `report`): bars on a terminal, plain lines in a log file.
 
 mod baselines;
 mod figures;
 mod figures_of_run;
 mod generate;
 mod predict;
+mod report;
 mod reproduce;
 mod simulate;
 mod stable_linear;

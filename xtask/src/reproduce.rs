@@ -11,7 +11,6 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
-use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use lilad_certify::{CertifyConfig, InContextMethod};
 use lilad_dataset::{DynamicsMethod, Evaluation, TestProtocol, evaluate};
 use lilad_systems::SystemSpec;
@@ -19,6 +18,7 @@ use lilad_tensor::BackendKind;
 use lilad_trainer::{Method, Profile, TrainConfig, TrainedModel, write_atomic};
 use serde::Serialize;
 
+use crate::report::{ReportArgs, Reporter};
 use crate::table::{self, METHODS, PaperTable, SystemResults};
 use crate::train::{pool_of_size, train_in_context};
 use crate::util::{load_system, workspace_root};
@@ -52,6 +52,30 @@ pub struct Args {
     /// Retrain every model instead of reusing finished ones.
     #[arg(long)]
     force: bool,
+    /// Train LILAD with this configuration (TOML, as `train --print-config` writes it) on
+    /// every system instead of the profile's; cached under its own hash.
+    #[arg(long, value_name = "FILE.toml")]
+    lilad_config: Option<PathBuf>,
+    /// Train ICL with this configuration instead of the profile's (as `--lilad-config`).
+    #[arg(long, value_name = "FILE.toml")]
+    icl_config: Option<PathBuf>,
+    #[command(flatten)]
+    report: ReportArgs,
+}
+
+/// The configuration of `method` read from `path` (`--lilad-config`, `--icl-config`).
+fn method_config_file(path: &Path, method: Method, flag: &str) -> Result<TrainConfig> {
+    let config = TrainConfig::from_toml_file(path)?;
+    if config.method != method {
+        bail!(
+            "{flag} {}: field `method` is `{}`; this option takes a configuration with \
+             method = \"{}\"",
+            path.display(),
+            config.method.name(),
+            method.name()
+        );
+    }
+    Ok(config)
 }
 
 /// Wall time of one stage.
@@ -189,6 +213,11 @@ pub fn run(args: Args) -> Result<()> {
         .copied()
         .filter(|m| args.methods.iter().any(|a| a == m))
         .collect();
+    // The table's columns: the methods, and LILAD's uncertified G beside LILAD.
+    let mut columns = methods.clone();
+    if methods.contains(&"lilad") {
+        columns.push(table::LILAD_UNCERTIFIED);
+    }
     let specs: Vec<SystemSpec> = args
         .systems
         .iter()
@@ -199,33 +228,48 @@ pub fn run(args: Args) -> Result<()> {
     std::fs::create_dir_all(&root).with_context(|| format!("creating {}", root.display()))?;
     let paper = PaperTable::load(&workspace_root().join("data/paper-table1.json"))?;
 
-    let progress = MultiProgress::new();
-    let matrix = progress.add(
-        ProgressBar::new((specs.len() * methods.len()) as u64).with_style(
-            ProgressStyle::with_template(
-                "{prefix:>12} [{bar:30}] {pos}/{len} methods evaluated, {msg} ({elapsed})",
-            )
-            .expect("valid template")
-            .progress_chars("=> "),
-        ),
+    // Bars on a terminal; off one (a log file, CI), a line per stage started and done.
+    let progress = Reporter::new(&args.report);
+    let matrix = progress.stages(
+        "table 1",
+        (specs.len() * methods.len()) as u64,
+        "methods evaluated",
     );
-    matrix.set_prefix("table 1");
     let mut stages = Vec::new();
     let mut models = Vec::new();
     let mut results = Vec::new();
     let certify = CertifyConfig::default();
 
+    let lilad_file = (args.lilad_config.as_deref())
+        .map(|path| method_config_file(path, Method::Lilad, "--lilad-config"))
+        .transpose()?;
+    let icl_file = (args.icl_config.as_deref())
+        .map(|path| method_config_file(path, Method::Icl, "--icl-config"))
+        .transpose()?;
+    // A configuration file stands for every system; --seed still applies.
+    let configured = |file: &Option<TrainConfig>, method: Method, spec: &SystemSpec| match file {
+        Some(config) => {
+            let mut config = config.clone();
+            if let Some(seed) = args.seed {
+                config.seed = seed;
+            }
+            config
+        }
+        None => in_context_config(args.profile, method, spec, args.seed),
+    };
     for spec in &specs {
-        let icl_config = in_context_config(args.profile, Method::Icl, spec, args.seed);
-        let lilad_config = in_context_config(args.profile, Method::Lilad, spec, args.seed);
+        let icl_config = configured(&icl_file, Method::Icl, spec);
+        let lilad_config = configured(&lilad_file, Method::Lilad, spec);
         let mut stage = |name: &str, since: Instant| {
+            let seconds = since.elapsed().as_secs_f64();
+            matrix.done(&spec.name, name, seconds);
             stages.push(Stage {
                 system: spec.name.clone(),
                 stage: name.to_string(),
-                seconds: since.elapsed().as_secs_f64(),
+                seconds,
             })
         };
-        matrix.set_message(format!("{}: pool", spec.name));
+        matrix.start(&spec.name, "pool");
         let t = Instant::now();
         let pool = pool_of_size(
             spec,
@@ -237,6 +281,7 @@ pub fn run(args: Args) -> Result<()> {
         stage("pool", t);
         // One test-time context size for every method: the in-context models' context.
         let protocol = TestProtocol::with_context_pairs(spec, lilad_config.model.context);
+        let out_of_box = TestProtocol::out_of_box(spec, lilad_config.model.context);
         let spec_json = serde_json::to_string(spec)?;
 
         let mut trained: BTreeMap<&str, TrainedModel> = BTreeMap::new();
@@ -244,7 +289,7 @@ pub fn run(args: Args) -> Result<()> {
             if !methods.contains(&name) {
                 continue;
             }
-            matrix.set_message(format!("{}: training {name}", spec.name));
+            matrix.start(&spec.name, &format!("train {name}"));
             let toml = config.to_toml();
             let hash = config_hash(&[&toml, &spec_json, args.backend.name()]);
             let dir = root
@@ -271,13 +316,14 @@ pub fn run(args: Args) -> Result<()> {
 
         let (train_tasks, _) = pool.train_validation_split(lilad_config.validation_tasks);
         let mut evaluations: BTreeMap<String, Evaluation> = BTreeMap::new();
+        let mut out_of_box_evaluations: BTreeMap<String, Evaluation> = BTreeMap::new();
         for &name in &methods {
             let t = Instant::now();
             let method: Box<dyn DynamicsMethod + '_> = match name {
                 "icl" | "lilad" => Box::new(InContextMethod::new(&trained[name], name, certify)),
                 "stable-linear" => crate::baselines::stable_linear(),
                 "maml" | "cvar" => {
-                    matrix.set_message(format!("{}: training {name}", spec.name));
+                    matrix.start(&spec.name, &format!("train {name}"));
                     let baseline = crate::baselines::BaselineConfig::of(
                         name,
                         args.profile,
@@ -321,12 +367,28 @@ pub fn run(args: Args) -> Result<()> {
                 }
                 other => bail!("no such method `{other}`"),
             };
-            matrix.set_message(format!("{}: evaluating {name}", spec.name));
-            let t = Instant::now();
-            let evaluation = evaluate(method.as_ref(), &protocol, spec.converged_radius)
-                .with_context(|| format!("evaluating {name} on {}", spec.name))?;
-            stage(&format!("evaluate {name}"), t);
-            evaluations.insert(name.to_string(), evaluation);
+            // LILAD's G without the certificate, beside LILAD: what training did to G apart
+            // from what gamma changes.
+            let uncertified = (name == "lilad").then(|| {
+                Box::new(InContextMethod::uncertified(
+                    &trained[name],
+                    table::LILAD_UNCERTIFIED,
+                )) as Box<dyn DynamicsMethod + '_>
+            });
+            for method in std::iter::once(method).chain(uncertified) {
+                let name = method.name().to_string();
+                matrix.start(&spec.name, &format!("evaluate {name}"));
+                let t = Instant::now();
+                for (protocol, into) in [
+                    (&protocol, &mut evaluations),
+                    (&out_of_box, &mut out_of_box_evaluations),
+                ] {
+                    let evaluation = evaluate(method.as_ref(), protocol, spec.converged_radius)
+                        .with_context(|| format!("evaluating {name} on {}", spec.name))?;
+                    into.insert(name.clone(), evaluation);
+                }
+                stage(&format!("evaluate {name}"), t);
+            }
             matrix.inc(1);
         }
         let paper_row = paper.systems.get(&table::paper_system_name(&spec.name));
@@ -343,13 +405,21 @@ pub fn run(args: Args) -> Result<()> {
             converged_radius: spec.converged_radius,
             evaluations,
             beyond_paper,
+            truth_converged: protocol.ground_truth_converged(spec.converged_radius),
+            out_of_box: table::OutOfBox {
+                scale: spec.test.ood_scale,
+                scaled: spec.test.ood_scaled.clone(),
+                truth_converged: out_of_box.ground_truth_converged(spec.converged_radius),
+                evaluations: out_of_box_evaluations,
+            },
         };
+        matrix.start(&spec.name, "figures");
         let t = Instant::now();
         crate::figures_of_run::draw(spec, &protocol, &trained, &root, &progress)?;
         stage("figures", t);
         results.push(system_results);
         // The table so far, after every system: an interrupted run keeps what it finished.
-        write_tables(&root, &results, &paper, &methods)?;
+        write_tables(&root, &results, &paper, &columns)?;
     }
     matrix.finish_and_clear();
 
@@ -369,7 +439,7 @@ pub fn run(args: Args) -> Result<()> {
         &root.join("manifest.json"),
         serde_json::to_string_pretty(&manifest)?.as_bytes(),
     )?;
-    print!("{}", table::markdown(&results, &paper, &methods));
+    print!("{}", table::markdown(&results, &paper, &columns));
     eprintln!(
         "wrote {} in {:.1} min",
         root.display(),

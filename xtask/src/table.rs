@@ -11,6 +11,15 @@ use serde::{Deserialize, Serialize};
 /// The methods in the paper's column order.
 pub const METHODS: [&str; 5] = ["icl", "maml", "cvar", "stable-linear", "lilad"];
 
+/// LILAD's `G` rolled out without `gamma`: a diagnostic column beside the methods (never
+/// bold), evaluated whenever LILAD is.
+pub const LILAD_UNCERTIFIED: &str = "lilad-uncertified";
+
+/// Whether a column is a diagnostic rather than a method of the comparison.
+pub fn is_diagnostic(method: &str) -> bool {
+    method == LILAD_UNCERTIFIED
+}
+
 /// Column titles of [`METHODS`].
 pub fn method_title(method: &str) -> &'static str {
     match method {
@@ -19,6 +28,7 @@ pub fn method_title(method: &str) -> &'static str {
         "cvar" => "CVaR",
         "stable-linear" => "Stable-Linear",
         "lilad" => "LILAD",
+        LILAD_UNCERTIFIED => "LILAD (G uncertified)",
         _ => "?",
     }
 }
@@ -121,6 +131,61 @@ pub struct SystemResults {
     pub evaluations: BTreeMap<String, Evaluation>,
     /// Methods the paper did not run on this system.
     pub beyond_paper: Vec<String>,
+    /// Ground-truth rollouts of the test protocol that converge, of how many.
+    pub truth_converged: (usize, usize),
+    /// The same test tasks and contexts from initial states outside the training box.
+    pub out_of_box: OutOfBox,
+}
+
+/// The out-of-box evaluation of one system.
+#[derive(Clone, Debug, Serialize)]
+pub struct OutOfBox {
+    /// The factor the test initial states were scaled by (`[test] ood_scale`).
+    pub scale: f64,
+    /// The coordinates it scaled (empty: all).
+    pub scaled: Vec<String>,
+    /// Ground-truth rollouts from the scaled states that converge, of how many.
+    pub truth_converged: (usize, usize),
+    /// Evaluations, keyed by method.
+    pub evaluations: BTreeMap<String, Evaluation>,
+}
+
+/// What LILAD's certificates say over one evaluation's rollouts.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct CertificateSummary {
+    /// Rollouts whose certificate holds.
+    pub certified: usize,
+    /// Rollouts.
+    pub rollouts: usize,
+    /// Steps attenuated (`gamma < 1`) where `f32` resolves `V`.
+    pub attenuated_resolved: usize,
+    /// Steps where `f32` resolves `V`.
+    pub resolved: usize,
+}
+
+impl CertificateSummary {
+    /// The summary of the certificates in an evaluation's rollout details (zero rollouts
+    /// without any).
+    pub fn of(evaluation: &Evaluation) -> Self {
+        let mut summary = Self::default();
+        for rollout in &evaluation.rollouts {
+            let Some(details) = &rollout.details else {
+                continue;
+            };
+            let certificate = &details["certificate"];
+            let count = |field: &str| certificate[field].as_u64().unwrap_or(0) as usize;
+            summary.rollouts += 1;
+            summary.certified += details["certified"].as_bool().unwrap_or(false) as usize;
+            summary.attenuated_resolved += count("attenuated_resolved_steps");
+            summary.resolved += count("steps") - count("unresolved_steps");
+        }
+        summary
+    }
+
+    /// Share of the resolved steps that were attenuated.
+    pub fn attenuated_share(&self) -> f64 {
+        self.attenuated_resolved as f64 / self.resolved.max(1) as f64
+    }
 }
 
 fn format_summary(s: Summary) -> String {
@@ -155,6 +220,7 @@ pub fn markdown(results: &[SystemResults], paper: &PaperTable, methods: &[&str])
         for metric in [Metric::Mae, Metric::Rmse] {
             let best = methods
                 .iter()
+                .filter(|m| !is_diagnostic(m))
                 .filter_map(|m| system.evaluations.get(*m))
                 .map(|e| metric.of(e).mean)
                 .filter(|v| v.is_finite())
@@ -167,7 +233,7 @@ pub fn markdown(results: &[SystemResults], paper: &PaperTable, methods: &[&str])
                     };
                     let summary = metric.of(evaluation);
                     let mut cell = format_summary(summary);
-                    if summary.mean == best {
+                    if summary.mean == best && !is_diagnostic(m) {
                         cell = format!("**{cell}**");
                     }
                     match paper.value(&system.system, metric, m) {
@@ -202,11 +268,10 @@ pub fn markdown(results: &[SystemResults], paper: &PaperTable, methods: &[&str])
         let cells: Vec<String> = methods
             .iter()
             .map(|m| {
-                system.evaluations.get(*m).map_or("—".into(), |e| {
-                    let n = e.rollouts.len();
-                    let k = e.rollouts.iter().filter(|r| r.converged).count();
-                    format!("{k}/{n}")
-                })
+                system
+                    .evaluations
+                    .get(*m)
+                    .map_or("—".into(), converged_cell)
             })
             .collect();
         let _ = writeln!(
@@ -217,13 +282,145 @@ pub fn markdown(results: &[SystemResults], paper: &PaperTable, methods: &[&str])
             cells.join(" | ")
         );
     }
+    certificates_markdown(&mut out, results);
+    out_of_box_markdown(&mut out, results, methods);
     out
 }
 
-/// The CSV table: one row per system, metric and method.
+/// `k/n` of converged rollouts.
+fn converged_cell(evaluation: &Evaluation) -> String {
+    let k = evaluation.rollouts.iter().filter(|r| r.converged).count();
+    format!("{k}/{}", evaluation.rollouts.len())
+}
+
+/// LILAD's certificates in and out of the box.
+fn certificates_markdown(out: &mut String, results: &[SystemResults]) {
+    let rows: Vec<(String, [CertificateSummary; 2])> = results
+        .iter()
+        .filter_map(|system| {
+            let in_box = system.evaluations.get("lilad")?;
+            let out_of_box = system.out_of_box.evaluations.get("lilad");
+            Some((
+                paper_system_name(&system.system),
+                [
+                    CertificateSummary::of(in_box),
+                    out_of_box.map(CertificateSummary::of).unwrap_or_default(),
+                ],
+            ))
+        })
+        .collect();
+    if rows.is_empty() {
+        return;
+    }
+    let _ = writeln!(
+        out,
+        "\nLILAD's certificates: rollouts certified, and the share of the steps where `f32` \
+         resolves `V` that the certificate attenuated (`gamma < 1`):\n"
+    );
+    let _ = writeln!(
+        out,
+        "| Env | certified | attenuated | certified (out of the box) | attenuated (out of the box) |"
+    );
+    let _ = writeln!(out, "|---|---|---|---|---|");
+    for (name, [in_box, out_of_box]) in rows {
+        let cell = |c: CertificateSummary| {
+            if c.rollouts == 0 {
+                ["—".to_string(), "—".to_string()]
+            } else {
+                [
+                    format!("{}/{}", c.certified, c.rollouts),
+                    format!("{:.1}%", 100.0 * c.attenuated_share()),
+                ]
+            }
+        };
+        let [a, b] = cell(in_box);
+        let [c, d] = cell(out_of_box);
+        let _ = writeln!(out, "| {name} | {a} | {b} | {c} | {d} |");
+    }
+}
+
+/// The out-of-box table: MAE, converged and diverged rollouts of every method.
+fn out_of_box_markdown(out: &mut String, results: &[SystemResults], methods: &[&str]) {
+    if results.iter().all(|s| s.out_of_box.evaluations.is_empty()) {
+        return;
+    }
+    let header: Vec<&str> = methods.iter().map(|m| method_title(m)).collect();
+    let _ = writeln!(
+        out,
+        "\nOut of the training box: the same test tasks and contexts, rolled out from the test \
+         initial states scaled by `ood_scale` (MAE against the ground truth from those states; \
+         converged: ends within the radius; diverged: leaves the floating-point range or ends \
+         farther out than it started):\n"
+    );
+    let _ = writeln!(
+        out,
+        "| Env | scale | truth converged | | {} |",
+        header.join(" | ")
+    );
+    let _ = writeln!(out, "|---|---|---|---|{}", "---|".repeat(methods.len()));
+    for system in results {
+        let ood = &system.out_of_box;
+        if ood.evaluations.is_empty() {
+            continue;
+        }
+        let best = methods
+            .iter()
+            .filter(|m| !is_diagnostic(m))
+            .filter_map(|m| ood.evaluations.get(*m))
+            .map(|e| e.mae.mean)
+            .filter(|v| v.is_finite())
+            .fold(f64::INFINITY, f64::min);
+        let row = |cell: &dyn Fn(&str, &Evaluation) -> String| {
+            let cells: Vec<String> = methods
+                .iter()
+                .map(|m| ood.evaluations.get(*m).map_or("—".into(), |e| cell(m, e)))
+                .collect();
+            cells.join(" | ")
+        };
+        let scale = if ood.scaled.is_empty() {
+            format!("{}", ood.scale)
+        } else {
+            format!("{} ({})", ood.scale, ood.scaled.join(", "))
+        };
+        let (k, n) = ood.truth_converged;
+        let lines = [
+            (
+                "MAE",
+                row(&|m, e| {
+                    let cell = format_summary(e.mae);
+                    if e.mae.mean == best && !is_diagnostic(m) {
+                        format!("**{cell}**")
+                    } else {
+                        cell
+                    }
+                }),
+            ),
+            ("converged", row(&|_, e| converged_cell(e))),
+            (
+                "diverged",
+                row(&|_, e| format!("{}/{}", e.diverged, e.rollouts.len())),
+            ),
+        ];
+        for (i, (label, cells)) in lines.iter().enumerate() {
+            let (env, scale, truth) = if i == 0 {
+                (
+                    paper_system_name(&system.system),
+                    scale.clone(),
+                    format!("{k}/{n}"),
+                )
+            } else {
+                (String::new(), String::new(), String::new())
+            };
+            let _ = writeln!(out, "| {env} | {scale} | {truth} | {label} | {cells} |");
+        }
+    }
+}
+
+/// The CSV table: one row per protocol (`in_box`, `out_of_box`), system, metric and method.
 pub fn csv(results: &[SystemResults], paper: &PaperTable, methods: &[&str]) -> Result<String> {
     let mut writer = csv::Writer::from_writer(Vec::new());
     writer.write_record([
+        "protocol",
         "system",
         "dim",
         "metric",
@@ -233,26 +430,38 @@ pub fn csv(results: &[SystemResults], paper: &PaperTable, methods: &[&str]) -> R
         "paper_mean",
         "paper_std",
         "converged_share",
+        "diverged",
     ])?;
     for system in results {
-        for metric in [Metric::Mae, Metric::Rmse] {
-            for m in methods {
-                let Some(evaluation) = system.evaluations.get(*m) else {
-                    continue;
-                };
-                let summary = metric.of(evaluation);
-                let paper_value = paper.value(&system.system, metric, m);
-                writer.write_record([
-                    system.system.clone(),
-                    system.dim.to_string(),
-                    metric.name().to_string(),
-                    m.to_string(),
-                    summary.mean.to_string(),
-                    summary.std.to_string(),
-                    paper_value.map_or(String::new(), |v| v[0].to_string()),
-                    paper_value.map_or(String::new(), |v| v[1].to_string()),
-                    evaluation.converged_share.to_string(),
-                ])?;
+        let protocols = [
+            ("in_box", &system.evaluations),
+            ("out_of_box", &system.out_of_box.evaluations),
+        ];
+        for (protocol, evaluations) in protocols {
+            for metric in [Metric::Mae, Metric::Rmse] {
+                for m in methods {
+                    let Some(evaluation) = evaluations.get(*m) else {
+                        continue;
+                    };
+                    let summary = metric.of(evaluation);
+                    // The paper reports only the in-box protocol.
+                    let paper_value = (protocol == "in_box")
+                        .then(|| paper.value(&system.system, metric, m))
+                        .flatten();
+                    writer.write_record([
+                        protocol.to_string(),
+                        system.system.clone(),
+                        system.dim.to_string(),
+                        metric.name().to_string(),
+                        m.to_string(),
+                        summary.mean.to_string(),
+                        summary.std.to_string(),
+                        paper_value.map_or(String::new(), |v| v[0].to_string()),
+                        paper_value.map_or(String::new(), |v| v[1].to_string()),
+                        evaluation.converged_share.to_string(),
+                        evaluation.diverged.to_string(),
+                    ])?;
+                }
             }
         }
     }
@@ -275,6 +484,7 @@ mod tests {
                 rmse: 2.0 * mae,
                 final_norm: mae,
                 converged: mae < 0.05,
+                diverged: false,
                 details: None,
             })
             .collect();
@@ -286,6 +496,7 @@ mod tests {
             rmse: Summary::of(&rmses),
             converged_share: rollouts.iter().filter(|r| r.converged).count() as f64
                 / rollouts.len() as f64,
+            diverged: rollouts.iter().filter(|r| r.diverged).count(),
             rollouts,
         }
     }
@@ -320,6 +531,13 @@ mod tests {
             converged_radius: 0.1,
             evaluations,
             beyond_paper: vec![],
+            truth_converged: (2, 2),
+            out_of_box: OutOfBox {
+                scale: 2.5,
+                scaled: vec![],
+                truth_converged: (2, 2),
+                evaluations: BTreeMap::new(),
+            },
         }];
         let md = markdown(&results, &paper(), &["icl", "lilad"]);
         let mae_row = md.lines().find(|l| l.contains("| MAE |")).unwrap();
@@ -331,7 +549,86 @@ mod tests {
         let csv = csv(&results, &paper(), &["icl", "lilad"]).unwrap();
         assert_eq!(csv.lines().count(), 1 + 4);
         assert!(
-            csv.contains("sp,2,MAE,lilad,0.02,0.01,0.004,0.02,1"),
+            csv.contains("in_box,sp,2,MAE,lilad,0.02,0.01,0.004,0.02,1,0"),
+            "{csv}"
+        );
+    }
+
+    /// A LILAD evaluation whose rollouts carry certificates: `attenuated` of `resolved`
+    /// resolved steps each, one rollout uncertified.
+    fn certified(maes: &[f64], attenuated: u64, resolved: u64) -> Evaluation {
+        let mut e = evaluation("lilad", maes);
+        for (i, rollout) in e.rollouts.iter_mut().enumerate() {
+            rollout.details = Some(serde_json::json!({
+                "certified": i != 0,
+                "certificate": {
+                    "steps": resolved + 5,
+                    "unresolved_steps": 5,
+                    "attenuated_resolved_steps": attenuated,
+                },
+            }));
+        }
+        e
+    }
+
+    #[test]
+    fn the_certificates_and_the_out_of_box_table_are_reported() {
+        let mut in_box = BTreeMap::new();
+        in_box.insert("icl".to_string(), evaluation("icl", &[0.1, 0.3]));
+        in_box.insert("lilad".to_string(), certified(&[0.01, 0.03], 1, 10));
+        let mut out = BTreeMap::new();
+        let mut icl = evaluation("icl", &[f64::INFINITY, 0.3]);
+        icl.rollouts[0].diverged = true;
+        icl.diverged = 1;
+        out.insert("icl".to_string(), icl);
+        out.insert("lilad".to_string(), certified(&[0.02, 0.04], 3, 10));
+        out.insert(
+            LILAD_UNCERTIFIED.to_string(),
+            evaluation(LILAD_UNCERTIFIED, &[0.01, 0.02]),
+        );
+        let results = vec![SystemResults {
+            system: "sp".into(),
+            dim: 2,
+            converged_radius: 0.1,
+            evaluations: in_box,
+            beyond_paper: vec![],
+            truth_converged: (2, 2),
+            out_of_box: OutOfBox {
+                scale: 2.5,
+                scaled: vec![],
+                truth_converged: (1, 2),
+                evaluations: out,
+            },
+        }];
+        let summary = CertificateSummary::of(&results[0].evaluations["lilad"]);
+        assert_eq!(
+            summary,
+            CertificateSummary {
+                certified: 1,
+                rollouts: 2,
+                attenuated_resolved: 2,
+                resolved: 20,
+            }
+        );
+        let columns = ["icl", "lilad", LILAD_UNCERTIFIED];
+        let md = markdown(&results, &paper(), &columns);
+        assert!(md.contains("| SP | 1/2 | 10.0% | 1/2 | 30.0% |"), "{md}");
+        // ICL's infinite MAE is "diverged"; the diagnostic column is never bold, though its
+        // MAE is the smallest.
+        assert!(
+            md.contains(
+                "| SP | 2.5 | 1/2 | MAE | diverged | **0.0300 ± 0.0100** | 0.0150 ± 0.00500 |"
+            ),
+            "{md}"
+        );
+        assert!(
+            md.contains("|  |  |  | diverged | 1/2 | 0/2 | 0/2 |"),
+            "{md}"
+        );
+        let csv = csv(&results, &paper(), &columns).unwrap();
+        // Out of the box: no paper value, ICL's converged share 0 and one diverged rollout.
+        assert!(
+            csv.contains("out_of_box,sp,2,MAE,icl,inf,NaN,,,0,1\n"),
             "{csv}"
         );
     }

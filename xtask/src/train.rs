@@ -1,15 +1,20 @@
 //! `cargo xtask train`: one training run of one method on one system.
 
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Mutex, PoisonError};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use lilad_dataset::{PoolConfig, TaskPool};
 use lilad_systems::SystemSpec;
 use lilad_tensor::BackendKind;
-use lilad_trainer::{Event, Method, Profile, RunOptions, RunOutcome, TrainConfig};
+use lilad_trainer::{
+    Event, Method, MetricsRecord, Profile, RunOptions, RunOutcome, TrainConfig, TrainError,
+    ValidationMetrics,
+};
 
+use crate::report::{ReportArgs, Reporter};
 use crate::util::{load_system, workspace_root};
 
 /// Arguments of `cargo xtask train`.
@@ -42,6 +47,8 @@ pub struct Args {
     /// Where generated pools are cached (default: results/pools).
     #[arg(long)]
     pools: Option<PathBuf>,
+    #[command(flatten)]
+    report: ReportArgs,
 }
 
 /// The methods `train` runs.
@@ -78,14 +85,14 @@ pub fn run(args: Args) -> Result<()> {
         print!("{}", config.to_toml());
         return Ok(());
     }
-    let out = args.out.unwrap_or_else(|| {
+    let out = args.out.clone().unwrap_or_else(|| {
         workspace_root()
             .join("results")
             .join(args.profile.name())
             .join("train")
             .join(format!("{}-{}", spec.name, method.name()))
     });
-    let progress = MultiProgress::new();
+    let progress = Reporter::new(&args.report);
     let pool = pool_for(
         &spec,
         &config,
@@ -93,7 +100,10 @@ pub fn run(args: Args) -> Result<()> {
         &progress,
     )?;
     let start = Instant::now();
-    train_in_context(
+    // The user's own run directory: whatever it holds is theirs, so an unreadable model or
+    // checkpoint is an error here, never a reason to start over.
+    train_run(
+        spec_label(&spec, method),
         &spec,
         &config,
         &pool,
@@ -101,7 +111,8 @@ pub fn run(args: Args) -> Result<()> {
         &out,
         args.resume,
         &progress,
-    )?;
+    )
+    .map_err(|err| training_error(err, &spec, &config, &out))?;
     eprintln!(
         "trained {} on {} in {:.1} s: {}",
         config.method.name(),
@@ -117,30 +128,39 @@ pub fn pools_dir() -> PathBuf {
     workspace_root().join("results").join("pools")
 }
 
-/// The pool a configuration trains on: loaded from the cache when it is there and fits,
+/// The pool a configuration trains on, as a stage of its own (`<system>: pool started` and
+/// `done` off a terminal): loaded from the cache when it is there and passes its checks,
 /// generated (and cached, atomically) otherwise.
 pub fn pool_for(
     spec: &SystemSpec,
     config: &TrainConfig,
     cache: &Path,
-    progress: &MultiProgress,
+    progress: &Reporter,
 ) -> Result<TaskPool> {
-    pool_of_size(
+    progress.stage_started(&spec.name, "pool");
+    let start = Instant::now();
+    let pool = pool_of_size(
         spec,
         config.pool_tasks,
         config.pairs_per_task,
         cache,
         progress,
-    )
+    )?;
+    progress.stage_done(&spec.name, "pool", start.elapsed().as_secs_f64());
+    Ok(pool)
 }
 
 /// A pool of `tasks x pairs` with the system's pool seed, cached under `cache`.
+///
+/// A cached file that fails its checks (unreadable, truncated, corrupted, of another
+/// definition of the system, or of another size) is named on stderr with the reason, and
+/// generated again in its place.
 pub fn pool_of_size(
     spec: &SystemSpec,
     tasks: usize,
     pairs: usize,
     cache: &Path,
-    progress: &MultiProgress,
+    progress: &Reporter,
 ) -> Result<TaskPool> {
     let pool_config = PoolConfig {
         tasks,
@@ -151,30 +171,74 @@ pub fn pool_of_size(
         "{}-{}x{}-seed{}.pool",
         spec.name, tasks, pairs, pool_config.seed
     ));
-    if path.is_file()
-        && let Ok(pool) = TaskPool::load_for(&path, spec)
-        && pool.tasks() == tasks
-        && pool.pairs_per_task() == pairs
-    {
-        return Ok(pool);
+    match cached_pool(&path, spec, tasks, pairs) {
+        Some(Ok(pool)) => {
+            progress.line(format!("{}: pool {} loaded", spec.name, path.display()));
+            return Ok(pool);
+        }
+        Some(Err(why)) => {
+            progress.warn(format!(
+                "rejected the cached pool {why}; generating it again"
+            ));
+        }
+        None => {}
     }
     std::fs::create_dir_all(cache).with_context(|| format!("creating {}", cache.display()))?;
-    let bar = progress.add(
-        ProgressBar::new(tasks as u64).with_style(
-            ProgressStyle::with_template(
-                "{prefix:>12} pool {pos}/{len} tasks {wide_bar} {elapsed}",
-            )
-            .expect("valid template"),
-        ),
-    );
-    bar.set_prefix(spec.name.clone());
-    TaskPool::generate_to_file(spec, &pool_config, &path, || bar.inc(1))?;
-    bar.finish_and_clear();
+    progress.line(format!(
+        "{}: generating pool {} ({tasks} tasks x {pairs} pairs)",
+        spec.name,
+        path.display()
+    ));
+    // Tasks finish on the generator's threads, hence the lock and the shared count.
+    let bar = Mutex::new(progress.pool(&spec.name, tasks as u64));
+    let generated = AtomicU64::new(0);
+    TaskPool::generate_to_file(spec, &pool_config, &path, || {
+        let done = generated.fetch_add(1, Ordering::Relaxed) + 1;
+        bar.lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .update(done, String::new(), false);
+    })?;
+    bar.into_inner()
+        .unwrap_or_else(PoisonError::into_inner)
+        .finish();
     Ok(TaskPool::load_for(&path, spec)?)
 }
 
-/// Trains (or resumes, or loads when finished) an ICL or LILAD run into `dir`, with a progress
-/// bar showing step, losses, violation rate, steps/s and ETA.
+/// The pool cached at `path`: `None` when there is no file, the reason it cannot be used
+/// (starting with the file's name) when it fails its checks.
+fn cached_pool(
+    path: &Path,
+    spec: &SystemSpec,
+    tasks: usize,
+    pairs: usize,
+) -> Option<Result<TaskPool, String>> {
+    if !path.exists() {
+        return None;
+    }
+    Some(match TaskPool::load_for(path, spec) {
+        Ok(pool) if pool.tasks() == tasks && pool.pairs_per_task() == pairs => Ok(pool),
+        Ok(pool) => Err(format!(
+            "{}: holds {} tasks x {} pairs, its name says {tasks} x {pairs}",
+            path.display(),
+            pool.tasks(),
+            pool.pairs_per_task()
+        )),
+        // The pool's errors name the file first.
+        Err(err) => Err(err.to_string()),
+    })
+}
+
+/// `<system>-<method>`, the label of a run's bar and lines.
+fn spec_label(spec: &SystemSpec, method: Method) -> String {
+    format!("{}-{}", spec.name, method.name())
+}
+
+/// Trains (or resumes, or loads when finished) an ICL or LILAD run into the cache entry `dir`,
+/// with a progress bar (or lines) showing step, losses, validation, steps/s and ETA.
+///
+/// With `resume`, `dir` is treated as a cache entry: one whose `config.toml` is not this
+/// configuration, or whose model or checkpoint cannot be read (a torn or corrupted
+/// directory), is named on stderr with the reason, removed and trained again from scratch.
 pub fn train_in_context(
     spec: &SystemSpec,
     config: &TrainConfig,
@@ -182,19 +246,103 @@ pub fn train_in_context(
     backend: BackendKind,
     dir: &Path,
     resume: bool,
-    progress: &MultiProgress,
+    progress: &Reporter,
 ) -> Result<RunOutcome> {
+    let label = spec_label(spec, config.method);
+    let train = || {
+        train_run(
+            label.clone(),
+            spec,
+            config,
+            pool,
+            backend,
+            dir,
+            resume,
+            progress,
+        )
+    };
+    if resume {
+        // A first try settles whether the entry is sound; only a rejected one runs again.
+        let why = match foreign_config(dir, config) {
+            Some(why) => why,
+            None => {
+                let had_entry = dir.join(lilad_trainer::CONFIG_FILE).is_file();
+                match train() {
+                    Err(err) if had_entry && is_unreadable_entry(&err, dir) => err.to_string(),
+                    other => return other.map_err(|err| training_error(err, spec, config, dir)),
+                }
+            }
+        };
+        progress.warn(format!(
+            "rejected the cached model {}: {why}; training it again",
+            dir.display()
+        ));
+        std::fs::remove_dir_all(dir)
+            .with_context(|| format!("removing the rejected {}", dir.display()))?;
+    }
+    train().map_err(|err| training_error(err, spec, config, dir))
+}
+
+/// Why `dir` holds a run of another configuration than `config`, when it does: a cache
+/// entry's name is the hash of its configuration, so a `config.toml` that differs was torn
+/// or edited.
+fn foreign_config(dir: &Path, config: &TrainConfig) -> Option<String> {
+    let path = dir.join(lilad_trainer::CONFIG_FILE);
+    let written = std::fs::read(&path).ok()?;
+    (written != config.to_toml().as_bytes()).then(|| {
+        format!(
+            "{} is not the configuration this entry was made for (torn or edited)",
+            path.display()
+        )
+    })
+}
+
+/// Whether `err` says that something already in `dir` cannot be read: its finished model,
+/// a checkpoint, or a file of either.
+fn is_unreadable_entry(err: &TrainError, dir: &Path) -> bool {
+    match err {
+        TrainError::ConfigFile { path, .. } | TrainError::Checkpoint { path, .. } => {
+            path.starts_with(dir)
+        }
+        TrainError::Io { action, path, .. } => {
+            action.starts_with("reading") && path.starts_with(dir)
+        }
+        // Model errors of a run are those of loading the saved model or checkpoint weights
+        // (a configuration that builds no model is refused before anything is read).
+        TrainError::Model(_) => true,
+        _ => false,
+    }
+}
+
+/// A training error with what was being trained where.
+fn training_error(
+    err: TrainError,
+    spec: &SystemSpec,
+    config: &TrainConfig,
+    dir: &Path,
+) -> anyhow::Error {
+    anyhow::Error::new(err).context(format!(
+        "training {} on {} in {}",
+        config.method.name(),
+        spec.name,
+        dir.display()
+    ))
+}
+
+/// One call of [`lilad_trainer::run`], reporting its events to `progress`.
+#[allow(clippy::too_many_arguments)]
+fn train_run(
+    label: String,
+    spec: &SystemSpec,
+    config: &TrainConfig,
+    pool: &TaskPool,
+    backend: BackendKind,
+    dir: &Path,
+    resume: bool,
+    progress: &Reporter,
+) -> Result<RunOutcome, TrainError> {
     let device = backend.autodiff_device();
-    let bar = progress.add(
-        ProgressBar::new(config.steps).with_style(
-            ProgressStyle::with_template(
-                "{prefix:>12} [{bar:30}] {pos}/{len} {msg} ({per_sec}, eta {eta})",
-            )
-            .expect("valid template")
-            .progress_chars("=> "),
-        ),
-    );
-    bar.set_prefix(format!("{}-{}", spec.name, config.method.name()));
+    let mut bar = progress.training(&label, config.steps);
     let mut last_validation = String::new();
     let options = RunOptions {
         dir: dir.to_owned(),
@@ -209,41 +357,50 @@ pub fn train_in_context(
             device,
             &options,
             &mut |event| match event {
-                Event::Started { first_step, .. } => bar.set_position(first_step),
+                Event::Started { first_step, .. } => bar.start(first_step),
                 Event::Step(record) => {
                     if let Some(v) = &record.validation {
-                        last_validation = match v.violation_rate {
-                            Some(rate) => {
-                                format!(" | val {:.4} viol {:.1}%", v.data_loss, 100.0 * rate)
-                            }
-                            None => format!(" | val {:.4}", v.data_loss),
-                        };
+                        last_validation = validation_summary(v);
                     }
-                    let violation = record
-                        .step
-                        .violation
-                        .map_or(String::new(), |v| format!(" V-viol {v:.2e}"));
-                    bar.set_message(format!(
-                        "{} loss {:.4} data {:.4}{violation}{last_validation}",
-                        record.step.phase.name(),
-                        record.step.loss,
-                        record.step.data_loss,
-                    ));
-                    bar.set_position(record.step.step + 1);
+                    bar.update(
+                        record.step.step + 1,
+                        step_summary(record, &last_validation),
+                        record.validation.is_some(),
+                    );
                 }
                 Event::Checkpoint(_) => {}
             },
-        )
-        .with_context(|| {
-            format!(
-                "training {} on {} in {}",
-                config.method.name(),
-                spec.name,
-                dir.display()
-            )
-        })?;
-    bar.finish_and_clear();
+        )?;
+    bar.finish();
+    if outcome.already_done {
+        progress.line(format!(
+            "{label}: finished model in {} reused",
+            dir.display()
+        ));
+    }
     Ok(outcome)
+}
+
+/// ` | val <data loss> viol <rate>%`: the last validation, as the bar and the lines show it.
+fn validation_summary(v: &ValidationMetrics) -> String {
+    match v.violation_rate {
+        Some(rate) => format!(" | val {:.4} viol {:.1}%", v.data_loss, 100.0 * rate),
+        None => format!(" | val {:.4}", v.data_loss),
+    }
+}
+
+/// `<phase> loss <loss> data <data loss>[ V-viol <violation>]` and the last validation.
+fn step_summary(record: &MetricsRecord, last_validation: &str) -> String {
+    let violation = record
+        .step
+        .violation
+        .map_or(String::new(), |v| format!(" V-viol {v:.2e}"));
+    format!(
+        "{} loss {:.4} data {:.4}{violation}{last_validation}",
+        record.step.phase.name(),
+        record.step.loss,
+        record.step.data_loss,
+    )
 }
 
 /// `train --method maml|cvar`: the pool and split of the profile's in-context runs, the
@@ -275,7 +432,7 @@ fn run_baseline(args: &Args, spec: &SystemSpec) -> Result<()> {
             .join("train")
             .join(format!("{}-{name}", spec.name))
     });
-    let progress = MultiProgress::new();
+    let progress = Reporter::new(&args.report);
     let pool = pool_for(
         spec,
         &in_context,

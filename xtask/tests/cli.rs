@@ -394,3 +394,246 @@ fn a_rerun_reuses_the_cached_models_gives_the_same_table_and_keeps_training_time
         "a cached rerun must give the same numbers"
     );
 }
+
+/// Runs xtask with stderr going to the file `log`, as `cargo xtask ... 2> log` does; returns
+/// whether it succeeded, its stdout and the log.
+fn xtask_logged(args: &[&str], log: &Path) -> (bool, String, String) {
+    let file = std::fs::File::create(log).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_xtask"))
+        .args(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(file)
+        .output()
+        .expect("xtask runs");
+    let text = std::fs::read_to_string(log).unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        text,
+    )
+}
+
+/// Whether `line` starts with a `[hh:mm:ssZ] ` time stamp.
+fn is_stamped(line: &str) -> bool {
+    let b = line.as_bytes();
+    b.len() > 12
+        && b[0] == b'['
+        && b[9] == b'Z'
+        && b[10] == b']'
+        && b[11] == b' '
+        && [1, 2, 4, 5, 7, 8].iter().all(|&i| b[i].is_ascii_digit())
+        && b[3] == b':'
+        && b[6] == b':'
+}
+
+/// The progress lines of a log: time-stamped, never a bar's control characters.
+fn progress_lines(log: &str) -> Vec<&str> {
+    assert!(!log.contains('\x1b') && !log.contains('\r'), "{log}");
+    log.lines().filter(|l| is_stamped(l)).collect()
+}
+
+#[test]
+fn training_into_a_log_file_prints_stage_and_step_lines_and_quiet_prints_none() {
+    let dir = tempfile::tempdir().unwrap();
+    let pools = dir.path().join("pools");
+    let log = dir.path().join("train.log");
+    let train = |out: &str, extra: &[&str]| {
+        let out = dir.path().join(out);
+        let mut args = vec![
+            "train",
+            "--system",
+            "sp",
+            "--method",
+            "icl",
+            "--profile",
+            "smoke",
+            "--out",
+            out.to_str().unwrap(),
+            "--pools",
+            pools.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        xtask_logged(&args, &log)
+    };
+
+    let (ok, stdout, text) = train("run", &["--log-every", "5"]);
+    assert!(ok, "{text}");
+    assert!(stdout.is_empty(), "{stdout}");
+    let lines = progress_lines(&text);
+    let has = |needle: &str| lines.iter().any(|l| l.contains(needle));
+    for needle in [
+        "] sp: pool started",
+        "] sp: generating pool ",
+        "] sp: pool done in ",
+        "] sp-icl: 20 steps started",
+    ] {
+        assert!(has(needle), "no `{needle}` in\n{text}");
+    }
+    // A line every 5 steps (10 and 20 are also validation steps), each with the step, the
+    // losses and the rate.
+    let steps: Vec<&&str> = lines
+        .iter()
+        .filter(|l| l.contains("] sp-icl step "))
+        .collect();
+    let numbers: Vec<&str> = steps
+        .iter()
+        .map(|l| l.split("step ").nth(1).unwrap().split(' ').next().unwrap())
+        .collect();
+    assert_eq!(numbers, ["5/20", "10/20", "15/20", "20/20"], "{text}");
+    for line in &steps {
+        assert!(
+            line.contains(" G loss ") && line.contains(" data ") && line.contains(" steps/s"),
+            "{line}"
+        );
+    }
+    assert!(
+        steps[1].contains("| val ") && steps[3].contains("done in"),
+        "{text}"
+    );
+    assert!(
+        text.lines()
+            .last()
+            .unwrap()
+            .starts_with("trained icl on sp in "),
+        "{text}"
+    );
+
+    // A pool cut to 300 bytes is rejected, named with the reason, and generated again; with
+    // --quiet that warning and the final line are all there is.
+    let pool = std::fs::read_dir(&pools)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.extension().is_some_and(|e| e == "pool"))
+        .unwrap();
+    let bytes = std::fs::read(&pool).unwrap();
+    std::fs::write(&pool, &bytes[..300]).unwrap();
+    let (ok, stdout, text) = train("quiet", &["--quiet"]);
+    assert!(ok, "{text}");
+    assert!(stdout.is_empty(), "{stdout}");
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), 2, "{text}");
+    let warning = lines[0];
+    assert!(
+        warning.starts_with("warning: rejected the cached pool ")
+            && warning.contains(pool.to_str().unwrap())
+            && warning.contains("300")
+            && warning.ends_with("; generating it again"),
+        "{warning}"
+    );
+    assert!(lines[1].starts_with("trained icl on sp in "), "{text}");
+    assert_eq!(
+        std::fs::read(&pool).unwrap(),
+        bytes,
+        "the pool is generated again"
+    );
+}
+
+#[test]
+fn reproducing_into_a_log_file_prints_a_line_per_stage() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("run.log");
+    let args = [
+        "reproduce-table1",
+        "--profile",
+        "smoke",
+        "--systems",
+        "sp",
+        "--methods",
+        "icl,lilad",
+        "--out",
+        dir.path().to_str().unwrap(),
+    ];
+    let (ok, stdout, text) = xtask_logged(&args, &log);
+    assert!(ok, "{text}");
+    assert!(stdout.contains("MAE"), "the table on stdout: {stdout}");
+    let lines = progress_lines(&text);
+    let has = |needle: &str| lines.iter().any(|l| l.contains(needle));
+    for stage in [
+        "pool",
+        "train icl",
+        "train lilad",
+        "evaluate lilad",
+        "figures",
+    ] {
+        assert!(
+            has(&format!("] sp: {stage} started")),
+            "no {stage} start in\n{text}"
+        );
+        assert!(
+            has(&format!("] sp: {stage} done in ")),
+            "no {stage} end in\n{text}"
+        );
+    }
+    for needle in [
+        "] sp-lilad step 20/20 ",
+        "] table 1: 2/2 methods evaluated",
+        "] figure 1: ",
+    ] {
+        assert!(has(needle), "no `{needle}` in\n{text}");
+    }
+
+    let (ok, quiet_stdout, text) = xtask_logged(&[&args[..], &["--quiet"]].concat(), &log);
+    assert!(ok, "{text}");
+    assert_eq!(quiet_stdout, stdout, "--quiet keeps the table");
+    assert!(progress_lines(&text).is_empty(), "{text}");
+    assert!(
+        !text.contains(" step ") && !text.contains("started"),
+        "{text}"
+    );
+}
+
+#[test]
+fn a_corrupted_cached_model_is_named_and_trained_again() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("run.log");
+    let args = [
+        "reproduce-table1",
+        "--profile",
+        "smoke",
+        "--systems",
+        "sp",
+        "--methods",
+        "icl,maml",
+        "--out",
+        dir.path().to_str().unwrap(),
+        "--quiet",
+    ];
+    let (ok, _, text) = xtask_logged(&args, &log);
+    assert!(ok, "{text}");
+    let models = dir.path().join("smoke").join("models");
+    let entry = |method: &str| {
+        std::fs::read_dir(&models)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .find(|p| {
+                let name = p.file_name().unwrap().to_string_lossy().into_owned();
+                name.starts_with(&format!("sp-{method}-")) && !name.ends_with(".tmp")
+            })
+            .unwrap()
+    };
+    let (icl, maml) = (entry("icl"), entry("maml"));
+    std::fs::write(icl.join("model").join("trained.json"), "{\"meth").unwrap();
+    std::fs::write(maml.join("model.bpk"), b"torn").unwrap();
+
+    let (ok, _, text) = xtask_logged(&args, &log);
+    assert!(ok, "{text}");
+    for (dir, why) in [(&icl, "trained.json"), (&maml, "model.bpk")] {
+        let prefix = format!("warning: rejected the cached model {}: ", dir.display());
+        let line = text.lines().find(|l| l.starts_with(&prefix));
+        let line = line.unwrap_or_else(|| panic!("no `{prefix}` in\n{text}"));
+        assert!(
+            line.contains(why) && line.ends_with("; training it again"),
+            "{line}"
+        );
+    }
+    let manifest: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("smoke").join("manifest.json")).unwrap(),
+    )
+    .unwrap();
+    for model in manifest["models"].as_array().unwrap() {
+        assert_eq!(model["reused"], false, "{model}");
+    }
+    // Trained again, the entries load on the next run.
+    let (ok, _, text) = xtask_logged(&args, &log);
+    assert!(ok && !text.contains("warning"), "{text}");
+}

@@ -26,7 +26,6 @@
 use std::path::Path;
 
 use burn::module::{Module, Param};
-use burn::nn::Initializer;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::activation::relu;
 use burn::tensor::{Int, TensorData};
@@ -35,7 +34,7 @@ use lilad_dataset::{
     TaskPool,
 };
 use lilad_systems::rng::{Purpose, stream};
-use lilad_tensor::{Device, Tensor, tensor_from_f32, tensor_to_vec};
+use lilad_tensor::{Device, ParamInit, Tensor, tensor_from_f32, tensor_to_vec};
 use rand::seq::index;
 use serde::{Deserialize, Serialize};
 
@@ -200,14 +199,15 @@ pub struct CvarNet {
 
 impl CvarNet {
     fn init(config: &CvarConfig, dim: usize, tasks: usize, device: &Device) -> Self {
+        let params = ParamInit::new(config.seed);
         let count = match config.sample_var {
             SampleVar::Shared => 1,
             SampleVar::PerTask => tasks,
         };
         Self {
-            mlp: config.mlp.init(dim, device),
-            tau_sample: Initializer::Zeros.init([count], device),
-            tau_task: Initializer::Zeros.init([1], device),
+            mlp: config.mlp.init(dim, &params, device),
+            tau_sample: params.constant([count], 0.0, device),
+            tau_task: params.constant([1], 0.0, device),
         }
     }
 }
@@ -279,7 +279,6 @@ pub fn train_cvar_on(
         StateScale::identity(d)
     };
     let train_device = device.clone().autodiff();
-    train_device.seed(config.seed);
     let mut net = CvarNet::init(config, d, tasks.len(), &train_device);
     let mut optimizer = AdamConfig::new().init();
     let (b, n) = (config.tasks_per_batch, config.pairs_per_task);

@@ -45,7 +45,7 @@ use lilad_dataset::{
     TaskPool,
 };
 use lilad_systems::rng::{Purpose, stream};
-use lilad_tensor::{Device, Tensor, tensor_from_f32};
+use lilad_tensor::{Device, ParamInit, Tensor, tensor_from_f32};
 use rand::seq::index;
 use serde::{Deserialize, Serialize};
 
@@ -333,8 +333,9 @@ pub fn train_maml_on(
         StateScale::identity(d)
     };
     let train_device = device.clone().autodiff();
-    train_device.seed(config.seed);
-    let mut mlp = config.mlp.init(d, &train_device);
+    let mut mlp = config
+        .mlp
+        .init(d, &ParamInit::new(config.seed), &train_device);
     let mut optimizer = AdamConfig::new().init();
     let plain = device.clone().inner();
     let (p, q) = (config.support_pairs, config.query_pairs);
@@ -486,7 +487,12 @@ impl MamlModel {
         )?;
         meta.config.validate()?;
         let plain = device.clone().inner();
-        let mlp = io::load_weights(dir, meta.config.mlp.init(meta.dim, &plain))?;
+        let mlp = io::load_weights(
+            dir,
+            meta.config
+                .mlp
+                .init(meta.dim, &ParamInit::new(meta.config.seed), &plain),
+        )?;
         Ok(Self {
             config: meta.config,
             scale: meta.scale,

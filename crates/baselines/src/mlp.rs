@@ -22,9 +22,10 @@
 //! - output: `[n, d]`
 
 use burn::module::{Module, Param};
-use burn::nn::{Initializer, Linear};
+use burn::nn::Linear;
 use burn::tensor::activation::{gelu, relu, silu, tanh};
 use burn::tensor::{Device, Tensor};
+use lilad_tensor::ParamInit;
 use serde::{Deserialize, Serialize};
 
 use crate::error::BaselineError;
@@ -93,8 +94,9 @@ impl MlpConfig {
     }
 
     /// A freshly initialised MLP for states of dimension `dim`: hidden weights
-    /// `N(0, 1 / fan_in)` (LeCun), output weights `N(0, 0.01 / fan_in)`, biases zero.
-    pub fn init(&self, dim: usize, device: &Device) -> Mlp {
+    /// `N(0, 1 / fan_in)` (LeCun), output weights `N(0, 0.01 / fan_in)`, biases zero. Layer
+    /// `k`'s weight is drawn on the host from `params`' stream `layers.k.weight`.
+    pub fn init(&self, dim: usize, params: &ParamInit, device: &Device) -> Mlp {
         let mut widths = vec![dim];
         widths.extend(&self.hidden);
         widths.push(dim);
@@ -106,8 +108,8 @@ impl MlpConfig {
                 let gain = if k == last { 0.1 } else { 1.0 };
                 let std = gain / (w[0] as f64).sqrt();
                 Linear {
-                    weight: Initializer::Normal { mean: 0.0, std }.init([w[0], w[1]], device),
-                    bias: Some(Initializer::Zeros.init([w[1]], device)),
+                    weight: params.normal(&format!("layers.{k}.weight"), [w[0], w[1]], std, device),
+                    bias: Some(params.constant([w[1]], 0.0, device)),
                 }
             })
             .collect();

@@ -4,7 +4,7 @@
 //!
 //! - ICL (a model without `V`): `x_{k+1} = G(x_k | C)`.
 //! - LILAD: `x_{k+1} = gamma(x_k) G(x_k | C)`, the certified rollout, with each rollout's
-//!   [`Certificate`] in its details.
+//!   [`Certificate`] in its details; [`InContextMethod::uncertified`] rolls out its `G` alone.
 //!
 //! The models see states divided by the trained model's state scale; the rollouts come back in
 //! the system's own coordinates. A context longer than the model's `max_context` is cut to its
@@ -25,6 +25,8 @@ pub struct InContextMethod<'m> {
     model: &'m TrainedModel,
     name: String,
     certify: CertifyConfig,
+    /// Whether a model with `V` rolls out `gamma G` (true) or `G` alone.
+    certified: bool,
 }
 
 impl<'m> InContextMethod<'m> {
@@ -35,6 +37,16 @@ impl<'m> InContextMethod<'m> {
             model,
             name: name.into(),
             certify,
+            certified: true,
+        }
+    }
+
+    /// The model's `G` rolled out alone, `x_{k+1} = G(x_k | C)`, whether or not it has a `V`:
+    /// for LILAD, what training did to `G` apart from what the certificate changes.
+    pub fn uncertified(model: &'m TrainedModel, name: impl Into<String>) -> Self {
+        Self {
+            certified: false,
+            ..Self::new(model, name, CertifyConfig::default())
         }
     }
 
@@ -105,7 +117,8 @@ impl InContextMethod<'_> {
         let (x, y) = self.scaled_context(context)?;
         let d = self.model.dim();
         let pairs = x.len() / d;
-        let encoded = match &self.model.lyapunov {
+        let lyapunov = self.model.lyapunov.as_ref().filter(|_| self.certified);
+        let encoded = match lyapunov {
             Some(lyapunov) => {
                 let certified = CertifiedModel::new(
                     &self.model.dynamics,

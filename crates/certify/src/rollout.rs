@@ -45,12 +45,20 @@ pub struct Certificate {
     /// Steps where both `V(x_k)` and `V(x_{k+1})` are below `resolution`: the state is in
     /// the sublevel set `{V <= resolution}`, where `f32` cannot resolve a decrease.
     pub unresolved_steps: usize,
+    /// Steps where `V` is resolved (`steps - unresolved_steps`) and `gamma < 1`: where the
+    /// certificate changed `G`'s prediction while `f32` could still tell.
+    pub attenuated_resolved_steps: usize,
 }
 
 impl Certificate {
     /// Whether the rollout is certified: both checks hold.
     pub fn holds(&self) -> bool {
         self.decrease_holds && self.exponential_bound_holds
+    }
+
+    /// Steps where `f32` resolves `V` (the complement of `unresolved_steps`).
+    pub fn resolved_steps(&self) -> usize {
+        self.steps - self.unresolved_steps
     }
 }
 
@@ -183,6 +191,7 @@ impl CertifiedModel<'_> {
         let mut decrease_holds = true;
         let resolution = self.resolution();
         let mut unresolved_steps = 0;
+        let mut attenuated_resolved_steps = 0;
         for k in 0..steps {
             let (now, next) = (lyapunov[k] as f64, lyapunov[k + 1] as f64);
             if now <= resolution && next <= resolution {
@@ -200,6 +209,7 @@ impl CertifiedModel<'_> {
                 f64::INFINITY
             };
             max_ratio = max_ratio.max(ratio);
+            attenuated_resolved_steps += (gamma[k] < 1.0) as usize;
             decrease_holds &= next <= self.beta * now + resolution && next.is_finite();
         }
         let v0 = lyapunov[0] as f64;
@@ -225,6 +235,7 @@ impl CertifiedModel<'_> {
             exponential_bound_holds,
             resolution,
             unresolved_steps,
+            attenuated_resolved_steps,
         }
     }
 

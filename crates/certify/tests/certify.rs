@@ -17,11 +17,32 @@ fn tiny(output_dim: usize) -> InContextTransformerConfig {
         .with_max_context(12)
 }
 
-/// Untrained models with seeded random weights.
-fn models(seed: u64) -> (InContextTransformer, LyapunovModel) {
-    let device = BackendKind::Flex.seeded_device(seed, false);
-    let g = tiny(D).init(&device);
-    let v = LyapunovConfig::new(tiny(1)).with_eps(1e-2).init(&device);
+/// Untrained models with seeded random weights, the paper's architecture.
+fn paper_models(seed: u64) -> (InContextTransformer, LyapunovModel) {
+    models_with(seed, 0, false, false)
+}
+
+/// Untrained models with seeded random weights, `V` with a quadratic part of `rank` rows (read
+/// at each state for odd seeds, at the origin for even ones), `G` with a fixed origin for
+/// seeds divisible by 3.
+fn models_with_quadratic(seed: u64, rank: usize) -> (InContextTransformer, LyapunovModel) {
+    models_with(seed, rank, seed.is_multiple_of(3), !seed.is_multiple_of(2))
+}
+
+fn models_with(
+    seed: u64,
+    rank: usize,
+    fixed_origin: bool,
+    per_state: bool,
+) -> (InContextTransformer, LyapunovModel) {
+    let device = BackendKind::Flex.device();
+    let g = tiny(D)
+        .with_fixed_origin(fixed_origin)
+        .init_seeded(seed, &device);
+    let v = LyapunovConfig::with_quadratic(tiny(1), rank)
+        .with_quadratic_per_state(per_state)
+        .with_eps(1e-2)
+        .init_seeded(seed, &device);
     (g, v)
 }
 
@@ -52,8 +73,9 @@ proptest! {
         pairs in 1usize..=12,
         scale in prop_oneof![Just(0.01f32), Just(1.0f32), Just(30.0f32), Just(1000.0f32)],
         largest_root in any::<bool>(),
+        rank in 0usize..=3,
     ) {
-        let (g, v) = models(seed);
+        let (g, v) = models_with_quadratic(seed, rank);
         let mode = if largest_root { GammaMode::LargestRoot { grid: 8 } } else { GammaMode::Bisection };
         let model = CertifiedModel::new(&g, &v, BETA, CertifyConfig { mode, ..Default::default() }).unwrap();
         let (cx, cy) = context(seed ^ 1, pairs);
@@ -73,8 +95,12 @@ proptest! {
     }
 
     #[test]
-    fn certified_rollouts_carry_a_certificate_that_holds(seed in any::<u64>(), scale in 0.1f32..50.0) {
-        let (g, v) = models(seed);
+    fn certified_rollouts_carry_a_certificate_that_holds(
+        seed in any::<u64>(),
+        scale in 0.1f32..50.0,
+        rank in 0usize..=3,
+    ) {
+        let (g, v) = models_with_quadratic(seed, rank);
         let model = CertifiedModel::new(&g, &v, BETA, CertifyConfig::default()).unwrap();
         let (cx, cy) = context(seed ^ 3, 8);
         let ctx = model.encode(&cx, &cy).unwrap();
@@ -85,6 +111,20 @@ proptest! {
             prop_assert_eq!(rollout.states.len(), 26 * D);
             // The certificate's check agrees with an independent re-check of the trajectory.
             prop_assert!(model.certify_trajectory(&ctx, &rollout.states).unwrap().decrease_holds);
+            // Attenuated steps counted where f32 resolves V, recounted from gamma and V.
+            let c = &rollout.certificate;
+            let resolved: Vec<bool> = rollout
+                .lyapunov
+                .windows(2)
+                .map(|w| w[0] as f64 > c.resolution || w[1] as f64 > c.resolution)
+                .collect();
+            let attenuated = resolved
+                .iter()
+                .zip(&rollout.gamma)
+                .filter(|&(&r, &g)| r && g < 1.0)
+                .count();
+            prop_assert_eq!(c.attenuated_resolved_steps, attenuated);
+            prop_assert_eq!(c.resolved_steps(), resolved.iter().filter(|&&r| r).count());
         }
     }
 }
@@ -94,7 +134,7 @@ fn gamma_is_one_exactly_where_there_is_no_violation_and_the_bracket_is_tight() {
     let config = CertifyConfig::default();
     let mut seen = (0, 0);
     for seed in 0..6u64 {
-        let (g, v) = models(seed);
+        let (g, v) = paper_models(seed);
         let model = CertifiedModel::new(&g, &v, BETA, config).unwrap();
         let (cx, cy) = context(seed + 10, 6);
         let ctx = model.encode(&cx, &cy).unwrap();
@@ -147,7 +187,7 @@ fn gamma_is_one_exactly_where_there_is_no_violation_and_the_bracket_is_tight() {
 #[test]
 fn the_largest_root_mode_is_never_below_plain_bisection() {
     for seed in 0..6u64 {
-        let (g, v) = models(seed);
+        let (g, v) = paper_models(seed);
         let plain = CertifiedModel::new(&g, &v, BETA, CertifyConfig::default()).unwrap();
         let largest = CertifiedModel::new(
             &g,
@@ -189,7 +229,7 @@ fn the_largest_root_mode_is_never_below_plain_bisection() {
 
 #[test]
 fn the_origin_stays_put_and_overflowing_states_fall_back_to_it() {
-    let (g, v) = models(3);
+    let (g, v) = paper_models(3);
     let model = CertifiedModel::new(&g, &v, BETA, CertifyConfig::default()).unwrap();
     let (cx, cy) = context(5, 4);
     let ctx = model.encode(&cx, &cy).unwrap();
@@ -204,7 +244,7 @@ fn the_origin_stays_put_and_overflowing_states_fall_back_to_it() {
 
 #[test]
 fn bad_inputs_are_clear_errors() {
-    let (g, v) = models(1);
+    let (g, v) = paper_models(1);
     let model = CertifiedModel::new(&g, &v, BETA, CertifyConfig::default()).unwrap();
     let (cx, cy) = context(2, 4);
     let too_long = context(2, 13);
@@ -258,7 +298,7 @@ fn bad_inputs_are_clear_errors() {
 
 #[test]
 fn plain_rollouts_follow_g() {
-    let (g, v) = models(8);
+    let (g, v) = paper_models(8);
     let model = CertifiedModel::new(&g, &v, BETA, CertifyConfig::default()).unwrap();
     let (cx, cy) = context(9, 6);
     let ctx = model.encode(&cx, &cy).unwrap();

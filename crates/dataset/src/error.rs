@@ -61,6 +61,14 @@ pub enum PoolError {
         /// The value.
         value: f32,
     },
+    /// Pairs handed to [`crate::TaskPool::from_pairs`] that do not make a pool.
+    #[error("cannot build a pool of `{system}` from these pairs: {detail}")]
+    InvalidPairs {
+        /// The pool's system name.
+        system: String,
+        /// What is wrong.
+        detail: String,
+    },
     /// A valid pool of another system, or of another definition of the same system.
     #[error("{}: {detail}", path.display())]
     WrongSystem {

@@ -16,7 +16,8 @@
 //! (the initial state, identical for both, is left out), and a method's score is the mean and the
 //! population standard deviation of these over all `tasks x initial states` rollouts, as the
 //! paper reports them. A rollout is *converged* when its final state lies within the system's
-//! `converged_radius` of the origin.
+//! `converged_radius` of the origin, and *diverged* when it leaves the floating-point range or
+//! ends farther from the origin than it started.
 
 use serde::Serialize;
 
@@ -156,6 +157,9 @@ pub struct RolloutScore {
     pub final_norm: f64,
     /// `final_norm <= converged_radius` (false for a non-finite state).
     pub converged: bool,
+    /// The rollout left the floating-point range or ended farther from the origin than it
+    /// started.
+    pub diverged: bool,
     /// The method's details for this rollout.
     pub details: Option<serde_json::Value>,
 }
@@ -175,6 +179,8 @@ pub struct Evaluation {
     pub rmse: Summary,
     /// Share of rollouts that converged.
     pub converged_share: f64,
+    /// Rollouts that diverged ([`RolloutScore::diverged`]).
+    pub diverged: usize,
 }
 
 /// MAE and RMSE of a predicted rollout against the truth (both `[T + 1, d]`), step 0 left out.
@@ -238,7 +244,10 @@ pub fn evaluate(
             let (mae, rmse) =
                 rollout_errors(&rollout.states, protocol.ground_truth(task_index, s), d);
             let last = &rollout.states[expected - d..];
-            let final_norm = last.iter().map(|v| v * v).sum::<f64>().sqrt();
+            let norm = |x: &[f64]| x.iter().map(|v| v * v).sum::<f64>().sqrt();
+            let final_norm = norm(last);
+            let initial_norm = norm(protocol.initial_state(s));
+            let left_range = rollout.states.iter().any(|v| !v.is_finite());
             rollouts.push(RolloutScore {
                 task: task_index,
                 initial_state: s,
@@ -246,6 +255,7 @@ pub fn evaluate(
                 rmse,
                 final_norm,
                 converged: final_norm <= converged_radius,
+                diverged: left_range || final_norm > initial_norm,
                 details: rollout.details,
             });
         }
@@ -253,7 +263,9 @@ pub fn evaluate(
     let maes: Vec<f64> = rollouts.iter().map(|r| r.mae).collect();
     let rmses: Vec<f64> = rollouts.iter().map(|r| r.rmse).collect();
     let converged = rollouts.iter().filter(|r| r.converged).count();
+    let diverged = rollouts.iter().filter(|r| r.diverged).count();
     Ok(Evaluation {
+        diverged,
         method: method.name().to_string(),
         system: protocol.system.clone(),
         converged_share: converged as f64 / rollouts.len().max(1) as f64,

@@ -31,7 +31,7 @@ pub use evaluation::{
     RolloutScore, Summary, evaluate,
 };
 pub use pairs::task_pairs;
-pub use pool::{PoolConfig, TaskPool};
+pub use pool::{PoolConfig, RECORDED_FINGERPRINT, TaskPool};
 pub use prompts::{PrefixLength, PromptBatch, PromptSampler};
 pub use protocol::{TestProtocol, TestTask};
 pub use scale::StateScale;

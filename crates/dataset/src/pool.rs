@@ -80,7 +80,73 @@ fn header_for(spec: &SystemSpec, config: &PoolConfig) -> PoolHeader {
     }
 }
 
+/// The fingerprint of a pool made from recorded pairs rather than a system definition.
+pub const RECORDED_FINGERPRINT: &str = "recorded";
+
 impl TaskPool {
+    /// A pool of `M` tasks from recorded pairs whose parameters are unknown: `states` and
+    /// `next_states` are `[M, pairs_per_task, dim]`, `next_states[i, j]` the state that
+    /// followed `states[i, j]` in task `i`.
+    ///
+    /// # Shapes
+    /// - states, next_states: `[M, pairs_per_task, dim]` row-major
+    pub fn from_pairs(
+        system: &str,
+        dim: usize,
+        pairs_per_task: usize,
+        states: Vec<f32>,
+        next_states: Vec<f32>,
+    ) -> Result<Self, PoolError> {
+        let invalid = |detail: String| PoolError::InvalidPairs {
+            system: system.to_string(),
+            detail,
+        };
+        let per_task = dim * pairs_per_task;
+        if per_task == 0 {
+            return Err(invalid(format!(
+                "dim ({dim}) and pairs_per_task ({pairs_per_task}) must be at least 1"
+            )));
+        }
+        if states.len() != next_states.len() || !states.len().is_multiple_of(per_task) {
+            return Err(invalid(format!(
+                "{} state values and {} next-state values are not both a whole number of tasks \
+                 of {pairs_per_task} pairs of {dim}-dimensional states",
+                states.len(),
+                next_states.len()
+            )));
+        }
+        let tasks = states.len() / per_task;
+        if tasks == 0 {
+            return Err(invalid("no pairs".into()));
+        }
+        for (values, what) in [(&states, "state"), (&next_states, "next state")] {
+            if let Some(at) = values.iter().position(|v| !v.is_finite()) {
+                return Err(invalid(format!(
+                    "task {}, pair {}, {what} coordinate {} is not finite ({})",
+                    at / per_task,
+                    (at % per_task) / dim,
+                    at % dim,
+                    values[at]
+                )));
+            }
+        }
+        Ok(Self {
+            header: PoolHeader {
+                system: system.to_string(),
+                spec_fingerprint: RECORDED_FINGERPRINT.to_string(),
+                dim,
+                tasks,
+                pairs_per_task,
+                rollout_steps: 1,
+                seed: 0,
+                parameter_names: Vec::new(),
+                parameters: vec![Vec::new(); tasks],
+            },
+            states,
+            next_states,
+        })
+    }
+
     /// Generates a pool in memory, tasks in parallel. `progress` is called once per finished task.
     pub fn generate(spec: &SystemSpec, config: &PoolConfig, progress: impl Fn() + Sync) -> Self {
         let header = header_for(spec, config);

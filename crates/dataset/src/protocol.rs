@@ -57,13 +57,35 @@ impl TestProtocol {
 
     /// The protocol with another context size (the tasks and initial states do not change).
     pub fn with_context_pairs(spec: &SystemSpec, context_pairs: usize) -> Self {
+        Self::from_initial_states(spec, context_pairs, Self::box_initial_states(spec))
+    }
+
+    /// The out-of-box protocol: the same test tasks and contexts as
+    /// [`with_context_pairs`](Self::with_context_pairs), rolled out from its initial states
+    /// moved out of the training box ([`SystemSpec::out_of_box_initial_states`], the factor
+    /// `test.ood_scale`). The ground truth is rolled out anew from them, and need not converge.
+    pub fn out_of_box(spec: &SystemSpec, context_pairs: usize) -> Self {
+        let initial_states = spec.out_of_box_initial_states(&Self::box_initial_states(spec));
+        Self::from_initial_states(spec, context_pairs, initial_states)
+    }
+
+    /// The test initial states the system's `[test]` table gives or samples, `[S, d]`.
+    fn box_initial_states(spec: &SystemSpec) -> Vec<f64> {
         let t = &spec.test;
-        let d = spec.dim();
-        let initial_states: Vec<f64> = if t.initial_states.is_empty() {
+        if t.initial_states.is_empty() {
             spec.sample_initial_states(t.seed, INITIAL_STATE_STREAM, t.sampled_initial_states)
         } else {
             t.initial_states.concat()
-        };
+        }
+    }
+
+    fn from_initial_states(
+        spec: &SystemSpec,
+        context_pairs: usize,
+        initial_states: Vec<f64>,
+    ) -> Self {
+        let t = &spec.test;
+        let d = spec.dim();
         let drawn = spec.draw_tasks(t.seed, t.tasks);
         let truth = rollout_tasks(&drawn, &initial_states, spec.horizon);
         let per_task = truth.len() / drawn.len().max(1);
@@ -116,5 +138,19 @@ impl TestProtocol {
     pub fn ground_truth(&self, task: usize, s: usize) -> &[f64] {
         let len = (self.horizon + 1) * self.dim;
         &self.tasks[task].ground_truth[s * len..(s + 1) * len]
+    }
+
+    /// How many ground-truth rollouts end within `radius` of the origin, of how many.
+    pub fn ground_truth_converged(&self, radius: f64) -> (usize, usize) {
+        let total = self.tasks.len() * self.initial_state_count();
+        let converged = (0..self.tasks.len())
+            .flat_map(|task| (0..self.initial_state_count()).map(move |s| (task, s)))
+            .filter(|&(task, s)| {
+                let truth = self.ground_truth(task, s);
+                let last = &truth[truth.len() - self.dim..];
+                last.iter().map(|v| v * v).sum::<f64>().sqrt() <= radius
+            })
+            .count();
+        (converged, total)
     }
 }

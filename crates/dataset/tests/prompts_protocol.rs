@@ -142,6 +142,48 @@ fn the_test_protocol_is_the_papers() {
 }
 
 #[test]
+fn the_out_of_box_protocol_scales_the_initial_states_and_keeps_tasks_and_contexts() {
+    for name in BUILTIN_SYSTEMS {
+        let spec = SystemSpec::builtin(name).unwrap();
+        let d = spec.dim();
+        let in_box = TestProtocol::new(&spec);
+        let out = TestProtocol::out_of_box(&spec, spec.test.context_pairs);
+        assert_eq!(spec.test.ood_scale, 2.5, "{name}");
+        for (i, (a, b)) in in_box.tasks.iter().zip(&out.tasks).enumerate() {
+            assert_eq!(a.params, b.params, "{name}: task {i}");
+            assert_eq!(a.context_x, b.context_x, "{name}: task {i}'s context");
+            assert_eq!(a.context_y, b.context_y, "{name}: task {i}'s context");
+            // The truth is rolled out from the new initial states.
+            let task = spec.task(&b.params).unwrap();
+            for s in 0..out.initial_state_count() {
+                assert_eq!(
+                    out.ground_truth(i, s),
+                    &task.rollout(out.initial_state(s), spec.horizon)[..]
+                );
+            }
+        }
+        for s in 0..in_box.initial_state_count() {
+            let (x, z) = (in_box.initial_state(s), out.initial_state(s));
+            if name == "seir" {
+                // E and I scaled, S kept, R~ back on the manifold S + E + I + R~ = 0.
+                for p in 0..2 {
+                    let (x, z) = (&x[4 * p..4 * p + 4], &z[4 * p..4 * p + 4]);
+                    assert_eq!(z[0], x[0]);
+                    assert_eq!(z[1], 2.5 * x[1]);
+                    assert_eq!(z[2], 2.5 * x[2]);
+                    assert!((z.iter().sum::<f64>()).abs() < 1e-12, "{z:?}");
+                    assert!(z[0] + z[1] + z[2] <= 1.0, "a share above 1: {z:?}");
+                }
+            } else {
+                for k in 0..d {
+                    assert_eq!(z[k], 2.5 * x[k], "{name}: state {s}, coordinate {k}");
+                }
+            }
+        }
+    }
+}
+
+#[test]
 fn scaling_keeps_the_origin_and_inverts() {
     let (_, pool) = pool("seir");
     let scale = StateScale::from_pool(&pool);

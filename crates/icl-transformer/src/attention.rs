@@ -29,6 +29,7 @@ use burn::module::Module;
 use burn::nn::Linear;
 use burn::tensor::activation::softmax;
 use burn::tensor::{Device, Tensor};
+use lilad_tensor::ParamInit;
 
 use crate::init;
 
@@ -69,10 +70,21 @@ pub struct SelfAttention {
 impl SelfAttention {
     /// GPT-2 initialised attention; `residual_std` is the scaled standard
     /// deviation of `c_proj`.
-    pub fn new(d_model: usize, n_head: usize, residual_std: f64, device: &Device) -> Self {
+    /// Its parameters are named `{name}.c_attn.*`, `{name}.c_proj.*`.
+    pub fn new(
+        d_model: usize,
+        n_head: usize,
+        residual_std: f64,
+        params: &ParamInit,
+        name: &str,
+        device: &Device,
+    ) -> Self {
+        let linear = |part: &str, shape, std| {
+            init::linear(params, &format!("{name}.{part}"), shape, std, device)
+        };
         Self {
-            c_attn: init::linear(d_model, 3 * d_model, init::INIT_STD, device),
-            c_proj: init::linear(d_model, d_model, residual_std, device),
+            c_attn: linear("c_attn", [d_model, 3 * d_model], init::INIT_STD),
+            c_proj: linear("c_proj", [d_model, d_model], residual_std),
             n_head,
         }
     }

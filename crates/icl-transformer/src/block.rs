@@ -13,6 +13,7 @@
 use burn::module::Module;
 use burn::nn::LayerNorm;
 use burn::tensor::{Device, Tensor};
+use lilad_tensor::ParamInit;
 
 use crate::attention::{KeyValue, SelfAttention};
 use crate::config::InContextTransformerConfig;
@@ -33,15 +34,33 @@ pub struct Block {
 }
 
 impl Block {
-    /// GPT-2 initialised block.
-    pub fn new(config: &InContextTransformerConfig, device: &Device) -> Self {
+    /// GPT-2 initialised block, its parameters named `{name}.attn.*`, `{name}.mlp.*`.
+    pub fn new(
+        config: &InContextTransformerConfig,
+        params: &ParamInit,
+        name: &str,
+        device: &Device,
+    ) -> Self {
         let d_model = config.d_model;
         let residual_std = init::INIT_STD / ((2 * config.n_layer) as f64).sqrt();
         Self {
             ln_1: init::layer_norm(d_model, config.layer_norm_eps, device),
-            attn: SelfAttention::new(d_model, config.n_head, residual_std, device),
+            attn: SelfAttention::new(
+                d_model,
+                config.n_head,
+                residual_std,
+                params,
+                &format!("{name}.attn"),
+                device,
+            ),
             ln_2: init::layer_norm(d_model, config.layer_norm_eps, device),
-            mlp: Mlp::new(d_model, residual_std, device),
+            mlp: Mlp::new(
+                d_model,
+                residual_std,
+                params,
+                &format!("{name}.mlp"),
+                device,
+            ),
         }
     }
 

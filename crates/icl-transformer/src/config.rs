@@ -6,6 +6,8 @@
 use burn::config::Config;
 use burn::tensor::Device;
 
+use lilad_tensor::ParamInit;
+
 use crate::error::ModelError;
 use crate::model::InContextTransformer;
 
@@ -35,6 +37,11 @@ pub struct InContextTransformerConfig {
     /// Epsilon of every LayerNorm.
     #[config(default = 1e-5)]
     pub layer_norm_eps: f64,
+    /// Output `M(x | C) x`, with the head giving an `output_dim x state_dim` matrix `M` per
+    /// token, instead of the head's output itself: zero at the origin for every context (the
+    /// equilibrium the method assumes). `false`, the paper's linear output layer, by default.
+    #[config(default = false)]
+    pub fixed_origin: bool,
 }
 
 impl InContextTransformerConfig {
@@ -51,6 +58,16 @@ impl InContextTransformerConfig {
             .with_n_layer(12)
             .with_n_head(8)
             .with_max_context(256)
+    }
+
+    /// Width of the output layer `head`: `output_dim`, or `output_dim * state_dim` entries of
+    /// `M` with `fixed_origin`.
+    pub fn head_width(&self) -> usize {
+        if self.fixed_origin {
+            self.output_dim * self.state_dim
+        } else {
+            self.output_dim
+        }
     }
 
     /// Width of one attention head.
@@ -90,7 +107,8 @@ impl InContextTransformerConfig {
         Ok(())
     }
 
-    /// Builds a model with GPT-2 initialisation on `device`.
+    /// Builds a model with GPT-2 initialisation from seed 0 on `device`
+    /// (see [`init_seeded`](Self::init_seeded)).
     ///
     /// # Panics
     ///
@@ -98,16 +116,47 @@ impl InContextTransformerConfig {
     /// [`try_init`](Self::try_init) to get the error instead.
     #[track_caller]
     pub fn init(&self, device: &Device) -> InContextTransformer {
-        match self.try_init(device) {
+        self.init_seeded(0, device)
+    }
+
+    /// Builds a model with GPT-2 initialisation drawn from `seed` on `device`: the same seed
+    /// gives the same weights on every backend, whatever else runs in the process
+    /// ([`ParamInit`]).
+    ///
+    /// # Panics
+    ///
+    /// If [`validate`](Self::validate) rejects the configuration; use
+    /// [`try_init_seeded`](Self::try_init_seeded) to get the error instead.
+    #[track_caller]
+    pub fn init_seeded(&self, seed: u64, device: &Device) -> InContextTransformer {
+        match self.try_init_seeded(seed, device) {
             Ok(model) => model,
             Err(err) => panic!("{err}"),
         }
     }
 
-    /// Builds a model with GPT-2 initialisation on `device`, or says why the
-    /// configuration cannot be built.
+    /// [`init`](Self::init), or why the configuration cannot be built.
     pub fn try_init(&self, device: &Device) -> Result<InContextTransformer, ModelError> {
+        self.try_init_seeded(0, device)
+    }
+
+    /// [`init_seeded`](Self::init_seeded), or why the configuration cannot be built.
+    pub fn try_init_seeded(
+        &self,
+        seed: u64,
+        device: &Device,
+    ) -> Result<InContextTransformer, ModelError> {
+        self.try_init_with(&ParamInit::new(seed), device)
+    }
+
+    /// Builds a model whose weights `params` draws, or says why the configuration cannot be
+    /// built.
+    pub fn try_init_with(
+        &self,
+        params: &ParamInit,
+        device: &Device,
+    ) -> Result<InContextTransformer, ModelError> {
         self.validate()?;
-        Ok(InContextTransformer::new(self.clone(), device))
+        Ok(InContextTransformer::new(self.clone(), params, device))
     }
 }

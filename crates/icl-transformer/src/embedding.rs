@@ -21,6 +21,7 @@ use burn::module::{Module, Param};
 use burn::nn::Linear;
 use burn::tensor::module::linear;
 use burn::tensor::{Device, Int, Tensor};
+use lilad_tensor::ParamInit;
 
 use crate::init;
 
@@ -37,11 +38,29 @@ pub struct TokenEmbedding {
 }
 
 impl TokenEmbedding {
-    /// GPT-2 initialised embedding.
-    pub fn new(state_dim: usize, d_model: usize, max_context: usize, device: &Device) -> Self {
+    /// GPT-2 initialised embedding, its parameters named `embedding.wte.*`, `embedding.wpe`.
+    pub fn new(
+        state_dim: usize,
+        d_model: usize,
+        max_context: usize,
+        params: &ParamInit,
+        device: &Device,
+    ) -> Self {
         Self {
-            wte: init::linear(3 * state_dim, d_model, init::INIT_STD, device),
-            wpe: init::table(max_context + 1, d_model, init::INIT_STD, device),
+            wte: init::linear(
+                params,
+                "embedding.wte",
+                [3 * state_dim, d_model],
+                init::INIT_STD,
+                device,
+            ),
+            wpe: init::table(
+                params,
+                "embedding.wpe",
+                [max_context + 1, d_model],
+                init::INIT_STD,
+                device,
+            ),
             state_dim,
         }
     }

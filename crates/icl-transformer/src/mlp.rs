@@ -10,6 +10,7 @@ use burn::module::Module;
 use burn::nn::Linear;
 use burn::tensor::activation::gelu;
 use burn::tensor::{Device, Tensor};
+use lilad_tensor::ParamInit;
 
 use crate::init;
 
@@ -25,10 +26,20 @@ pub struct Mlp {
 impl Mlp {
     /// GPT-2 initialised MLP; `residual_std` is the scaled standard deviation
     /// of the residual projection.
-    pub fn new(d_model: usize, residual_std: f64, device: &Device) -> Self {
+    /// Its parameters are named `{name}.c_fc.*`, `{name}.c_proj.*`.
+    pub fn new(
+        d_model: usize,
+        residual_std: f64,
+        params: &ParamInit,
+        name: &str,
+        device: &Device,
+    ) -> Self {
+        let linear = |part: &str, shape, std| {
+            init::linear(params, &format!("{name}.{part}"), shape, std, device)
+        };
         Self {
-            c_fc: init::linear(d_model, 4 * d_model, init::INIT_STD, device),
-            c_proj: init::linear(4 * d_model, d_model, residual_std, device),
+            c_fc: linear("c_fc", [d_model, 4 * d_model], init::INIT_STD),
+            c_proj: linear("c_proj", [4 * d_model, d_model], residual_std),
         }
     }
 

@@ -6,8 +6,13 @@
 //! ```text
 //! h_0 = embed(prompt)
 //! h_l = block_l(h_{l-1})                 l = 1..n_layer
-//! out = head(ln_f(h_L))
+//! out = head(ln_f(h_L))                  or, with fixed_origin,
+//! out = M x,  M = head(ln_f(h_L)) as an [output_dim, state_dim] matrix per token
 //! ```
+//!
+//! With `fixed_origin` the output is zero at `x = 0` exactly, for every context: the method's
+//! equilibrium is the origin of every task, and any smooth `f` with `f(0) = 0` is
+//! `f(x) = M(x) x` with `M(x) = int_0^1 Df(t x) dt`, so nothing is lost.
 //!
 //! Output `j` of a prompt of `P` pairs is conditioned on pairs `0..j` and
 //! the query `x_j`, for every `j` in one pass.
@@ -28,6 +33,7 @@ use crate::config::InContextTransformerConfig;
 use crate::embedding::TokenEmbedding;
 use crate::error::ModelError;
 use crate::init;
+use lilad_tensor::ParamInit;
 
 /// The in-context transformer.
 #[derive(Module, Debug)]
@@ -47,19 +53,30 @@ pub struct InContextTransformer {
 impl InContextTransformer {
     /// Builds the model; the configuration is assumed valid (see
     /// [`InContextTransformerConfig::try_init`]).
-    pub(crate) fn new(config: InContextTransformerConfig, device: &Device) -> Self {
+    pub(crate) fn new(
+        config: InContextTransformerConfig,
+        params: &ParamInit,
+        device: &Device,
+    ) -> Self {
         Self {
             embedding: TokenEmbedding::new(
                 config.state_dim,
                 config.d_model,
                 config.max_context,
+                params,
                 device,
             ),
             h: (0..config.n_layer)
-                .map(|_| Block::new(&config, device))
+                .map(|layer| Block::new(&config, params, &format!("h.{layer}"), device))
                 .collect(),
             ln_f: init::layer_norm(config.d_model, config.layer_norm_eps, device),
-            head: init::linear(config.d_model, config.output_dim, init::INIT_STD, device),
+            head: init::linear(
+                params,
+                "head",
+                [config.d_model, config.head_width()],
+                init::INIT_STD,
+                device,
+            ),
             config,
         }
     }
@@ -104,8 +121,8 @@ impl InContextTransformer {
         context_x: Tensor<3>,
         context_y: Tensor<3>,
     ) -> Result<(Tensor<3>, ContextCache), ModelError> {
-        let (hidden, cache) = self.encode(context_x, context_y)?;
-        Ok((self.read_out(hidden), cache))
+        let (hidden, cache) = self.encode(context_x.clone(), context_y)?;
+        Ok((self.read_out(hidden, context_x), cache))
     }
 
     /// Encodes a batch of contexts once, for [`query`](Self::query) and
@@ -139,8 +156,8 @@ impl InContextTransformer {
         queries: Tensor<3>,
         prefix: usize,
     ) -> Result<Tensor<3>, ModelError> {
-        let hidden = self.query_hidden(cache, queries, Prefixes::Uniform(prefix))?;
-        Ok(self.read_out(hidden))
+        let hidden = self.query_hidden(cache, queries.clone(), Prefixes::Uniform(prefix))?;
+        Ok(self.read_out(hidden, queries))
     }
 
     /// Like [`query`](Self::query) with a prefix per query: query `q` is
@@ -156,13 +173,29 @@ impl InContextTransformer {
         queries: Tensor<3>,
         prefixes: &[usize],
     ) -> Result<Tensor<3>, ModelError> {
-        let hidden = self.query_hidden(cache, queries, Prefixes::PerQuery(prefixes))?;
-        Ok(self.read_out(hidden))
+        let hidden = self.query_hidden(cache, queries.clone(), Prefixes::PerQuery(prefixes))?;
+        Ok(self.read_out(hidden, queries))
     }
 
-    /// `head(ln_f(hidden))`.
-    fn read_out(&self, hidden: Tensor<3>) -> Tensor<3> {
-        self.head.forward(self.ln_f.forward(hidden))
+    /// `head(ln_f(hidden))`, or with `fixed_origin` the matrix `M = head(ln_f(hidden))` of each
+    /// token applied to its query, `M x`.
+    ///
+    /// # Shapes
+    ///
+    /// - hidden: `[batch, tokens, d_model]`
+    /// - queries: `[batch, tokens, state_dim]`
+    /// - output: `[batch, tokens, output_dim]`
+    fn read_out(&self, hidden: Tensor<3>, queries: Tensor<3>) -> Tensor<3> {
+        let out = self.head.forward(self.ln_f.forward(hidden)); // [b, t, head width]
+        if !self.config.fixed_origin {
+            return out;
+        }
+        let [batch, tokens, n] = queries.dims();
+        let m = self.config.output_dim;
+        let matrices = out.reshape([batch, tokens, m, n]); // [b, t, m, n]
+        (matrices * queries.unsqueeze_dim::<4>(2)) // [b, t, m, n]
+            .sum_dim(3)
+            .reshape([batch, tokens, m])
     }
 
     /// Runs the context tokens through every block.

@@ -14,8 +14,8 @@ proptest! {
     #[test]
     fn output_j_ignores_later_pairs(seed in any::<u64>(), pairs in 1usize..=9, j_frac in 0.0f64..1.0) {
         let j = ((pairs as f64) * j_frac) as usize; // 0..pairs
-        let device = BackendKind::Flex.seeded_device(seed, false);
-        let model = tiny_config().init(&device);
+        let device = BackendKind::Flex.device();
+        let model = tiny_config().init_seeded(seed, &device);
         let (batch, n) = (2, 2);
         let x = normal_buffer(seed ^ 1, batch * pairs * n);
         let y = normal_buffer(seed ^ 2, batch * pairs * n);
@@ -45,11 +45,15 @@ proptest! {
     }
 
     /// Querying the cache with the prompt's own query x_j at prefix j gives
-    /// the full pass's output j, through both query paths.
+    /// the full pass's output j, through both query paths, with either output layer.
     #[test]
-    fn cached_queries_equal_the_full_pass(seed in any::<u64>(), pairs in 1usize..=9) {
-        let device = BackendKind::Flex.seeded_device(seed, false);
-        let model = tiny_config().init(&device);
+    fn cached_queries_equal_the_full_pass(
+        seed in any::<u64>(),
+        pairs in 1usize..=9,
+        fixed_origin in any::<bool>(),
+    ) {
+        let device = BackendKind::Flex.device();
+        let model = tiny_config().with_fixed_origin(fixed_origin).init_seeded(seed, &device);
         let shape = [3, pairs, 2];
         let x = normal_tensor(seed ^ 1, shape, &device);
         let y = normal_tensor(seed ^ 2, shape, &device);
@@ -70,8 +74,8 @@ proptest! {
     /// place of x_j gets in the full pass.
     #[test]
     fn queries_do_not_see_each_other(seed in any::<u64>(), prefix in 0usize..=6) {
-        let device = BackendKind::Flex.seeded_device(seed, false);
-        let model = tiny_config().init(&device);
+        let device = BackendKind::Flex.device();
+        let model = tiny_config().init_seeded(seed, &device);
         let pairs = 7;
         let x = normal_tensor(seed ^ 1, [1, pairs, 2], &device);
         let y = normal_tensor(seed ^ 2, [1, pairs, 2], &device);
@@ -89,6 +93,33 @@ proptest! {
             let full = model.forward(x_swapped, y.clone()).unwrap();
             let diff = max_abs_diff(batch.clone().narrow(1, q, 1), full.narrow(1, prefix, 1));
             prop_assert!(diff <= 1e-5, "query {q} differs from the full pass by {diff}");
+        }
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 12, failure_persistence: None, ..ProptestConfig::default() })]
+
+    /// With `fixed_origin`, `G(0 | C) = 0` exactly under every prefix of every context, in the
+    /// full pass and through the cache, while other states are mapped to nonzero outputs.
+    #[test]
+    fn a_fixed_origin_maps_the_origin_to_itself(seed in any::<u64>(), pairs in 1usize..=9) {
+        let device = BackendKind::Flex.device();
+        let model = tiny_config().with_fixed_origin(true).init_seeded(seed, &device);
+        let shape = [2, pairs, 2];
+        let mut x = normal_buffer(seed ^ 1, 2 * pairs * 2);
+        x[0] = 0.0;
+        x[1] = 0.0; // x_0 of the first prompt is the origin
+        let y = normal_tensor(seed ^ 2, shape, &device);
+        let (full, cache) = model
+            .forward_with_cache(tensor_from_f32(&x, shape, &device), y)
+            .unwrap();
+        let full = lilad_tensor::tensor_to_vec(full);
+        prop_assert_eq!(&full[..2], &[0.0, 0.0]);
+        prop_assert!(full[2..].iter().any(|&v| v != 0.0));
+        for prefix in 0..=pairs.min(8) {
+            let origin = model.query(&cache, lilad_tensor::Tensor::zeros([2, 3, 2], &device), prefix).unwrap();
+            prop_assert!(lilad_tensor::tensor_to_vec(origin).iter().all(|&v| v == 0.0), "prefix {}", prefix);
         }
     }
 }

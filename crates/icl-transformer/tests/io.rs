@@ -11,8 +11,8 @@ use lilad_tensor::{BackendKind, tensor_to_vec};
 
 #[test]
 fn save_load_round_trip_gives_identical_outputs() {
-    let device = BackendKind::Flex.seeded_device(11, false);
-    let model = tiny_config().init(&device);
+    let device = BackendKind::Flex.device();
+    let model = tiny_config().init_seeded(11, &device);
     let dir = tempfile::tempdir().unwrap();
     model.save(dir.path()).unwrap();
     let loaded = InContextTransformer::load(dir.path(), &device).unwrap();
@@ -23,7 +23,7 @@ fn save_load_round_trip_gives_identical_outputs() {
     let after = tensor_to_vec(loaded.forward(x, y).unwrap());
     assert_eq!(before, after);
     // A freshly initialised model differs, so the comparison can fail.
-    let fresh = tiny_config().init(&BackendKind::Flex.seeded_device(12, false));
+    let fresh = tiny_config().init_seeded(12, &device);
     let other = tensor_to_vec(
         fresh
             .forward(

@@ -1,8 +1,10 @@
-//! [`LyapunovConfig`]: the transformer behind `V` and the warping constants.
+//! [`LyapunovConfig`]: the transformer behind `V`, the warping constants and the rank of the
+//! context-conditioned quadratic part.
 
 use burn::config::Config;
 use burn::tensor::Device;
 use lilad_icl_transformer::{InContextTransformerConfig, ModelError};
+use lilad_tensor::ParamInit;
 
 use crate::model::LyapunovModel;
 use crate::warp::Warp;
@@ -10,7 +12,8 @@ use crate::warp::Warp;
 /// Configuration of a [`LyapunovModel`], built with [`init`](LyapunovConfig::init).
 #[derive(Config, Debug, PartialEq)]
 pub struct LyapunovConfig {
-    /// The in-context transformer computing `Vraw`; its `output_dim` must be 1.
+    /// The in-context transformer computing `Vraw` and `L(C)`; its `output_dim` must be
+    /// `1 + quadratic_rank * state_dim` ([`LyapunovConfig::output_dim`]).
     pub transformer: InContextTransformerConfig,
     /// Scale `c` of the `tanh` squashing `Vraw` into `[-c, c]`.
     #[config(default = 1.0)]
@@ -21,6 +24,16 @@ pub struct LyapunovConfig {
     /// Weight `eps` of `|x|^2`, which makes the origin the unique minimum.
     #[config(default = 1e-3)]
     pub eps: f64,
+    /// Rows `r` of the context-conditioned quadratic part `|L(C) x|^2`, `L(C)` an `r x n`
+    /// matrix read from the transformer's output at the origin query. 0 (the default) is the
+    /// paper's warping alone.
+    #[config(default = 0)]
+    pub quadratic_rank: usize,
+    /// Read `L` at the query itself, `|L(x | C) x|^2`, instead of at the origin: `V` can then
+    /// be any `x^T P(x | C) x`, a state-dependent quadratic form (still zero at the origin and
+    /// non-negative).
+    #[config(default = false)]
+    pub quadratic_per_state: bool,
 }
 
 impl LyapunovConfig {
@@ -28,6 +41,22 @@ impl LyapunovConfig {
     /// small GPT-2 `(128, 6, 4)`, context 128, and the default warping.
     pub fn for_state_dim(state_dim: usize) -> Self {
         Self::new(InContextTransformerConfig::paper_small(state_dim, 1))
+    }
+
+    /// The transformer output width `V` needs: `Vraw`, then the `rank x state_dim` entries
+    /// of `L(C)`.
+    pub fn output_dim(state_dim: usize, quadratic_rank: usize) -> usize {
+        1 + quadratic_rank * state_dim
+    }
+
+    /// A Lyapunov model over `transformer` (whose `output_dim` is set here) with a quadratic
+    /// part of rank `quadratic_rank` and the default warping.
+    pub fn with_quadratic(
+        mut transformer: InContextTransformerConfig,
+        quadratic_rank: usize,
+    ) -> Self {
+        transformer.output_dim = Self::output_dim(transformer.state_dim, quadratic_rank);
+        Self::new(transformer).with_quadratic_rank(quadratic_rank)
     }
 
     /// The warping constants.
@@ -42,10 +71,20 @@ impl LyapunovConfig {
     /// Checks that the configuration describes a model that can be built.
     pub fn validate(&self) -> Result<(), ModelError> {
         self.transformer.validate()?;
-        if self.transformer.output_dim != 1 {
+        if self.transformer.fixed_origin {
+            return Err(ModelError::InvalidConfig(
+                "a Lyapunov model reads the transformer's raw outputs: transformer.fixed_origin \
+                 must be false"
+                    .into(),
+            ));
+        }
+        let expected = Self::output_dim(self.transformer.state_dim, self.quadratic_rank);
+        if self.transformer.output_dim != expected {
             return Err(ModelError::InvalidConfig(format!(
-                "a Lyapunov model has a scalar output: transformer.output_dim must be 1, got {}",
-                self.transformer.output_dim
+                "a Lyapunov model reads Vraw and a {} x {} matrix L(C) from the transformer: \
+                 transformer.output_dim must be 1 + quadratic_rank * state_dim = {expected}, got {} \
+                 (LyapunovConfig::with_quadratic sets it)",
+                self.quadratic_rank, self.transformer.state_dim, self.transformer.output_dim
             )));
         }
         for (name, value) in [("c", self.c), ("delta", self.delta), ("eps", self.eps)] {
@@ -58,7 +97,8 @@ impl LyapunovConfig {
         Ok(())
     }
 
-    /// Builds the model on `device`.
+    /// Builds the model on `device`, its weights drawn from seed 0 (see
+    /// [`init_seeded`](Self::init_seeded)).
     ///
     /// # Panics
     ///
@@ -66,18 +106,37 @@ impl LyapunovConfig {
     /// [`try_init`](Self::try_init) to get the error instead.
     #[track_caller]
     pub fn init(&self, device: &Device) -> LyapunovModel {
-        match self.try_init(device) {
+        self.init_seeded(0, device)
+    }
+
+    /// Builds the model on `device`, its weights drawn from `seed` on the host
+    /// ([`ParamInit`], through its child `"lyapunov"`, so a dynamics model and a Lyapunov model
+    /// of one seed do not share their draws).
+    ///
+    /// # Panics
+    ///
+    /// If [`validate`](Self::validate) rejects the configuration; use
+    /// [`try_init_seeded`](Self::try_init_seeded) to get the error instead.
+    #[track_caller]
+    pub fn init_seeded(&self, seed: u64, device: &Device) -> LyapunovModel {
+        match self.try_init_seeded(seed, device) {
             Ok(model) => model,
             Err(err) => panic!("{err}"),
         }
     }
 
-    /// Builds the model on `device`, or says why the configuration cannot be built.
+    /// [`init`](Self::init), or why the configuration cannot be built.
     pub fn try_init(&self, device: &Device) -> Result<LyapunovModel, ModelError> {
+        self.try_init_seeded(0, device)
+    }
+
+    /// [`init_seeded`](Self::init_seeded), or why the configuration cannot be built.
+    pub fn try_init_seeded(&self, seed: u64, device: &Device) -> Result<LyapunovModel, ModelError> {
         self.validate()?;
+        let params = ParamInit::new(seed).child("lyapunov");
         Ok(LyapunovModel::new(
             self.clone(),
-            self.transformer.try_init(device)?,
+            self.transformer.try_init_with(&params, device)?,
         ))
     }
 }

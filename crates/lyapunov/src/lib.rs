@@ -3,10 +3,12 @@
 //! definite for every context,
 //!
 //! ```text
-//! V(x | C) = sigma(c tanh(Vraw(x | C)) - c tanh(Vraw(0 | C))) + eps |x|^2
+//! V(x | C) = sigma(c tanh(Vraw(x | C)) - c tanh(Vraw(0 | C))) + |L(C) x|^2 + eps |x|^2
 //! ```
 //!
-//! with `sigma` the smoothed ReLU of width `delta` (see [`warp`]).
+//! with `sigma` the smoothed ReLU of width `delta` (see [`warp`]) and `L(C)` an optional
+//! `r x n` matrix read from the transformer's output at the origin query under the same
+//! context prefix (`quadratic_rank = r`, 0 in the paper).
 //!
 //! - [`LyapunovModel::encode_context`] encodes contexts once, computing
 //!   `Vraw(0 | C_p)` for every prefix `p` in the same step; [`LyapunovModel::values`]
@@ -22,7 +24,7 @@ pub mod warp;
 
 pub use config::LyapunovConfig;
 pub use model::{LyapunovContext, LyapunovModel, LyapunovValues};
-pub use warp::{Warp, smoothed_relu, smoothed_relu_scalar};
+pub use warp::{Warp, quadratic, smoothed_relu, smoothed_relu_scalar};
 
 /// Errors are those of the underlying transformer.
 pub use lilad_icl_transformer::ModelError;

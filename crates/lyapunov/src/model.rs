@@ -5,6 +5,7 @@
 //! - context x, context y: `[batch, pairs, state_dim]`
 //! - states: `[batch, queries, state_dim]`
 //! - values: `[batch, queries]`
+//! - `L(C)`: `[batch, prefixes or queries, rank, state_dim]`
 
 use std::path::Path;
 
@@ -16,7 +17,7 @@ use lilad_icl_transformer::{
 };
 
 use crate::config::LyapunovConfig;
-use crate::warp::Warp;
+use crate::warp::{Warp, quadratic};
 
 /// The Lyapunov model.
 #[derive(Module, Debug)]
@@ -27,13 +28,16 @@ pub struct LyapunovModel {
     config: LyapunovConfig,
 }
 
-/// A batch of contexts encoded for `V`: the transformer's cache and the
-/// squashed origin value `c tanh(Vraw(0 | C_p))` of every prefix `p`.
+/// A batch of contexts encoded for `V`: the transformer's cache, the
+/// squashed origin value `c tanh(Vraw(0 | C_p))` of every prefix `p`, and
+/// `L(C_p)` when `V` has a quadratic part.
 #[derive(Debug, Clone)]
 pub struct LyapunovContext {
     cache: ContextCache,
     /// `[batch, prefixes]`, column `p` for prefix `p`.
     origin: Tensor<2>,
+    /// `[batch, prefixes, rank, state_dim]`, `L(C_p)` for prefix `p`.
+    quadratic: Option<Tensor<4>>,
 }
 
 impl LyapunovContext {
@@ -64,6 +68,15 @@ pub struct LyapunovValues {
     /// `V(0 | C_j)`, `[batch, pairs]`: exactly zero, returned so callers can
     /// check it.
     pub at_origin: Tensor<2>,
+    /// `V(y_j | C_j)` at the true next states `y_j` of the prompt, `[batch, pairs]`, when
+    /// asked for ([`LyapunovModel::training_values_with_truth`]).
+    pub at_truth: Option<Tensor<2>>,
+    /// The network part `sigma(c tanh(Vraw(x_j)) - c tanh(Vraw(0)))` of `V(x_j | C_j)`,
+    /// `[batch, pairs]`; zero where the smoothed ReLU is flat (and passes no gradient).
+    pub network_at_state: Tensor<2>,
+    /// The quadratic part `|L(C_j) x_j|^2` of `V(x_j | C_j)`, `[batch, pairs]` (zeros without
+    /// one).
+    pub quadratic_at_state: Tensor<2>,
 }
 
 impl LyapunovValues {
@@ -71,6 +84,23 @@ impl LyapunovValues {
     /// `[batch, pairs]`.
     pub fn decrease_violation(&self, beta: f64) -> Tensor<2> {
         relu(self.at_next.clone() - self.at_state.clone() * beta)
+    }
+}
+
+/// `V` from the transformer's outputs, split into its parts.
+struct Parts {
+    network: Tensor<2>,
+    quadratic: Option<Tensor<2>>,
+    floor: Tensor<2>,
+}
+
+impl Parts {
+    fn total(&self) -> Tensor<2> {
+        let value = self.network.clone() + self.floor.clone();
+        match &self.quadratic {
+            Some(quadratic) => value + quadratic.clone(),
+            None => value,
+        }
     }
 }
 
@@ -89,7 +119,51 @@ impl LyapunovModel {
         self.config.warp()
     }
 
-    /// Encodes a batch of contexts once and computes `Vraw(0 | C_p)` for every
+    /// The squashed `c tanh(Vraw)` of raw outputs `[batch, queries, 1 + r n]`, `[batch, queries]`.
+    fn squashed(&self, raw: Tensor<3>) -> Tensor<2> {
+        self.warp().squash(raw.narrow(2, 0, 1).squeeze_dim(2))
+    }
+
+    /// `L` of raw outputs `[batch, queries, 1 + r n]` at origin queries,
+    /// `[batch, queries, r, n]`; `None` without a quadratic part.
+    fn matrices(&self, raw: Tensor<3>) -> Option<Tensor<4>> {
+        let rank = self.config.quadratic_rank;
+        let n = self.net.config().state_dim;
+        (rank > 0).then(|| {
+            let [batch, queries, _] = raw.dims();
+            raw.narrow(2, 1, rank * n)
+                .reshape([batch, queries, rank, n])
+        })
+    }
+
+    /// The matrices of the quadratic part for queries whose raw outputs are `raw`: read from
+    /// `raw` itself with `quadratic_per_state`, else the context's `at_origin`.
+    fn matrices_for(&self, raw: &Tensor<3>, at_origin: Option<Tensor<4>>) -> Option<Tensor<4>> {
+        if self.config.quadratic_per_state {
+            self.matrices(raw.clone())
+        } else {
+            at_origin
+        }
+    }
+
+    /// `V`'s parts at `states`: the network part from their squashed raw outputs and the
+    /// origin's, the quadratic part from `L`, and the floor.
+    fn parts(
+        &self,
+        squashed: Tensor<2>,
+        origin: Tensor<2>,
+        matrices: Option<Tensor<4>>,
+        states: Tensor<3>,
+    ) -> Parts {
+        let warp = self.warp();
+        Parts {
+            network: warp.network(squashed, origin, states.clone()),
+            quadratic: matrices.map(|l| quadratic(l, states.clone())),
+            floor: warp.floor(states),
+        }
+    }
+
+    /// Encodes a batch of contexts once and computes `Vraw(0 | C_p)` (and `L(C_p)`) for every
     /// prefix `p` they allow, in one pass of origin queries.
     ///
     /// # Shapes
@@ -107,9 +181,12 @@ impl LyapunovModel {
             [cache.batch(), prefixes, self.net.config().state_dim],
             &cache.device(),
         );
-        let raw = self.net.query_prefixes(&cache, origins, &prefix_list)?; // [b, prefixes, 1]
-        let origin = self.warp().squash(raw.squeeze_dim(2)); // [b, prefixes]
-        Ok(LyapunovContext { cache, origin })
+        let raw = self.net.query_prefixes(&cache, origins, &prefix_list)?; // [b, prefixes, 1 + rn]
+        Ok(LyapunovContext {
+            cache,
+            origin: self.squashed(raw.clone()), // [b, prefixes]
+            quadratic: self.matrices(raw),      // [b, prefixes, r, n]
+        })
     }
 
     /// `V(states | first prefix pairs)`, every state against the same prefix.
@@ -124,11 +201,17 @@ impl LyapunovModel {
         states: Tensor<3>,
         prefix: usize,
     ) -> Result<Tensor<2>, ModelError> {
-        let raw = self.net.query(&context.cache, states.clone(), prefix)?; // [b, q, 1]
+        let [batch, queries, n] = states.dims();
+        let raw = self.net.query(&context.cache, states.clone(), prefix)?; // [b, q, 1 + rn]
         let origin = context.origin.clone().narrow(1, prefix, 1); // [b, 1]
+        let at_origin = context.quadratic.clone().map(|l| {
+            let rank = l.dims()[2];
+            l.narrow(1, prefix, 1).expand([batch, queries, rank, n]) // [b, q, r, n]
+        });
+        let matrices = self.matrices_for(&raw, at_origin);
         Ok(self
-            .warp()
-            .apply(self.warp().squash(raw.squeeze_dim(2)), origin, states))
+            .parts(self.squashed(raw), origin, matrices, states)
+            .total())
     }
 
     /// `V(states[q] | first prefixes[q] pairs)`, a prefix per state.
@@ -145,12 +228,14 @@ impl LyapunovModel {
     ) -> Result<Tensor<2>, ModelError> {
         let raw = self
             .net
-            .query_prefixes(&context.cache, states.clone(), prefixes)?; // [b, q, 1]
+            .query_prefixes(&context.cache, states.clone(), prefixes)?; // [b, q, 1 + rn]
         let index = prefix_index(prefixes, &states.device());
-        let origin = context.origin.clone().select(1, index); // [b, q]
+        let origin = context.origin.clone().select(1, index.clone()); // [b, q]
+        let at_origin = context.quadratic.clone().map(|l| l.select(1, index)); // [b, q, r, n]
+        let matrices = self.matrices_for(&raw, at_origin);
         Ok(self
-            .warp()
-            .apply(self.warp().squash(raw.squeeze_dim(2)), origin, states))
+            .parts(self.squashed(raw), origin, matrices, states)
+            .total())
     }
 
     /// `V(x_j | C_j)` for every prefix `j` of a batch of prompts.
@@ -167,17 +252,20 @@ impl LyapunovModel {
         let pairs = context_x.dims()[1];
         // The prompt's own tokens give Vraw(x_j | C_j); the origin is one
         // query per prefix against the same encoding.
-        let (raw_state, cache) = self.net.forward_with_cache(context_x.clone(), context_y)?; // [b, p, 1]
+        let (raw_state, cache) = self.net.forward_with_cache(context_x.clone(), context_y)?; // [b, p, 1 + rn]
         let prefixes: Vec<usize> = (0..pairs).collect();
         let raw_origin = self
             .net
-            .query_prefixes(&cache, context_x.zeros_like(), &prefixes)?; // [b, p, 1]
-        let warp = self.warp();
-        Ok(warp.apply(
-            warp.squash(raw_state.squeeze_dim(2)),
-            warp.squash(raw_origin.squeeze_dim(2)),
-            context_x,
-        ))
+            .query_prefixes(&cache, context_x.zeros_like(), &prefixes)?; // [b, p, 1 + rn]
+        let matrices = self.matrices_for(&raw_state, self.matrices(raw_origin.clone()));
+        Ok(self
+            .parts(
+                self.squashed(raw_state),
+                self.squashed(raw_origin),
+                matrices,
+                context_x,
+            )
+            .total())
     }
 
     /// The three values the LILAD losses need, from one encoded context:
@@ -197,6 +285,33 @@ impl LyapunovModel {
         context_y: Tensor<3>,
         next: Tensor<3>,
     ) -> Result<LyapunovValues, ModelError> {
+        self.training_values_inner(context_x, context_y, next, false)
+    }
+
+    /// [`training_values`](Self::training_values) and `V(y_j | C_j)` at the prompt's true next
+    /// states `y_j` (`at_truth`), in the same pass. The true transitions satisfy the decrease
+    /// wherever `beta` fits the system, so they give `V` a target that does not move with `G`.
+    ///
+    /// # Shapes
+    ///
+    /// - context_x, context_y, next: `[batch, pairs, state_dim]`
+    /// - outputs: `[batch, pairs]` each
+    pub fn training_values_with_truth(
+        &self,
+        context_x: Tensor<3>,
+        context_y: Tensor<3>,
+        next: Tensor<3>,
+    ) -> Result<LyapunovValues, ModelError> {
+        self.training_values_inner(context_x, context_y, next, true)
+    }
+
+    fn training_values_inner(
+        &self,
+        context_x: Tensor<3>,
+        context_y: Tensor<3>,
+        next: Tensor<3>,
+        with_truth: bool,
+    ) -> Result<LyapunovValues, ModelError> {
         if next.dims() != context_x.dims() {
             return Err(ModelError::Shape {
                 what: "next states",
@@ -206,29 +321,46 @@ impl LyapunovModel {
         }
         let [batch, pairs, _] = context_x.dims();
         // The prompt's own tokens give Vraw(x_j | C_j).
-        let (raw_state, cache) = self.net.forward_with_cache(context_x.clone(), context_y)?; // [b, p, 1]
-        // The next states and the origin as queries at every prefix, one pass.
+        let (raw_state, cache) = self
+            .net
+            .forward_with_cache(context_x.clone(), context_y.clone())?; // [b, p, 1 + rn]
+        // The next states (the true ones too, when asked) and the origin as queries at every
+        // prefix, one pass. V(y_j | C_j) conditions on pairs 0..j, which do not hold y_j.
         let origins = next.zeros_like();
-        let queries = Tensor::cat(vec![next.clone(), origins.clone()], 1); // [b, 2p, n]
-        let prefixes: Vec<usize> = (0..pairs).chain(0..pairs).collect();
-        let raw_queries = self.net.query_prefixes(&cache, queries, &prefixes)?; // [b, 2p, 1]
-        let squashed = self.warp().squash(raw_queries.squeeze_dim(2)); // [b, 2p]
-        let squashed_next = squashed.clone().narrow(1, 0, pairs);
-        let origin = squashed.narrow(1, pairs, pairs); // [b, p]
+        let mut queries = vec![next.clone()];
+        if with_truth {
+            queries.push(context_y.clone());
+        }
+        queries.push(origins.clone());
+        let groups = queries.len();
+        let prefixes: Vec<usize> = (0..groups).flat_map(|_| 0..pairs).collect();
+        let raw_queries = self
+            .net
+            .query_prefixes(&cache, Tensor::cat(queries, 1), &prefixes)?; // [b, groups p, 1 + rn]
+        let group = |g: usize| raw_queries.clone().narrow(1, g * pairs, pairs); // [b, p, 1 + rn]
+        let raw_origin = group(groups - 1);
+        let origin = self.squashed(raw_origin.clone()); // [b, p]
+        let matrices = self.matrices(raw_origin); // [b, p, r, n]
+        let value_at = |raw: Tensor<3>, states: Tensor<3>| {
+            let matrices = self.matrices_for(&raw, matrices.clone());
+            self.parts(self.squashed(raw), origin.clone(), matrices, states)
+        };
 
-        let warp = self.warp();
-        let at_state = warp.apply(
-            warp.squash(raw_state.squeeze_dim(2)),
-            origin.clone(),
-            context_x,
-        );
-        let at_next = warp.apply(squashed_next, origin.clone(), next);
-        let at_origin = warp.apply(origin.clone(), origin, origins);
-        debug_assert_eq!(at_state.dims(), [batch, pairs]);
+        let state = value_at(raw_state, context_x);
+        let at_next = value_at(group(0), next).total();
+        let at_truth = with_truth.then(|| value_at(group(1), context_y).total());
+        let at_origin = value_at(group(groups - 1), origins).total();
+        debug_assert_eq!(at_next.dims(), [batch, pairs]);
         Ok(LyapunovValues {
-            at_state,
+            at_state: state.total(),
             at_next,
             at_origin,
+            at_truth,
+            quadratic_at_state: state
+                .quadratic
+                .clone()
+                .unwrap_or_else(|| state.network.zeros_like()),
+            network_at_state: state.network,
         })
     }
 

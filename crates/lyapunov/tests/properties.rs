@@ -8,12 +8,18 @@ use lilad_tensor::{BackendKind, Device, Tensor, tensor_from_f32, tensor_to_vec};
 use proptest::prelude::*;
 
 fn tiny_config() -> LyapunovConfig {
-    LyapunovConfig::new(
+    with_quadratic(0)
+}
+
+/// The tiny model with a quadratic part of `rank` rows (0: the paper's warping alone).
+fn with_quadratic(rank: usize) -> LyapunovConfig {
+    LyapunovConfig::with_quadratic(
         InContextTransformerConfig::new(2, 1)
             .with_d_model(16)
             .with_n_layer(2)
             .with_n_head(2)
             .with_max_context(8),
+        rank,
     )
     .with_c(2.0)
     .with_delta(0.05)
@@ -56,12 +62,19 @@ proptest! {
     #![proptest_config(ProptestConfig { cases: 12, failure_persistence: None, ..ProptestConfig::default() })]
 
     /// At every prefix: V(0 | C) is exactly 0, and V(x | C) >= eps |x|^2 > 0
-    /// for x != 0, with the origin evaluated in the same batch as other states.
+    /// for x != 0, with the origin evaluated in the same batch as other states, with and
+    /// without the quadratic part.
     #[test]
-    fn v_is_positive_definite(seed in any::<u64>(), pairs in 1usize..=9, scale in 0.01f32..10.0) {
-        let config = tiny_config();
-        let device = BackendKind::Flex.seeded_device(seed, false);
-        let model = config.init(&device);
+    fn v_is_positive_definite(
+        seed in any::<u64>(),
+        pairs in 1usize..=9,
+        scale in 0.01f32..10.0,
+        rank in 0usize..=3,
+        per_state in any::<bool>(),
+    ) {
+        let config = with_quadratic(rank).with_quadratic_per_state(per_state);
+        let device = BackendKind::Flex.device();
+        let model = config.init_seeded(seed, &device);
         let x = tensor(seed ^ 1, [2, pairs, 2], 1.0, &device);
         let y = tensor(seed ^ 2, [2, pairs, 2], 1.0, &device);
         let context = model.encode_context(x, y).unwrap();
@@ -89,26 +102,51 @@ proptest! {
         prop_assert!(saw_warp, "the warped term never contributed");
     }
 
-    /// The training path's three values equal the cached query path's.
+    /// The training path's values equal the cached query path's, with and without the
+    /// quadratic part, and V's parts add up to V.
     #[test]
-    fn training_values_match_cached_values(seed in any::<u64>(), pairs in 1usize..=9) {
-        let device = BackendKind::Flex.seeded_device(seed, false);
-        let model = tiny_config().init(&device);
+    fn training_values_match_cached_values(
+        seed in any::<u64>(),
+        pairs in 1usize..=9,
+        rank in 0usize..=3,
+        per_state in any::<bool>(),
+    ) {
+        let config = with_quadratic(rank).with_quadratic_per_state(per_state);
+        let device = BackendKind::Flex.device();
+        let model = config.init_seeded(seed, &device);
         let x = tensor(seed ^ 1, [3, pairs, 2], 1.0, &device);
         let y = tensor(seed ^ 2, [3, pairs, 2], 1.0, &device);
         let next = tensor(seed ^ 3, [3, pairs, 2], 1.0, &device);
-        let values = model.training_values(x.clone(), y.clone(), next.clone()).unwrap();
+        let values = model
+            .training_values_with_truth(x.clone(), y.clone(), next.clone())
+            .unwrap();
         prop_assert!(tensor_to_vec(values.at_origin.clone()).iter().all(|&v| v == 0.0));
 
         let context = model.encode_context(x.clone(), y.clone()).unwrap();
         let prefixes: Vec<usize> = (0..pairs).collect();
         let at_state = model.values_prefixes(&context, x.clone(), &prefixes).unwrap();
         let at_next = model.values_prefixes(&context, next, &prefixes).unwrap();
-        let forward = model.forward(x, y).unwrap();
+        let at_truth = model.values_prefixes(&context, y.clone(), &prefixes).unwrap();
+        let forward = model.forward(x.clone(), y).unwrap();
+        let floor = squared_norms(&tensor_to_vec(x), 2)
+            .iter()
+            .map(|n| n * config.eps as f32)
+            .collect::<Vec<_>>();
+        let parts = tensor_to_vec(values.network_at_state.clone())
+            .iter()
+            .zip(tensor_to_vec(values.quadratic_at_state.clone()))
+            .zip(&floor)
+            .map(|((n, q), f)| n + q + f)
+            .collect::<Vec<_>>();
+        let quadratic = tensor_to_vec(values.quadratic_at_state.clone());
+        prop_assert!(quadratic.iter().all(|&q| q >= 0.0));
+        prop_assert_eq!(rank == 0, quadratic.iter().all(|&q| q == 0.0));
         for (name, a, b) in [
             ("V(x)", values.at_state.clone(), at_state.clone()),
             ("V(G(x))", values.at_next.clone(), at_next),
+            ("V(y)", values.at_truth.clone().unwrap(), at_truth),
             ("forward", forward, at_state),
+            ("parts", values.at_state.clone(), tensor_from_f32(&parts, [3, pairs], &device)),
         ] {
             let diff = tensor_to_vec(a).iter().zip(tensor_to_vec(b)).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
             prop_assert!(diff <= 1e-5, "{} differs by {}", name, diff);
@@ -237,7 +275,16 @@ fn save_load_round_trip_and_config_checks() {
     let mut wide = tiny_config();
     wide.transformer.output_dim = 2;
     let err = wide.try_init(&device).unwrap_err();
-    assert!(err.to_string().contains("output_dim must be 1"), "{err}");
+    assert!(
+        err.to_string()
+            .contains("output_dim must be 1 + quadratic_rank * state_dim = 1, got 2"),
+        "{err}"
+    );
+    // A quadratic part needs its matrix's entries from the transformer.
+    let mut narrow = with_quadratic(2);
+    narrow.transformer.output_dim = 1;
+    let err = narrow.try_init(&device).unwrap_err();
+    assert!(err.to_string().contains("= 5, got 1"), "{err}");
     let err = tiny_config().with_delta(0.0).try_init(&device).unwrap_err();
     assert!(err.to_string().contains("delta"), "{err}");
 }

@@ -163,12 +163,64 @@ pub struct TestDefaults {
     /// How many initial states to draw when `initial_states` is empty.
     #[serde(default)]
     pub sampled_initial_states: usize,
+    /// The out-of-box protocol starts from the test initial states with the coordinates in
+    /// `ood_scaled` multiplied by this factor (default 2.5): outside the box the pool was drawn
+    /// from, where only a certificate says anything about stability.
+    #[serde(default = "default_ood_scale")]
+    pub ood_scale: f64,
+    /// Names of the coordinates `ood_scale` multiplies (default: every coordinate). The SEIR
+    /// model then puts each population back on its conservation manifold, `R~ = -(S + E + I)`.
+    #[serde(default)]
+    pub ood_scaled: Vec<String>,
+}
+
+fn default_ood_scale() -> f64 {
+    2.5
 }
 
 impl SystemSpec {
     /// State dimension.
     pub fn dim(&self) -> usize {
         self.state_names.len()
+    }
+
+    /// The out-of-box initial states of `initial_states` (`[S, d]`): the coordinates named in
+    /// `test.ood_scaled` (all when empty) multiplied by `test.ood_scale`; for the SEIR model each
+    /// population's `R~` is then set to `-(S + E + I)`, so the state stays on the conservation
+    /// manifold the system converges on.
+    ///
+    /// # Panics
+    ///
+    /// If `initial_states` is not a whole number of states.
+    #[track_caller]
+    pub fn out_of_box_initial_states(&self, initial_states: &[f64]) -> Vec<f64> {
+        let d = self.dim();
+        assert!(
+            initial_states.len().is_multiple_of(d.max(1)),
+            "{} values are not a whole number of {d}-dimensional states",
+            initial_states.len()
+        );
+        let t = &self.test;
+        let scaled: Vec<bool> = self
+            .state_names
+            .iter()
+            .map(|name| t.ood_scaled.is_empty() || t.ood_scaled.contains(name))
+            .collect();
+        let mut out = initial_states.to_vec();
+        for state in out.chunks_mut(d) {
+            for (value, &scale) in state.iter_mut().zip(&scaled) {
+                if scale {
+                    *value *= t.ood_scale;
+                }
+            }
+            if matches!(self.model, ModelSpec::Seir(_)) {
+                // [S, E, I, R~] per population.
+                for population in state.chunks_mut(4) {
+                    population[3] = -(population[0] + population[1] + population[2]);
+                }
+            }
+        }
+        out
     }
 
     /// Parses and validates a spec from TOML text; `origin` names the source in errors.
@@ -385,6 +437,23 @@ impl SystemSpec {
                 "test.initial_states",
                 "give fixed initial states, or set test.sampled_initial_states > 0".into(),
             ));
+        }
+        if !(t.ood_scale.is_finite() && t.ood_scale > 0.0) {
+            return Err(bad(
+                "test.ood_scale",
+                format!("must be positive and finite, got {}", t.ood_scale),
+            ));
+        }
+        for (i, name) in t.ood_scaled.iter().enumerate() {
+            if !self.state_names.contains(name) {
+                return Err(bad(
+                    &format!("test.ood_scaled[{i}]"),
+                    format!(
+                        "`{name}` is not a state name; choose from {}",
+                        self.state_names.join(", ")
+                    ),
+                ));
+            }
         }
         for (i, x0) in t.initial_states.iter().enumerate() {
             if x0.len() != dim {

@@ -62,11 +62,13 @@ impl BackendKind {
         self.device().autodiff()
     }
 
-    /// A device seeded with `seed`, so parameter initialisation and random
-    /// tensors created on it are reproducible.
+    /// A device whose backend generator is seeded with `seed`, for random tensors
+    /// (`Tensor::random`) created on it.
     ///
-    /// Depending on the backend the seed may be global to the backend rather
-    /// than scoped to the device; seed right before initialising a model.
+    /// Depending on the backend the seed may be global to the process rather
+    /// than scoped to the device, so another thread drawing from it changes
+    /// what this one gets: model weights never come from it, they are drawn
+    /// from the caller's seed on the host ([`crate::ParamInit`]).
     pub fn seeded_device(self, seed: u64, autodiff: bool) -> Device {
         let device = if autodiff {
             self.autodiff_device()

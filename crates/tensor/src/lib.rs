@@ -1,5 +1,5 @@
 //! The tensor layer shared by the LILAD models: which burn backend runs, the
-//! device it runs on, seeding, and the conversions between the dataset's flat
+//! device it runs on, seeded parameter initialisation ([`ParamInit`]), and the conversions between the dataset's flat
 //! `f32` buffers and tensors.
 //!
 //! burn 0.22 picks its backend at run time through [`Device`]; models and
@@ -19,9 +19,11 @@
 
 mod backend;
 mod convert;
+mod init;
 
 pub use backend::{BackendKind, ParseBackendError};
 pub use convert::{ShapeError, tensor_from_f32, tensor_to_vec, try_tensor_from_f32};
+pub use init::ParamInit;
 
 /// The burn tensor types the models are written against, re-exported so the
 /// workspace uses one burn through one crate.

@@ -105,6 +105,10 @@ pub struct ModelSizes {
     pub n_head: usize,
     /// Context pairs `n`: prompts have `n + 1` pairs, so prefixes `0..=n` are trained.
     pub context: usize,
+    /// `G(x | C) = M(x | C) x`, zero at the origin for every context (docs/models.md); `V`
+    /// is unaffected. A file without the field gets `false`, the paper's output layer.
+    #[serde(default)]
+    pub fixed_origin: bool,
 }
 
 /// The output warping of `V`.
@@ -117,6 +121,42 @@ pub struct WarpConfig {
     pub delta: f64,
     /// Weight `eps` of `|x|^2`.
     pub eps: f64,
+    /// Rows of `V`'s context-conditioned quadratic part `|L(C) x|^2` (0: the paper's warping
+    /// alone; a file without the field gets 0).
+    #[serde(default)]
+    pub quadratic_rank: usize,
+    /// Read `L` at each query, `|L(x | C) x|^2`, instead of at the origin (a file without the
+    /// field gets `false`).
+    #[serde(default)]
+    pub quadratic_per_state: bool,
+}
+
+/// How a decrease violation `max(V(x') - beta V(x), 0)` enters a loss.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ViolationForm {
+    /// The paper's: the violation itself, in units of `V`. Shrinking `V` shrinks it, so the
+    /// learned part of `V` is pushed toward zero and the `eps |x|^2` floor left to certify.
+    #[default]
+    Absolute,
+    /// Divided by `V(x)`: `max(V(x') / V(x) - beta, 0)`. Unchanged when `V` is scaled, so
+    /// nothing rewards a small `V`, and states near the origin weigh as much as far ones.
+    Relative,
+}
+
+/// The terms of `V`'s training that the paper leaves at their simplest: all default to the
+/// paper's loss.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LyapunovLossConfig {
+    /// How violations enter both phases' losses.
+    pub violation: ViolationForm,
+    /// Training margin `m`: both phases aim at `V(x') <= beta (1 - m) V(x)`, so the test-time
+    /// check at plain `beta` has slack. In `[0, 1)`.
+    pub margin: f64,
+    /// Weight of the violation on the pool's true transitions `(x_j, y_j)` in `V`'s phase
+    /// (0: `V` sees only `G`'s predictions, as in the paper).
+    pub true_transitions: f64,
 }
 
 /// Learning-rate schedule of one optimiser: linear warm-up, then cosine decay.
@@ -160,6 +200,11 @@ pub struct TrainConfig {
     pub lambda: f64,
     /// `K_sw`: steps per phase before switching between `G` and `V` (LILAD).
     pub switch_every: u64,
+    /// Steps of each `V` phase, when they differ from `G`'s `switch_every` (LILAD): a cycle is
+    /// `switch_every` steps of `G`, then this many of `V`. A file without it gets
+    /// `switch_every`, the paper's alternation.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lyapunov_switch_every: Option<u64>,
     /// Schedule of `G`'s optimiser.
     pub dynamics: Schedule,
     /// Schedule of `V`'s optimiser (LILAD).
@@ -170,6 +215,9 @@ pub struct TrainConfig {
     pub model: ModelSizes,
     /// Warping of `V`.
     pub warp: WarpConfig,
+    /// `V`'s loss terms beyond the paper's (a file without the table gets the paper's loss).
+    #[serde(default)]
+    pub lyapunov_loss: LyapunovLossConfig,
     /// Tasks in the training pool (the last `validation_tasks` of them are held out).
     pub pool_tasks: usize,
     /// Pairs per pool task.
@@ -209,6 +257,9 @@ impl TrainConfig {
             data_loss: DataLoss::Norm,
             lambda: 1.0,
             switch_every: 10,
+            // G 10 steps, V 5: G gets two thirds of the steps (ICL gets all of them), which
+            // closed most of LILAD's accuracy gap to ICL (docs/REPRODUCTION.md).
+            lyapunov_switch_every: Some(5),
             dynamics: Schedule {
                 learning_rate: 1e-3,
                 warmup_steps: 100,
@@ -225,11 +276,25 @@ impl TrainConfig {
                 n_layer: 2,
                 n_head: 4,
                 context: 32,
+                // G(0 | C) = 0: without it every rollout ends on G's offset near the origin,
+                // where the certificate attenuates every step (docs/REPRODUCTION.md, "What
+                // moved LILAD").
+                fixed_origin: true,
             },
             warp: WarpConfig {
                 c: 1.0,
                 delta: 0.1,
                 eps: 1e-3,
+                // At least the state dimension up to 8 rows: every quadratic Lyapunov function
+                // of the small systems is representable; the 100-D PDE contracts in the
+                // Euclidean norm, which the floor certifies.
+                quadratic_rank: state_dim.clamp(4, 8),
+                quadratic_per_state: false,
+            },
+            lyapunov_loss: LyapunovLossConfig {
+                violation: ViolationForm::Relative,
+                margin: 0.002,
+                true_transitions: 1.0,
             },
             pool_tasks: 100,
             pairs_per_task: 2000,
@@ -257,6 +322,7 @@ impl TrainConfig {
                     n_layer: 1,
                     n_head: 2,
                     context: 16,
+                    ..base.model
                 },
                 pool_tasks: 12,
                 pairs_per_task: 200,
@@ -293,6 +359,7 @@ impl TrainConfig {
                         n_layer: gpt2.1,
                         n_head: gpt2.2,
                         context,
+                        ..base.model
                     },
                     pool_tasks: tasks,
                     pairs_per_task: pairs,
@@ -363,6 +430,12 @@ impl TrainConfig {
         if self.switch_every == 0 {
             return bad("switch_every", "must be at least 1 step per phase".into());
         }
+        if self.lyapunov_switch_every == Some(0) {
+            return bad(
+                "lyapunov_switch_every",
+                "must be at least 1 step per phase (leave it out for switch_every)".into(),
+            );
+        }
         for (name, s) in [("dynamics", &self.dynamics), ("lyapunov", &self.lyapunov)] {
             if !(s.learning_rate.is_finite() && s.learning_rate > 0.0) {
                 return bad(
@@ -376,6 +449,25 @@ impl TrainConfig {
                     format!("must lie in [0, 1], got {}", s.final_fraction),
                 );
             }
+        }
+        let loss = &self.lyapunov_loss;
+        if !(0.0..1.0).contains(&loss.margin) {
+            return bad(
+                "lyapunov_loss.margin",
+                format!(
+                    "must lie in [0, 1) (training aims at beta (1 - margin)), got {}",
+                    loss.margin
+                ),
+            );
+        }
+        if !(loss.true_transitions.is_finite() && loss.true_transitions >= 0.0) {
+            return bad(
+                "lyapunov_loss.true_transitions",
+                format!(
+                    "must be finite and >= 0 (0 = off), got {}",
+                    loss.true_transitions
+                ),
+            );
         }
         if !(self.grad_clip.is_finite() && self.grad_clip >= 0.0) {
             return bad(
@@ -435,22 +527,27 @@ impl TrainConfig {
             .with_n_layer(m.n_layer)
             .with_n_head(m.n_head)
             .with_max_context(m.context)
+            .with_fixed_origin(m.fixed_origin)
     }
 
     /// The configuration of `V` for `state_dim`-dimensional states.
     pub fn lyapunov_config(&self, state_dim: usize) -> LyapunovConfig {
-        let mut transformer = self.dynamics_config(state_dim);
-        transformer.output_dim = 1;
-        LyapunovConfig::new(transformer)
+        // V reads its raw outputs: G's fixed origin is G's alone.
+        let transformer = self.dynamics_config(state_dim).with_fixed_origin(false);
+        LyapunovConfig::with_quadratic(transformer, self.warp.quadratic_rank)
+            .with_quadratic_per_state(self.warp.quadratic_per_state)
             .with_c(self.warp.c)
             .with_delta(self.warp.delta)
             .with_eps(self.warp.eps)
     }
 
-    /// Whether step `k` (0-based) trains `V` rather than `G`: phases of `switch_every` steps,
-    /// `G` first. Always false for ICL.
+    /// Whether step `k` (0-based) trains `V` rather than `G`: cycles of `switch_every` steps of
+    /// `G`, then `lyapunov_switch_every` (default `switch_every`) steps of `V`. Always false for
+    /// ICL.
     pub fn is_lyapunov_step(&self, step: u64) -> bool {
-        self.method == Method::Lilad && (step / self.switch_every) % 2 == 1
+        let lyapunov_steps = self.lyapunov_switch_every.unwrap_or(self.switch_every);
+        self.method == Method::Lilad
+            && step % (self.switch_every + lyapunov_steps) >= self.switch_every
     }
 }
 
@@ -469,5 +566,31 @@ impl Schedule {
         let t = ((k - self.warmup_steps) as f64 / span).min(1.0);
         let cosine = 0.5 * (1.0 + (std::f64::consts::PI * t).cos());
         self.learning_rate * (self.final_fraction + (1.0 - self.final_fraction) * cosine)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn phases_alternate_g_first_with_their_own_lengths() {
+        let mut config = TrainConfig::profile(Profile::Smoke, Method::Lilad, "sp", 2);
+        config.switch_every = 3;
+        config.lyapunov_switch_every = None;
+        let phases = |config: &TrainConfig| -> String {
+            (0..12)
+                .map(|k| if config.is_lyapunov_step(k) { 'V' } else { 'G' })
+                .collect()
+        };
+        assert_eq!(phases(&config), "GGGVVVGGGVVV");
+        config.lyapunov_switch_every = Some(1);
+        assert_eq!(phases(&config), "GGGVGGGVGGGV");
+        config.method = Method::Icl;
+        assert_eq!(phases(&config), "GGGGGGGGGGGG");
+        config.method = Method::Lilad;
+        config.lyapunov_switch_every = Some(0);
+        let err = config.validate().unwrap_err().to_string();
+        assert!(err.contains("lyapunov_switch_every"), "{err}");
     }
 }

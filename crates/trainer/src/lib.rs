@@ -21,12 +21,15 @@ pub mod shard;
 mod trainer;
 
 pub use checkpoint::{CHECKPOINTS_DIR, replace_dir, write_atomic};
-pub use config::{DataLoss, Method, ModelSizes, Profile, Schedule, TrainConfig, WarpConfig};
+pub use config::{
+    DataLoss, LyapunovLossConfig, Method, ModelSizes, Profile, Schedule, TrainConfig,
+    ViolationForm, WarpConfig,
+};
 pub use error::TrainError;
-pub use loss::data_loss;
+pub use loss::{data_loss, violation_loss};
 pub use model::{DYNAMICS_DIR, LYAPUNOV_DIR, TRAINED_FILE, TrainedInfo, TrainedModel};
 pub use run::{
     CONFIG_FILE, Event, METRICS_FILE, MODEL_DIR, MetricsRecord, RunOptions, RunOutcome,
     read_metrics, run,
 };
-pub use trainer::{Phase, StepMetrics, Trainer, ValidationMetrics};
+pub use trainer::{LyapunovDiagnostics, Phase, StepMetrics, Trainer, ValidationMetrics};

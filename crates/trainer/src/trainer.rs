@@ -22,13 +22,13 @@ use burn::optim::grad_clipping::GradientClippingConfig;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use lilad_dataset::{PrefixLength, PromptBatch, PromptSampler, StateScale, TaskPool};
 use lilad_icl_transformer::InContextTransformer;
-use lilad_lyapunov::LyapunovModel;
+use lilad_lyapunov::{LyapunovModel, LyapunovValues};
 use lilad_tensor::{Device, Tensor, tensor_from_f32, tensor_to_vec};
 use serde::{Deserialize, Serialize};
 
-use crate::config::{DataLoss, Method, TrainConfig};
+use crate::config::{DataLoss, LyapunovLossConfig, Method, TrainConfig};
 use crate::error::TrainError;
-use crate::loss::data_loss;
+use crate::loss::{data_loss, violation_loss};
 use crate::shard::{BatchShard, batch_shards, sum_gradients};
 
 /// Which model a step trains.
@@ -67,6 +67,23 @@ pub struct ValidationMetrics {
     pub data_loss: f32,
     /// Share of validation queries whose prediction violates `V(G(x)) < beta V(x)` (LILAD).
     pub violation_rate: Option<f32>,
+    /// What `V` looks like on the validation queries (LILAD).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lyapunov: Option<LyapunovDiagnostics>,
+}
+
+/// How `V` certifies on held-out prompts, at plain `beta` (the test-time condition).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LyapunovDiagnostics {
+    /// Share of queries whose true transition violates `V(y) < beta V(x)`.
+    pub true_violation_rate: f32,
+    /// Share of queries where the smoothed ReLU is flat (`c tanh(Vraw(x)) <= c tanh(Vraw(0))`):
+    /// there the network part is zero and passes no gradient.
+    pub flat_share: f32,
+    /// Mean share of `V(x)` that is the network part.
+    pub network_share: f32,
+    /// Mean share of `V(x)` that is the quadratic part `|L(C) x|^2`.
+    pub quadratic_share: f32,
 }
 
 /// The models and optimisers of a run, and where it stands.
@@ -120,10 +137,17 @@ impl<'p> Trainer<'p> {
             )));
         }
         let dim = pool.dim();
-        device.seed(config.seed);
-        let dynamics = config.dynamics_config(dim).try_init(&device)?;
+        // Weights come from the configuration's seed on the host, not from the backend's
+        // generator: the same run gives the same models whatever else runs in the process.
+        let dynamics = config
+            .dynamics_config(dim)
+            .try_init_seeded(config.seed, &device)?;
         let lyapunov = match config.method {
-            Method::Lilad => Some(config.lyapunov_config(dim).try_init(&device)?),
+            Method::Lilad => Some(
+                config
+                    .lyapunov_config(dim)
+                    .try_init_seeded(config.seed, &device)?,
+            ),
             Method::Icl => None,
         };
         let optimiser = |clip: f64| {
@@ -258,6 +282,7 @@ impl<'p> Trainer<'p> {
             data_loss: self.config.data_loss,
             beta: self.beta,
             lambda: self.config.lambda,
+            lyapunov_loss: &self.config.lyapunov_loss,
             phase,
         };
         let (grads, shard_values) = match (phase, &self.lyapunov) {
@@ -303,7 +328,7 @@ impl<'p> Trainer<'p> {
         let dynamics = self.dynamics.valid();
         let lyapunov = self.lyapunov.as_ref().map(|v| v.valid());
         let device = dynamics.device();
-        let (mut data_sum, mut violations, mut queries) = (0f64, 0usize, 0usize);
+        let (mut data_sum, mut tally) = (0f64, DiagnosticTally::default());
         let batches = self.config.validation_batches;
         for k in 0..batches {
             let (x, y) = self.tensors(self.validation_prompts.batch(k), &device);
@@ -314,27 +339,73 @@ impl<'p> Trainer<'p> {
                 self.config.data_loss,
             )) as f64;
             if let Some(lyapunov) = &lyapunov {
-                let values = lyapunov.training_values(x, y, predictions)?;
-                let state = tensor_to_vec(values.at_state);
-                let next = tensor_to_vec(values.at_next);
-                queries += state.len();
-                violations += state
-                    .iter()
-                    .zip(&next)
-                    .filter(|&(&v, &n)| {
-                        // A NaN counts as a violation.
-                        let target = (self.beta * v as f64) as f32;
-                        n.partial_cmp(&target) != Some(std::cmp::Ordering::Less)
-                    })
-                    .count();
+                let values = lyapunov.training_values_with_truth(x, y, predictions)?;
+                tally.add(&values, self.beta);
             }
         }
         Ok(ValidationMetrics {
             data_loss: (data_sum / batches as f64) as f32,
-            violation_rate: lyapunov
-                .is_some()
-                .then(|| violations as f32 / queries.max(1) as f32),
+            violation_rate: lyapunov.is_some().then(|| tally.violation_rate()),
+            lyapunov: lyapunov.is_some().then(|| tally.diagnostics()),
         })
+    }
+}
+
+/// Counts over validation queries, for [`ValidationMetrics`].
+#[derive(Default)]
+struct DiagnosticTally {
+    queries: usize,
+    violations: usize,
+    true_violations: usize,
+    flat: usize,
+    network_share: f64,
+    quadratic_share: f64,
+}
+
+impl DiagnosticTally {
+    fn add(&mut self, values: &LyapunovValues, beta: f64) {
+        let state = tensor_to_vec(values.at_state.clone());
+        let next = tensor_to_vec(values.at_next.clone());
+        let truth = values
+            .at_truth
+            .clone()
+            .map(tensor_to_vec)
+            .unwrap_or_default();
+        let network = tensor_to_vec(values.network_at_state.clone());
+        let quadratic = tensor_to_vec(values.quadratic_at_state.clone());
+        // A NaN counts as a violation.
+        let violates = |at_next: f32, at_state: f32| {
+            let target = (beta * at_state as f64) as f32;
+            at_next.partial_cmp(&target) != Some(std::cmp::Ordering::Less)
+        };
+        for (q, &v) in state.iter().enumerate() {
+            self.queries += 1;
+            self.violations += violates(next[q], v) as usize;
+            self.true_violations += truth.get(q).is_some_and(|&t| violates(t, v)) as usize;
+            self.flat += (network[q] == 0.0) as usize;
+            if v > 0.0 {
+                self.network_share += (network[q] / v) as f64;
+                self.quadratic_share += (quadratic[q] / v) as f64;
+            }
+        }
+    }
+
+    fn share(&self, count: usize) -> f32 {
+        count as f32 / self.queries.max(1) as f32
+    }
+
+    fn violation_rate(&self) -> f32 {
+        self.share(self.violations)
+    }
+
+    fn diagnostics(&self) -> LyapunovDiagnostics {
+        let queries = self.queries.max(1) as f64;
+        LyapunovDiagnostics {
+            true_violation_rate: self.share(self.true_violations),
+            flat_share: self.share(self.flat),
+            network_share: (self.network_share / queries) as f32,
+            quadratic_share: (self.quadratic_share / queries) as f32,
+        }
     }
 }
 
@@ -346,6 +417,7 @@ struct StepModels<'a> {
     data_loss: DataLoss,
     beta: f64,
     lambda: f64,
+    lyapunov_loss: &'a LyapunovLossConfig,
     phase: Phase,
 }
 
@@ -376,17 +448,31 @@ impl StepModels<'_> {
             predictions = predictions.detach();
         }
         let data = data_loss(predictions.clone(), y.clone(), self.data_loss);
+        let settings = self.lyapunov_loss;
+        let target = self.beta * (1.0 - settings.margin);
+        let mut truth = None;
         let violation = match &lyapunov {
-            Some(lyapunov) => Some(
-                lyapunov
-                    .training_values(x, y, predictions)?
-                    .decrease_violation(self.beta)
-                    .mean(),
-            ),
+            Some(lyapunov) => {
+                // The true transitions do not depend on G: only V's phase needs them.
+                let with_truth = self.phase == Phase::Lyapunov && settings.true_transitions > 0.0;
+                let values = if with_truth {
+                    lyapunov.training_values_with_truth(x, y, predictions)?
+                } else {
+                    lyapunov.training_values(x, y, predictions)?
+                };
+                let term = |at_next: Tensor<2>| {
+                    violation_loss(at_next, values.at_state.clone(), target, settings.violation)
+                };
+                truth = values.at_truth.clone().map(term);
+                Some(term(values.at_next.clone()))
+            }
             None => None,
         };
         let loss = match (self.phase, &violation) {
-            (Phase::Lyapunov, Some(violation)) => violation.clone(),
+            (Phase::Lyapunov, Some(violation)) => match truth {
+                Some(truth) => violation.clone() + truth.mul_scalar(settings.true_transitions),
+                None => violation.clone(),
+            },
             (Phase::Dynamics, Some(violation)) => {
                 data.clone() + violation.clone().mul_scalar(self.lambda)
             }

@@ -8,7 +8,8 @@ use lilad_dataset::{PoolConfig, TaskPool};
 use lilad_systems::SystemSpec;
 use lilad_tensor::{BackendKind, Tensor, tensor_to_vec};
 use lilad_trainer::{
-    Event, Method, Phase, Profile, RunOptions, TrainConfig, TrainError, Trainer, read_metrics, run,
+    Event, LyapunovLossConfig, Method, Phase, Profile, RunOptions, TrainConfig, TrainError,
+    Trainer, ViolationForm, read_metrics, run,
 };
 
 /// Every float parameter of a module, in visiting order.
@@ -505,4 +506,63 @@ fn a_pool_too_small_for_the_prompts_is_an_error() {
         panic!("a pool of 10 pairs per task cannot hold prompts of 13");
     };
     assert!(err.to_string().contains("pairs per task"), "{err}");
+}
+
+/// Tasks `x' = A_i x` with `A_i = [[0.9, b_i], [0, 0.8]]`, `b_i` in `[0.5, 1.5]`: `rho(A)^2 =
+/// 0.81 < beta`, yet `|A x| > |x|` for some `x`, so the `eps |x|^2` floor alone does not
+/// certify them; states uniform in `[-1, 1]^2`.
+fn linear_pool(tasks: usize, pairs: usize) -> TaskPool {
+    let mut lcg = 0x2545_f491_4f6c_dd1du64;
+    let mut uniform = move || {
+        lcg = lcg
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((lcg >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    };
+    let (mut states, mut next) = (Vec::new(), Vec::new());
+    for i in 0..tasks {
+        let b = 0.5 + i as f32 / (tasks - 1) as f32;
+        for _ in 0..pairs {
+            let (x1, x2) = (uniform(), uniform());
+            states.extend([x1, x2]);
+            next.extend([0.9 * x1 + b * x2, 0.8 * x2]);
+        }
+    }
+    TaskPool::from_pairs("linear", 2, pairs, states, next).unwrap()
+}
+
+#[test]
+fn v_trained_on_true_transitions_certifies_a_stable_linear_system() {
+    let pool = linear_pool(12, 200);
+    let beta = 0.95;
+    let mut config = tiny(Method::Lilad, 300);
+    config.pairs_per_task = 200;
+    config.model.d_model = 32;
+    config.lyapunov.learning_rate = 3e-3;
+    config.warp.quadratic_rank = 2;
+    config.lyapunov_loss = LyapunovLossConfig {
+        violation: ViolationForm::Relative,
+        margin: 0.0,
+        true_transitions: 1.0,
+    };
+    let mut trainer = Trainer::new(config, &pool, beta, device()).unwrap();
+    let rate = |trainer: &Trainer| {
+        let diagnostics = trainer.validate().unwrap().lyapunov.unwrap();
+        diagnostics.true_violation_rate
+    };
+    let before = rate(&trainer);
+    while !trainer.is_done() {
+        trainer.train_step().unwrap();
+    }
+    let after = rate(&trainer);
+    // The untrained V is close to eps |x|^2 + a constant-free network part: it faults many
+    // true transitions; trained on them it faults few.
+    assert!(
+        before > 0.2,
+        "the untrained V faults only {before} of the true transitions"
+    );
+    assert!(
+        after < 0.05,
+        "violation rate on true transitions {before} -> {after}"
+    );
 }
