@@ -218,13 +218,7 @@ pub fn markdown(results: &[SystemResults], paper: &PaperTable, methods: &[&str])
     let _ = writeln!(out, "|---|---|---|{}", "---|".repeat(methods.len()));
     for system in results {
         for metric in [Metric::Mae, Metric::Rmse] {
-            let best = methods
-                .iter()
-                .filter(|m| !is_diagnostic(m))
-                .filter_map(|m| system.evaluations.get(*m))
-                .map(|e| metric.of(e).mean)
-                .filter(|v| v.is_finite())
-                .fold(f64::INFINITY, f64::min);
+            let best = best_mean(&system.evaluations, methods, metric);
             let cells: Vec<String> = methods
                 .iter()
                 .map(|m| {
@@ -285,6 +279,18 @@ pub fn markdown(results: &[SystemResults], paper: &PaperTable, methods: &[&str])
     certificates_markdown(&mut out, results);
     out_of_box_markdown(&mut out, results, methods);
     out
+}
+
+/// The smallest finite mean of `metric` among the methods (not the diagnostics) of
+/// `evaluations`: the one a table prints in bold.
+fn best_mean(evaluations: &BTreeMap<String, Evaluation>, methods: &[&str], metric: Metric) -> f64 {
+    methods
+        .iter()
+        .filter(|m| !is_diagnostic(m))
+        .filter_map(|m| evaluations.get(*m))
+        .map(|e| metric.of(e).mean)
+        .filter(|v| v.is_finite())
+        .fold(f64::INFINITY, f64::min)
 }
 
 /// `k/n` of converged rollouts.
@@ -363,13 +369,7 @@ fn out_of_box_markdown(out: &mut String, results: &[SystemResults], methods: &[&
         if ood.evaluations.is_empty() {
             continue;
         }
-        let best = methods
-            .iter()
-            .filter(|m| !is_diagnostic(m))
-            .filter_map(|m| ood.evaluations.get(*m))
-            .map(|e| e.mae.mean)
-            .filter(|v| v.is_finite())
-            .fold(f64::INFINITY, f64::min);
+        let best = best_mean(&ood.evaluations, methods, Metric::Mae);
         let row = |cell: &dyn Fn(&str, &Evaluation) -> String| {
             let cells: Vec<String> = methods
                 .iter()
