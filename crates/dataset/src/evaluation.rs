@@ -205,6 +205,11 @@ pub fn rollout_errors(predicted: &[f64], truth: &[f64], dim: usize) -> (f64, f64
     (fix(mae), fix(rmse))
 }
 
+/// `|x|`, the distance to the origin the converged and diverged checks use.
+pub(crate) fn euclidean_norm(x: &[f64]) -> f64 {
+    x.iter().map(|v| v * v).sum::<f64>().sqrt()
+}
+
 /// Evaluates `method` on every task and initial state of `protocol`.
 pub fn evaluate(
     method: &dyn DynamicsMethod,
@@ -244,9 +249,8 @@ pub fn evaluate(
             let (mae, rmse) =
                 rollout_errors(&rollout.states, protocol.ground_truth(task_index, s), d);
             let last = &rollout.states[expected - d..];
-            let norm = |x: &[f64]| x.iter().map(|v| v * v).sum::<f64>().sqrt();
-            let final_norm = norm(last);
-            let initial_norm = norm(protocol.initial_state(s));
+            let final_norm = euclidean_norm(last);
+            let initial_norm = euclidean_norm(protocol.initial_state(s));
             let left_range = rollout.states.iter().any(|v| !v.is_finite());
             rollouts.push(RolloutScore {
                 task: task_index,

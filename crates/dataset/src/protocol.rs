@@ -9,6 +9,7 @@
 use lilad_systems::{SystemSpec, rollout_tasks};
 use serde::Serialize;
 
+use crate::evaluation::euclidean_norm;
 use crate::pairs::task_pairs;
 
 /// Index of the initial-state stream used for sampled test initial states; task contexts use
@@ -148,7 +149,7 @@ impl TestProtocol {
             .filter(|&(task, s)| {
                 let truth = self.ground_truth(task, s);
                 let last = &truth[truth.len() - self.dim..];
-                last.iter().map(|v| v * v).sum::<f64>().sqrt() <= radius
+                euclidean_norm(last) <= radius
             })
             .count();
         (converged, total)
