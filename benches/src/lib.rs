@@ -1,15 +1,32 @@
-//! Shared helpers of the criterion benchmarks in `benches/`.
+//! Shared helpers of the criterion benchmarks in `benches/`, and the training step of `G` that
+//! both the `train_step` benchmark and `cargo xtask compare-pytorch` time ([`TrainStepBench`]).
 //!
 //! With the default `mimalloc` feature every benchmark runs on mimalloc, the allocator of the
 //! `xtask` binary, so the numbers are those a user's training and certification runs see;
-//! `--no-default-features` measures with the system allocator.
+//! `--no-default-features` measures with the system allocator. A binary that links this
+//! library and declares its own allocator (`xtask`) turns the library's off with the
+//! `no-global-allocator` feature.
+
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use lilad_icl_transformer::{InContextTransformer, InContextTransformerConfig, ModelError};
+use lilad_tensor::{BackendKind, Device, Tensor, tensor_from_f32, tensor_to_vec};
+use lilad_trainer::shard::{BatchShard, batch_shards, sum_gradients};
 
 // Training and bisection allocate and free megabyte-sized tensors at every operation. glibc
 // hands such blocks back to the kernel and the next operation faults them in again, zeroed
 // page by page; mimalloc keeps freed pages for reuse (docs/performance.md).
-#[cfg(feature = "mimalloc")]
+#[cfg(all(feature = "mimalloc", not(feature = "no-global-allocator")))]
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// Whether this build runs on mimalloc: `mimalloc` on and `no-global-allocator` off. Cargo
+/// unifies features, so a build that also selects `xtask` (`cargo bench` without
+/// `-p lilad-benches`) measures with the system allocator.
+pub const ON_MIMALLOC: bool = cfg!(all(
+    feature = "mimalloc",
+    not(feature = "no-global-allocator")
+));
 
 /// Deterministic inputs in `[-1, 1)`: the same buffer for the same `(seed, len)` on every run
 /// and machine, so benchmark inputs do not depend on a random number generator.
@@ -21,4 +38,263 @@ pub fn buffer(seed: u32, len: usize) -> Vec<f32> {
                 - 1.0
         })
         .collect()
+}
+
+/// Prompts in one batch of the training step.
+pub const BATCH: usize = 32;
+/// Dimension of a state in the training step.
+pub const STATE_DIM: usize = 2;
+/// Adam's learning rate in the training step.
+pub const LEARNING_RATE: f64 = 1e-4;
+/// Shard counts the training step is timed at: 1 is one graph.
+pub const SHARDS: [usize; 3] = [1, 2, 4];
+/// [`buffer`] seeds of the context states `x` and next states `y`.
+pub const INPUT_SEEDS: [u32; 2] = [1, 2];
+/// Seed of the model's initial weights ([`InContextTransformerConfig::init_seeded`]).
+pub const WEIGHT_SEED: u64 = 0;
+
+/// One model size of the training step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StepSize {
+    /// Short name: `small` or `paper`.
+    pub key: &'static str,
+    /// The benchmark's group name, e.g. `small-64x2x4-ctx64`.
+    pub name: &'static str,
+    /// Width of the residual stream.
+    pub d_model: usize,
+    /// Number of transformer blocks.
+    pub n_layer: usize,
+    /// Number of attention heads.
+    pub n_head: usize,
+    /// Context pairs; a prompt has `context + 1` pairs, one token each.
+    pub context: usize,
+}
+
+/// The sizes the training step is timed at: a small CPU size and the paper's.
+pub const STEP_SIZES: [StepSize; 2] = [
+    StepSize {
+        key: "small",
+        name: "small-64x2x4-ctx64",
+        d_model: 64,
+        n_layer: 2,
+        n_head: 4,
+        context: 64,
+    },
+    StepSize {
+        key: "paper",
+        name: "paper-128x6x4-ctx128",
+        d_model: 128,
+        n_layer: 6,
+        n_head: 4,
+        context: 128,
+    },
+];
+
+impl StepSize {
+    /// The size whose [`key`](Self::key) is `key`.
+    pub fn by_key(key: &str) -> Option<StepSize> {
+        STEP_SIZES.into_iter().find(|size| size.key == key)
+    }
+
+    /// Pairs (and tokens) of one prompt: `context + 1`.
+    pub fn pairs(&self) -> usize {
+        self.context + 1
+    }
+
+    /// The shape `[BATCH, pairs, STATE_DIM]` of the inputs.
+    pub fn input_shape(&self) -> [usize; 3] {
+        [BATCH, self.pairs(), STATE_DIM]
+    }
+
+    /// The model's configuration at this size (the paper's linear output layer).
+    pub fn config(&self) -> InContextTransformerConfig {
+        InContextTransformerConfig::new(STATE_DIM, STATE_DIM)
+            .with_d_model(self.d_model)
+            .with_n_layer(self.n_layer)
+            .with_n_head(self.n_head)
+            .with_max_context(self.context)
+    }
+
+    /// The inputs `x` and `y` as flat row-major buffers of [`input_shape`](Self::input_shape).
+    pub fn inputs(&self) -> [Vec<f32>; 2] {
+        let len = self.input_shape().iter().product();
+        INPUT_SEEDS.map(|seed| buffer(seed, len))
+    }
+}
+
+/// One training step of `G` at one size, ready to run again and again: the forward pass over
+/// every prefix of [`BATCH`] prompts, MSE loss, backward pass and an Adam update at
+/// [`LEARNING_RATE`], with the gradient from one graph or summed over shards computed in
+/// parallel on the current rayon pool (`lilad_trainer::shard`, as the trainer does it).
+pub struct TrainStepBench {
+    device: Device,
+    x: Tensor<3>,
+    y: Tensor<3>,
+    shards: Vec<BatchShard>,
+    model: Option<InContextTransformer>,
+    optimizer: ModuleOptimizer,
+}
+
+impl TrainStepBench {
+    /// The model at `size` with its initial weights from [`WEIGHT_SEED`], the inputs from
+    /// [`INPUT_SEEDS`] and a fresh Adam, on `backend` with autodiff; the batch cut into
+    /// `shards` shards.
+    pub fn new(size: StepSize, backend: BackendKind, shards: usize) -> Self {
+        let device = backend.seeded_device(0, true);
+        let [x, y] = size
+            .inputs()
+            .map(|values| tensor_from_f32(&values, size.input_shape(), &device));
+        Self {
+            model: Some(size.config().init_seeded(WEIGHT_SEED, &device)),
+            optimizer: AdamConfig::new().init(),
+            shards: batch_shards(BATCH, shards),
+            device,
+            x,
+            y,
+        }
+    }
+
+    /// The model as it is now.
+    pub fn model(&self) -> &InContextTransformer {
+        self.model
+            .as_ref()
+            .expect("the model is put back every step")
+    }
+
+    /// Runs one step and returns the batch's loss before the update.
+    pub fn step(&mut self) -> f64 {
+        let current = self.model.take().expect("the model is put back every step");
+        let (grads, losses) = sum_gradients(&current, &self.shards, |shard| {
+            self.shard_step(&current, shard)
+        })
+        .expect("the inputs fit the model");
+        let next = self.optimizer.step(LEARNING_RATE, current, grads);
+        // Reading a weight waits for the step to finish on lazy backends.
+        let _ = tensor_to_vec(next.head.bias.as_ref().expect("head has a bias").val());
+        self.model = Some(next);
+        losses.iter().sum()
+    }
+
+    /// One shard's weighted loss and gradients, on a fork of the model.
+    fn shard_step(
+        &self,
+        model: &InContextTransformer,
+        shard: &BatchShard,
+    ) -> Result<(GradientsParams, f64), ModelError> {
+        let fork = model.clone().fork(&self.device);
+        let (x, y) = (shard.of(&self.x), shard.of(&self.y));
+        let prediction = fork.forward(x, y.clone())?;
+        let loss = (prediction - y).powi_scalar(2).mean();
+        let value = shard.weight * tensor_to_vec(loss.clone())[0] as f64;
+        let grads = GradientsParams::from_grads(loss.mul_scalar(shard.weight).backward(), &fork);
+        Ok((grads, value))
+    }
+}
+
+/// One parameter of the model under its GPT-2 name (`h.0.attn.c_attn.weight`, ...), in the
+/// model's layout: a linear layer computes `x W + b` with `W` of shape `[d_in, d_out]`;
+/// LayerNorms have `gamma` and `beta`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NamedParameter {
+    /// GPT-2 name.
+    pub name: String,
+    /// Shape.
+    pub shape: Vec<usize>,
+    /// Values, row-major.
+    pub values: Vec<f32>,
+}
+
+/// Every parameter of `model`, named as in GPT-2, in the order of the model's layers.
+pub fn named_parameters(model: &InContextTransformer) -> Vec<NamedParameter> {
+    let mut out = Vec::new();
+    push_linear(&mut out, "embedding.wte", &model.embedding.wte);
+    push_tensor(&mut out, "embedding.wpe", model.embedding.wpe.val());
+    for (layer, block) in model.h.iter().enumerate() {
+        let name = |part: &str| format!("h.{layer}.{part}");
+        push_layer_norm(&mut out, &name("ln_1"), &block.ln_1);
+        push_linear(&mut out, &name("attn.c_attn"), &block.attn.c_attn);
+        push_linear(&mut out, &name("attn.c_proj"), &block.attn.c_proj);
+        push_layer_norm(&mut out, &name("ln_2"), &block.ln_2);
+        push_linear(&mut out, &name("mlp.c_fc"), &block.mlp.c_fc);
+        push_linear(&mut out, &name("mlp.c_proj"), &block.mlp.c_proj);
+    }
+    push_layer_norm(&mut out, "ln_f", &model.ln_f);
+    push_linear(&mut out, "head", &model.head);
+    out
+}
+
+fn push_tensor<const D: usize>(out: &mut Vec<NamedParameter>, name: &str, tensor: Tensor<D>) {
+    out.push(NamedParameter {
+        name: name.to_owned(),
+        shape: tensor.dims().to_vec(),
+        values: tensor_to_vec(tensor),
+    });
+}
+
+fn push_linear(out: &mut Vec<NamedParameter>, name: &str, linear: &burn::nn::Linear) {
+    push_tensor(out, &format!("{name}.weight"), linear.weight.val());
+    if let Some(bias) = &linear.bias {
+        push_tensor(out, &format!("{name}.bias"), bias.val());
+    }
+}
+
+fn push_layer_norm(out: &mut Vec<NamedParameter>, name: &str, norm: &burn::nn::LayerNorm) {
+    push_tensor(out, &format!("{name}.gamma"), norm.gamma.val());
+    if let Some(beta) = &norm.beta {
+        push_tensor(out, &format!("{name}.beta"), beta.val());
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn buffer_is_in_range_and_fixed() {
+        let values = buffer(1, 1000);
+        assert!(values.iter().all(|v| (-1.0..1.0).contains(v)));
+        // The first values pin the formula that benches/pytorch/train_step.py reproduces.
+        let expected = |words: &[u32]| {
+            words
+                .iter()
+                .map(|&w| w as f32 / (1u32 << 23) as f32 - 1.0)
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(buffer(1, 3), expected(&[158, 10369047, 3960721]));
+        assert_eq!(buffer(2, 2), expected(&[316, 10369206]));
+    }
+
+    #[test]
+    fn named_parameters_cover_every_weight_with_gpt2_names() {
+        let size = StepSize {
+            key: "tiny",
+            name: "tiny",
+            d_model: 8,
+            n_layer: 2,
+            n_head: 2,
+            context: 4,
+        };
+        let model = size
+            .config()
+            .init_seeded(WEIGHT_SEED, &BackendKind::Flex.device());
+        let params = named_parameters(&model);
+        let count: usize = params.iter().map(|p| p.values.len()).sum();
+        assert_eq!(count, model.num_params());
+        let find = |name: &str| params.iter().find(|p| p.name == name).expect(name);
+        assert_eq!(find("embedding.wte.weight").shape, [3 * STATE_DIM, 8]);
+        assert_eq!(find("embedding.wpe").shape, [5, 8]);
+        assert_eq!(find("h.1.attn.c_attn.weight").shape, [8, 24]);
+        assert_eq!(find("h.1.mlp.c_proj.weight").shape, [32, 8]);
+        assert_eq!(find("ln_f.gamma").values, [1.0; 8]);
+        assert_eq!(find("head.bias").shape, [STATE_DIM]);
+    }
+
+    #[test]
+    fn shards_give_the_one_graph_loss() {
+        let size = STEP_SIZES[0];
+        let one = TrainStepBench::new(size, BackendKind::Flex, 1).step();
+        let four = TrainStepBench::new(size, BackendKind::Flex, 4).step();
+        assert!(one.is_finite() && one > 0.0);
+        assert!((one - four).abs() <= 1e-6 * one, "{one} vs {four}");
+    }
 }

@@ -13,7 +13,6 @@ use lilad_baselines::{
     StableLinearMethod, train_cvar, train_maml,
 };
 use lilad_dataset::{DynamicsMethod, TaskPool};
-use lilad_systems::SystemSpec;
 use lilad_tensor::BackendKind;
 use lilad_trainer::Profile;
 
@@ -53,8 +52,8 @@ pub fn cvar_config(profile: Profile, seed: Option<u64>, train_tasks: usize) -> C
 
 /// Where a trained baseline goes and what it trains on.
 pub struct BaselineRun<'a> {
-    /// The system.
-    pub spec: &'a SystemSpec,
+    /// The system's (or recorded pool's) name.
+    pub system: &'a str,
     /// The training pool.
     pub pool: &'a TaskPool,
     /// Training tasks (the validation tasks of the in-context runs are left out).
@@ -120,7 +119,7 @@ impl BaselineRun<'_> {
 
     /// `<system>-<method>`, the label of the bar and the lines.
     fn label(&self, method: &str) -> String {
-        format!("{}-{method}", self.spec.name)
+        format!("{}-{method}", self.system)
     }
 
     /// The model cached in `dir`, loaded with `load`: `None` when there is none, or when the
@@ -170,7 +169,7 @@ fn maml(run: &BaselineRun<'_>, config: &MamlConfig) -> Result<MamlModel> {
         let message = format!("support {:.4} query {:.4}", p.support_loss, p.query_loss);
         bar.update(p.step as u64, message, false);
     })
-    .with_context(|| format!("training MAML on {}", run.spec.name))?;
+    .with_context(|| format!("training MAML on {}", run.system))?;
     bar.finish();
     save_atomically(&run.dir, |dir| Ok(model.save(dir)?))?;
     Ok(MamlModel::load(&run.dir, &run.backend.device())?)
@@ -193,7 +192,7 @@ fn cvar(run: &BaselineRun<'_>, config: &CvarConfig) -> Result<CvarModel> {
         );
         bar.update(p.step as u64, message, false);
     })
-    .with_context(|| format!("training CVaR on {}", run.spec.name))?;
+    .with_context(|| format!("training CVaR on {}", run.system))?;
     bar.finish();
     save_atomically(&run.dir, |dir| Ok(model.save(dir)?))?;
     Ok(CvarModel::load(&run.dir, &run.backend.device())?)

@@ -3,17 +3,23 @@
 //! - `cargo xtask systems`: the benchmark systems, their settings, and how `beta` fits them.
 //! - `cargo xtask simulate`: one ground-truth trajectory, as CSV or JSON on stdout.
 //! - `cargo xtask generate`: a multi-task pool file.
+//! - `cargo xtask pool`: a pool from your own recorded trajectories (CSV or `.npy`).
+//! - `cargo xtask beta`: which decrease rate `beta` a pool's data allow.
 //! - `cargo xtask fit-stable-linear`: the stable-linear baseline on a user's CSV of pairs.
 //! - `cargo xtask train`: one training run (ICL, LILAD, MAML, CVaR), resumable.
 //! - `cargo xtask predict`: a trained model adapted to a user's pairs, rolled out.
+//! - `cargo xtask evaluate`: trained models on a recorded pool's held-out trajectories.
 //! - `cargo xtask reproduce-table1`: the paper's Table 1 and figures, end to end.
 //!
 //! Progress goes to stderr (module `report`): bars on a terminal, plain lines in a log file.
 
 mod baselines;
+mod compare_pytorch;
+mod evaluate;
 mod figures;
 mod figures_of_run;
 mod generate;
+mod pool;
 mod predict;
 mod report;
 mod reproduce;
@@ -54,15 +60,23 @@ enum Command {
     Simulate(simulate::Args),
     /// Generate a multi-task pool of state/next-state pairs and save it.
     Generate(generate::Args),
+    /// Build a pool from your own recorded trajectories (DIR/<task>/<trajectory>.csv or .npy).
+    Pool(pool::Args),
+    /// Fit each task of a pool near the origin and suggest the decrease rate beta.
+    Beta(pool::BetaArgs),
     /// Fit the stable-linear baseline (|A|_2 <= 1 - eta) to pairs from a CSV file.
     FitStableLinear(stable_linear::Args),
     /// Train ICL or LILAD on a system's task pool (resumable, with checkpoints).
     Train(train::Args),
     /// Adapt a trained ICL or LILAD model to your own pairs and roll it out (certified for LILAD).
     Predict(predict::Args),
+    /// Score trained models on a recorded pool's held-out trajectories (one-step, open loop).
+    Evaluate(evaluate::Args),
     /// The paper's Table 1, Figure 1 and Figure 2: every system, every method, one command.
     #[command(name = "reproduce-table1")]
     ReproduceTable1(reproduce::Args),
+    /// Time our training step of G against a PyTorch reference of it on this machine (needs torch).
+    ComparePytorch(compare_pytorch::Args),
 }
 
 fn main() -> ExitCode {
@@ -71,10 +85,14 @@ fn main() -> ExitCode {
         Command::Systems(args) => systems::run(args),
         Command::Simulate(args) => simulate::run(args),
         Command::Generate(args) => generate::run(args),
+        Command::Pool(args) => pool::run(args),
+        Command::Beta(args) => pool::run_beta(args),
         Command::FitStableLinear(args) => stable_linear::run(args),
         Command::Train(args) => train::run(args),
         Command::Predict(args) => predict::run(args),
+        Command::Evaluate(args) => evaluate::run(args),
         Command::ReproduceTable1(args) => reproduce::run(args),
+        Command::ComparePytorch(args) => compare_pytorch::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

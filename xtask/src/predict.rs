@@ -6,19 +6,24 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use lilad_certify::{CertifyConfig, InContextMethod};
+use lilad_certify::{CertifyConfig, GammaMode, InContextMethod};
 use lilad_dataset::ContextPairs;
 use lilad_tensor::BackendKind;
 use lilad_trainer::TrainedModel;
 use serde::Serialize;
 
-use crate::util::{parse_vector, read_pairs_csv};
+use crate::util::{parse_vector, read_pairs};
 
 /// Output formats.
-#[derive(Clone, Copy, clap::ValueEnum)]
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 enum Format {
+    /// One row a state: step, the state, gamma, V.
     Csv,
+    /// States, gamma, V and the certificate.
     Json,
+    /// A float64 `[steps + 1, d + 2]` array: the state, gamma, V (NaN where there is none);
+    /// needs --out.
+    Npy,
 }
 
 /// Arguments of `cargo xtask predict`.
@@ -27,7 +32,8 @@ pub struct Args {
     /// A trained model directory (the `model/` of a training run).
     #[arg(long)]
     model: PathBuf,
-    /// CSV of the test-time context: one pair a row, x then f(x).
+    /// The test-time context: one pair a row, x then f(x), as CSV or as a `.npy` array
+    /// `[n, 2 d]` (float32 or float64).
     #[arg(long)]
     context: PathBuf,
     /// Initial state, comma separated.
@@ -36,9 +42,15 @@ pub struct Args {
     /// Steps to roll out.
     #[arg(long)]
     steps: usize,
-    /// Output format on stdout.
-    #[arg(long, value_enum, default_value = "csv")]
-    format: Format,
+    /// Output format (default: npy for an --out ending in .npy, csv otherwise).
+    #[arg(long, value_enum)]
+    format: Option<Format>,
+    /// Write the prediction to this file (atomically) instead of stdout.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// LILAD's gamma search: bisection, or largest-root[:K] (a K-point grid, then bisection).
+    #[arg(long, default_value = "bisection", value_parser = crate::util::parse_gamma_mode)]
+    gamma_mode: GammaMode,
     /// Backend: ndarray, flex or wgpu (when built with it).
     #[arg(long, default_value_t = BackendKind::default())]
     backend: BackendKind,
@@ -61,7 +73,7 @@ pub fn run(args: Args) -> Result<()> {
     let model = TrainedModel::load(&args.model, &device)
         .with_context(|| format!("--model {}", args.model.display()))?;
     let d = model.dim();
-    let pairs = read_pairs_csv(&args.context)?;
+    let pairs = read_pairs(&args.context)?;
     anyhow::ensure!(
         pairs.dim == d,
         "{}: pairs of {}-dimensional states, but the model at {} takes {d}-dimensional states ({} columns a row)",
@@ -86,7 +98,11 @@ pub fn run(args: Args) -> Result<()> {
     let name = model.info.method.name();
     let cx: Vec<f32> = pairs.states.iter().map(|&v| v as f32).collect();
     let cy: Vec<f32> = pairs.next_states.iter().map(|&v| v as f32).collect();
-    let method = InContextMethod::new(&model, name, CertifyConfig::default());
+    let certify = CertifyConfig {
+        mode: args.gamma_mode,
+        ..CertifyConfig::default()
+    };
+    let method = InContextMethod::new(&model, name, certify);
     let adapted = method.adapt_in_context(ContextPairs {
         x: &cx,
         y: &cy,
@@ -104,36 +120,30 @@ pub fn run(args: Args) -> Result<()> {
         lyapunov: rollout.certified.as_ref().map(|c| c.lyapunov.clone()),
         certificate: rollout.certified.map(|c| c.certificate),
     };
-    match args.format {
-        Format::Json => println!("{}", serde_json::to_string_pretty(&prediction)?),
-        Format::Csv => {
-            let mut writer = csv::Writer::from_writer(std::io::stdout());
-            let mut header = vec!["step".to_string()];
-            header.extend((0..d).map(|k| format!("x{k}")));
-            header.push("gamma".into());
-            header.push("lyapunov".into());
-            writer.write_record(&header)?;
-            for (k, state) in prediction.states.iter().enumerate() {
-                let mut row = vec![k.to_string()];
-                row.extend(state.iter().map(f64::to_string));
-                // gamma of step k maps state k to state k + 1; the last state has none.
-                row.push(
-                    prediction
-                        .gamma
-                        .get(k)
-                        .map_or(String::new(), f64::to_string),
-                );
-                row.push(
-                    prediction
-                        .lyapunov
-                        .as_ref()
-                        .and_then(|v| v.get(k))
-                        .map_or(String::new(), f32::to_string),
-                );
-                writer.write_record(&row)?;
-            }
-            writer.flush()?;
+    let format = args.format.unwrap_or_else(|| match &args.out {
+        Some(path)
+            if path
+                .extension()
+                .is_some_and(|e| e.eq_ignore_ascii_case("npy")) =>
+        {
+            Format::Npy
         }
+        _ => Format::Csv,
+    });
+    match (format, &args.out) {
+        (Format::Npy, Some(path)) => {
+            lilad_dataset::recorded::write_npy_matrix(path, d + 2, &npy_rows(&prediction))?;
+        }
+        (Format::Npy, None) => {
+            anyhow::bail!("--format npy writes a binary file: give it with --out FILE.npy")
+        }
+        (Format::Json, out) => {
+            emit(
+                out.as_deref(),
+                serde_json::to_string_pretty(&prediction)?.as_bytes(),
+            )?;
+        }
+        (Format::Csv, out) => emit(out.as_deref(), &csv_rows(&prediction, d)?)?,
     }
     if let Some(certificate) = &prediction.certificate {
         eprintln!(
@@ -152,4 +162,58 @@ pub fn run(args: Args) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// The prediction on stdout, or atomically into `out`.
+fn emit(out: Option<&std::path::Path>, bytes: &[u8]) -> Result<()> {
+    match out {
+        Some(path) => Ok(lilad_trainer::write_atomic(path, bytes)?),
+        None => {
+            use std::io::Write;
+            let mut stdout = std::io::stdout().lock();
+            stdout.write_all(bytes)?;
+            if !bytes.ends_with(b"\n") {
+                stdout.write_all(b"\n")?;
+            }
+            Ok(())
+        }
+    }
+}
+
+/// `gamma` of step `k` maps state `k` to state `k + 1`: the last state has none.
+fn gamma_at(prediction: &Prediction, k: usize) -> Option<f64> {
+    prediction.gamma.get(k).copied()
+}
+
+fn lyapunov_at(prediction: &Prediction, k: usize) -> Option<f32> {
+    prediction.lyapunov.as_ref().and_then(|v| v.get(k)).copied()
+}
+
+/// CSV: `step, x0..x{d-1}, gamma, lyapunov`, one row a state.
+fn csv_rows(prediction: &Prediction, d: usize) -> Result<Vec<u8>> {
+    let mut writer = csv::Writer::from_writer(Vec::new());
+    let mut header = vec!["step".to_string()];
+    header.extend((0..d).map(|k| format!("x{k}")));
+    header.push("gamma".into());
+    header.push("lyapunov".into());
+    writer.write_record(&header)?;
+    for (k, state) in prediction.states.iter().enumerate() {
+        let mut row = vec![k.to_string()];
+        row.extend(state.iter().map(f64::to_string));
+        row.push(gamma_at(prediction, k).map_or(String::new(), |g| g.to_string()));
+        row.push(lyapunov_at(prediction, k).map_or(String::new(), |v| v.to_string()));
+        writer.write_record(&row)?;
+    }
+    writer.into_inner().context("writing the CSV rows")
+}
+
+/// `[steps + 1, d + 2]` row-major: the state, gamma, V, NaN where there is none.
+fn npy_rows(prediction: &Prediction) -> Vec<f64> {
+    let mut values = Vec::new();
+    for (k, state) in prediction.states.iter().enumerate() {
+        values.extend_from_slice(state);
+        values.push(gamma_at(prediction, k).unwrap_or(f64::NAN));
+        values.push(lyapunov_at(prediction, k).map_or(f64::NAN, f64::from));
+    }
+    values
 }

@@ -12,13 +12,13 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use lilad_certify::{CertifyConfig, InContextMethod};
-use lilad_dataset::{DynamicsMethod, Evaluation, TestProtocol, evaluate};
+use lilad_dataset::{DynamicsMethod, Evaluation, TaskPool, TestProtocol, evaluate};
 use lilad_systems::SystemSpec;
 use lilad_tensor::BackendKind;
 use lilad_trainer::{Method, Profile, TrainConfig, TrainedModel, write_atomic};
 use serde::Serialize;
 
-use crate::report::{ReportArgs, Reporter};
+use crate::report::{ReportArgs, Reporter, Stages};
 use crate::table::{self, METHODS, PaperTable, SystemResults};
 use crate::train::{pool_of_size, train_in_context};
 use crate::util::{load_system, workspace_root};
@@ -198,9 +198,9 @@ fn in_context_config(
     config
 }
 
-pub fn run(args: Args) -> Result<()> {
-    let started = Instant::now();
-    for m in &args.methods {
+/// The selected methods in the table's order, after checking every `--methods` name.
+fn selected_methods(requested: &[String]) -> Result<Vec<&'static str>> {
+    for m in requested {
         if !METHODS.contains(&m.as_str()) {
             bail!(
                 "--methods: unknown method `{m}`; choose from {}",
@@ -208,101 +208,264 @@ pub fn run(args: Args) -> Result<()> {
             );
         }
     }
-    let methods: Vec<&str> = METHODS
+    Ok(METHODS
         .iter()
         .copied()
-        .filter(|m| args.methods.iter().any(|a| a == m))
-        .collect();
-    // The table's columns: the methods, and LILAD's uncertified G beside LILAD.
-    let mut columns = methods.clone();
+        .filter(|m| requested.iter().any(|a| a == m))
+        .collect())
+}
+
+/// The table's columns: the methods, and LILAD's uncertified G beside LILAD.
+fn table_columns(methods: &[&'static str]) -> Vec<&'static str> {
+    let mut columns = methods.to_vec();
     if methods.contains(&"lilad") {
         columns.push(table::LILAD_UNCERTIFIED);
     }
-    let specs: Vec<SystemSpec> = args
-        .systems
+    columns
+}
+
+/// The systems named by `--systems`, loaded from their definitions.
+fn load_systems(names: &[String]) -> Result<Vec<SystemSpec>> {
+    names
         .iter()
         .map(|s| load_system(s).with_context(|| format!("--systems: `{s}`")))
-        .collect::<Result<_>>()?;
+        .collect()
+}
+
+/// `cargo xtask reproduce-table1`: checks the arguments, then runs every system's stages in
+/// turn (see [`Reproduction::system`]), writing `table1.{md,csv,json}` after each, and ends
+/// with `manifest.json` and the table on stdout.
+pub fn run(args: Args) -> Result<()> {
+    let started = Instant::now();
+    let methods = selected_methods(&args.methods)?;
+    let columns = table_columns(&methods);
+    let specs = load_systems(&args.systems)?;
     let root = args.out.join(args.profile.name());
-    let pools = args.out.join("pools");
     std::fs::create_dir_all(&root).with_context(|| format!("creating {}", root.display()))?;
     let paper = PaperTable::load(&workspace_root().join("data/paper-table1.json"))?;
 
     // Bars on a terminal; off one (a log file, CI), a line per stage started and done.
     let progress = Reporter::new(&args.report);
-    let matrix = progress.stages(
-        "table 1",
-        (specs.len() * methods.len()) as u64,
-        "methods evaluated",
-    );
-    let mut stages = Vec::new();
-    let mut models = Vec::new();
+    let mut reproduction = Reproduction::new(&args, root, methods, specs.len(), &progress)?;
     let mut results = Vec::new();
-    let certify = CertifyConfig::default();
-
-    let lilad_file = (args.lilad_config.as_deref())
-        .map(|path| method_config_file(path, Method::Lilad, "--lilad-config"))
-        .transpose()?;
-    let icl_file = (args.icl_config.as_deref())
-        .map(|path| method_config_file(path, Method::Icl, "--icl-config"))
-        .transpose()?;
-    // A configuration file stands for every system; --seed still applies.
-    let configured = |file: &Option<TrainConfig>, method: Method, spec: &SystemSpec| match file {
-        Some(config) => {
-            let mut config = config.clone();
-            if let Some(seed) = args.seed {
-                config.seed = seed;
-            }
-            config
-        }
-        None => in_context_config(args.profile, method, spec, args.seed),
-    };
     for spec in &specs {
-        let icl_config = configured(&icl_file, Method::Icl, spec);
-        let lilad_config = configured(&lilad_file, Method::Lilad, spec);
-        let mut stage = |name: &str, since: Instant| {
-            let seconds = since.elapsed().as_secs_f64();
-            matrix.done(&spec.name, name, seconds);
-            stages.push(Stage {
-                system: spec.name.clone(),
-                stage: name.to_string(),
-                seconds,
-            })
-        };
-        matrix.start(&spec.name, "pool");
+        results.push(reproduction.system(spec, &paper)?);
+        // The table so far, after every system: an interrupted run keeps what it finished.
+        write_tables(&reproduction.root, &results, &paper, &columns)?;
+    }
+    reproduction.finish(started, &results, &paper, &columns)
+}
+
+/// The in-context methods' training configurations: the profile's, or those read from
+/// `--icl-config` and `--lilad-config`, which stand for every system; `--seed` applies to both.
+struct InContextConfigs {
+    profile: Profile,
+    seed: Option<u64>,
+    icl_file: Option<TrainConfig>,
+    lilad_file: Option<TrainConfig>,
+}
+
+impl InContextConfigs {
+    /// Reads and checks the configuration files the arguments name, `--lilad-config` first.
+    fn from_args(args: &Args) -> Result<Self> {
+        let lilad_file = (args.lilad_config.as_deref())
+            .map(|path| method_config_file(path, Method::Lilad, "--lilad-config"))
+            .transpose()?;
+        let icl_file = (args.icl_config.as_deref())
+            .map(|path| method_config_file(path, Method::Icl, "--icl-config"))
+            .transpose()?;
+        Ok(Self {
+            profile: args.profile,
+            seed: args.seed,
+            icl_file,
+            lilad_file,
+        })
+    }
+
+    /// ICL's configuration on `spec`.
+    fn icl(&self, spec: &SystemSpec) -> TrainConfig {
+        self.configured(self.icl_file.as_ref(), Method::Icl, spec)
+    }
+
+    /// LILAD's configuration on `spec`; its pool and context sizes are every method's.
+    fn lilad(&self, spec: &SystemSpec) -> TrainConfig {
+        self.configured(self.lilad_file.as_ref(), Method::Lilad, spec)
+    }
+
+    fn configured(
+        &self,
+        file: Option<&TrainConfig>,
+        method: Method,
+        spec: &SystemSpec,
+    ) -> TrainConfig {
+        match file {
+            Some(config) => {
+                let mut config = config.clone();
+                if let Some(seed) = self.seed {
+                    config.seed = seed;
+                }
+                config
+            }
+            None => in_context_config(self.profile, method, spec, self.seed),
+        }
+    }
+}
+
+/// What one system's stages share: the system, the in-context configurations, the training
+/// pool and the test protocols.
+struct SystemRun<'s> {
+    spec: &'s SystemSpec,
+    /// The system's definition as JSON, part of every model's configuration hash.
+    spec_json: String,
+    icl_config: TrainConfig,
+    lilad_config: TrainConfig,
+    pool: TaskPool,
+    /// The test protocol from initial states in the training box.
+    protocol: TestProtocol,
+    /// The same tasks and contexts from initial states out of the box.
+    out_of_box: TestProtocol,
+}
+
+/// One system's evaluations under both protocols, keyed by method (table column).
+#[derive(Default)]
+struct Evaluations {
+    in_box: BTreeMap<String, Evaluation>,
+    out_of_box: BTreeMap<String, Evaluation>,
+}
+
+/// The state a run shares across its stages: where it writes, its progress display, and the
+/// stages and models it has recorded for the manifest.
+struct Reproduction<'r> {
+    args: &'r Args,
+    /// `<out>/<profile>/`: tables, manifest, figures and `models/`, the model cache.
+    root: PathBuf,
+    /// `<out>/pools/`: the pool cache.
+    pools: PathBuf,
+    /// The selected methods, in the table's order.
+    methods: Vec<&'static str>,
+    configs: InContextConfigs,
+    certify: CertifyConfig,
+    progress: &'r Reporter,
+    /// The overall progress: a unit per method evaluated on a system.
+    matrix: Stages<'r>,
+    stages: Vec<Stage>,
+    models: Vec<ModelEntry>,
+}
+
+impl<'r> Reproduction<'r> {
+    /// Starts the overall progress of `systems` x `methods` and reads the configuration files.
+    fn new(
+        args: &'r Args,
+        root: PathBuf,
+        methods: Vec<&'static str>,
+        systems: usize,
+        progress: &'r Reporter,
+    ) -> Result<Self> {
+        let matrix = progress.stages(
+            "table 1",
+            (systems * methods.len()) as u64,
+            "methods evaluated",
+        );
+        let configs = InContextConfigs::from_args(args)?;
+        Ok(Self {
+            args,
+            root,
+            pools: args.out.join("pools"),
+            methods,
+            configs,
+            certify: CertifyConfig::default(),
+            progress,
+            matrix,
+            stages: Vec::new(),
+            models: Vec::new(),
+        })
+    }
+
+    /// Ends stage `name` of `system`, begun at `since`: reports it and records its wall time.
+    fn stage_done(&mut self, system: &str, name: &str, since: Instant) {
+        let seconds = since.elapsed().as_secs_f64();
+        self.matrix.done(system, name, seconds);
+        self.stages.push(Stage {
+            system: system.to_string(),
+            stage: name.to_string(),
+            seconds,
+        })
+    }
+
+    /// Where the model of `method` on `spec` with configuration hash `hash` is cached.
+    fn model_dir(&self, spec: &SystemSpec, method: &str, hash: &str) -> PathBuf {
+        self.root
+            .join("models")
+            .join(format!("{}-{method}-{hash}", spec.name))
+    }
+
+    /// Every stage of one system, in order: the pool, the in-context models, each method
+    /// trained where it is a baseline and evaluated, then the figures. Returns the system's
+    /// results for the tables.
+    fn system(&mut self, spec: &SystemSpec, paper: &PaperTable) -> Result<SystemResults> {
+        let run = self.pool_stage(spec)?;
+        let trained = self.train_in_context_models(&run)?;
+        let evaluations = self.evaluate_methods(&run, &trained)?;
+        let results = system_results(&run, paper, &self.methods, evaluations);
+        self.figures(&run, &trained)?;
+        Ok(results)
+    }
+
+    /// The pool stage: the system's configurations, its training pool (generated into
+    /// `<out>/pools/`, or loaded from there) and its test protocols.
+    fn pool_stage<'s>(&mut self, spec: &'s SystemSpec) -> Result<SystemRun<'s>> {
+        let icl_config = self.configs.icl(spec);
+        let lilad_config = self.configs.lilad(spec);
+        self.matrix.start(&spec.name, "pool");
         let t = Instant::now();
         let pool = pool_of_size(
             spec,
             lilad_config.pool_tasks,
             lilad_config.pairs_per_task,
-            &pools,
-            &progress,
+            &self.pools,
+            self.progress,
         )?;
-        stage("pool", t);
+        self.stage_done(&spec.name, "pool", t);
         // One test-time context size for every method: the in-context models' context.
         let protocol = TestProtocol::with_context_pairs(spec, lilad_config.model.context);
         let out_of_box = TestProtocol::out_of_box(spec, lilad_config.model.context);
         let spec_json = serde_json::to_string(spec)?;
+        Ok(SystemRun {
+            spec,
+            spec_json,
+            icl_config,
+            lilad_config,
+            pool,
+            protocol,
+            out_of_box,
+        })
+    }
 
-        let mut trained: BTreeMap<&str, TrainedModel> = BTreeMap::new();
-        for (name, config) in [("icl", &icl_config), ("lilad", &lilad_config)] {
-            if !methods.contains(&name) {
+    /// Trains ICL and LILAD, those selected, on the pool (a stage each), or loads them when
+    /// finished in `<root>/models/<system>-<method>-<hash>/`; records each in the manifest.
+    fn train_in_context_models(
+        &mut self,
+        run: &SystemRun,
+    ) -> Result<BTreeMap<&'static str, TrainedModel>> {
+        let spec = run.spec;
+        let mut trained = BTreeMap::new();
+        for (name, config) in [("icl", &run.icl_config), ("lilad", &run.lilad_config)] {
+            if !self.methods.contains(&name) {
                 continue;
             }
-            matrix.start(&spec.name, &format!("train {name}"));
+            self.matrix.start(&spec.name, &format!("train {name}"));
             let toml = config.to_toml();
-            let hash = config_hash(&[&toml, &spec_json, args.backend.name()]);
-            let dir = root
-                .join("models")
-                .join(format!("{}-{name}-{hash}", spec.name));
-            forget_if_forced(&dir, args.force)?;
+            let hash = config_hash(&[&toml, &run.spec_json, self.args.backend.name()]);
+            let dir = self.model_dir(spec, name, &hash);
+            forget_if_forced(&dir, self.args.force)?;
             let t = Instant::now();
+            let backend = self.args.backend;
             let outcome =
-                train_in_context(spec, config, &pool, args.backend, &dir, true, &progress)?;
-            stage(&format!("train {name}"), t);
+                train_in_context(spec, config, &run.pool, backend, &dir, true, self.progress)?;
+            self.stage_done(&spec.name, &format!("train {name}"), t);
             let reused = outcome.already_done;
             let training_seconds = training_seconds(&dir, reused, t)?;
-            models.push(ModelEntry {
+            self.models.push(ModelEntry {
                 system: spec.name.clone(),
                 method: name.to_string(),
                 dir: dir.clone(),
@@ -313,58 +476,80 @@ pub fn run(args: Args) -> Result<()> {
             });
             trained.insert(name, outcome.model);
         }
+        Ok(trained)
+    }
 
-        let (train_tasks, _) = pool.train_validation_split(lilad_config.validation_tasks);
-        let mut evaluations: BTreeMap<String, Evaluation> = BTreeMap::new();
-        let mut out_of_box_evaluations: BTreeMap<String, Evaluation> = BTreeMap::new();
-        for &name in &methods {
-            let t = Instant::now();
+    /// Trains MAML or CVaR (`name`) on the pool's training tasks (a stage), or loads it when
+    /// finished in `<root>/models/<system>-<name>-<hash>/`; records it in the manifest. The
+    /// hash covers LILAD's configuration, whose pool and context the baseline shares.
+    fn train_baseline(
+        &mut self,
+        run: &SystemRun,
+        name: &str,
+        train_tasks: &[usize],
+    ) -> Result<Box<dyn DynamicsMethod>> {
+        let spec = run.spec;
+        let t = Instant::now();
+        self.matrix.start(&spec.name, &format!("train {name}"));
+        let baseline = crate::baselines::BaselineConfig::of(
+            name,
+            self.args.profile,
+            self.args.seed,
+            train_tasks.len(),
+        )
+        .expect("maml and cvar are trained baselines");
+        let config = serde_json::to_value(&baseline)?;
+        let hash = config_hash(&[
+            &config.to_string(),
+            &run.spec_json,
+            self.args.backend.name(),
+            &run.lilad_config.to_toml(),
+        ]);
+        let dir = self.model_dir(spec, name, &hash);
+        forget_if_forced(&dir, self.args.force)?;
+        let baseline_run = crate::baselines::BaselineRun {
+            system: &spec.name,
+            pool: &run.pool,
+            train_tasks,
+            dir: dir.clone(),
+            backend: self.args.backend,
+            progress: self.progress,
+        };
+        let reused = baseline_run.is_finished();
+        let method = baseline.train(&baseline_run)?;
+        self.stage_done(&spec.name, &format!("train {name}"), t);
+        let training_seconds = training_seconds(&dir, reused, t)?;
+        self.models.push(ModelEntry {
+            system: spec.name.clone(),
+            method: name.to_string(),
+            dir,
+            config_hash: hash,
+            config,
+            reused,
+            training_seconds,
+        });
+        Ok(method)
+    }
+
+    /// Every selected method in the table's order: the in-context models as trained (LILAD
+    /// certified), the baselines trained (MAML, CVaR) or fitted per task (stable-linear);
+    /// each evaluated, and LILAD's G uncertified beside LILAD, a diagnostic column.
+    fn evaluate_methods(
+        &mut self,
+        run: &SystemRun,
+        trained: &BTreeMap<&str, TrainedModel>,
+    ) -> Result<Evaluations> {
+        let (train_tasks, _) = run
+            .pool
+            .train_validation_split(run.lilad_config.validation_tasks);
+        let mut evaluations = Evaluations::default();
+        for name in self.methods.clone() {
             let method: Box<dyn DynamicsMethod + '_> = match name {
-                "icl" | "lilad" => Box::new(InContextMethod::new(&trained[name], name, certify)),
-                "stable-linear" => crate::baselines::stable_linear(),
-                "maml" | "cvar" => {
-                    matrix.start(&spec.name, &format!("train {name}"));
-                    let baseline = crate::baselines::BaselineConfig::of(
-                        name,
-                        args.profile,
-                        args.seed,
-                        train_tasks.len(),
-                    )
-                    .expect("maml and cvar are trained baselines");
-                    let config = serde_json::to_value(&baseline)?;
-                    let hash = config_hash(&[
-                        &config.to_string(),
-                        &spec_json,
-                        args.backend.name(),
-                        &lilad_config.to_toml(),
-                    ]);
-                    let dir = root
-                        .join("models")
-                        .join(format!("{}-{name}-{hash}", spec.name));
-                    forget_if_forced(&dir, args.force)?;
-                    let run = crate::baselines::BaselineRun {
-                        spec,
-                        pool: &pool,
-                        train_tasks: &train_tasks,
-                        dir: dir.clone(),
-                        backend: args.backend,
-                        progress: &progress,
-                    };
-                    let reused = run.is_finished();
-                    let method = baseline.train(&run)?;
-                    stage(&format!("train {name}"), t);
-                    let training_seconds = training_seconds(&dir, reused, t)?;
-                    models.push(ModelEntry {
-                        system: spec.name.clone(),
-                        method: name.to_string(),
-                        dir,
-                        config_hash: hash,
-                        config,
-                        reused,
-                        training_seconds,
-                    });
-                    method
+                "icl" | "lilad" => {
+                    Box::new(InContextMethod::new(&trained[name], name, self.certify))
                 }
+                "stable-linear" => crate::baselines::stable_linear(),
+                "maml" | "cvar" => self.train_baseline(run, name, &train_tasks)?,
                 other => bail!("no such method `{other}`"),
             };
             // LILAD's G without the certificate, beside LILAD: what training did to G apart
@@ -376,76 +561,113 @@ pub fn run(args: Args) -> Result<()> {
                 )) as Box<dyn DynamicsMethod + '_>
             });
             for method in std::iter::once(method).chain(uncertified) {
-                let name = method.name().to_string();
-                matrix.start(&spec.name, &format!("evaluate {name}"));
-                let t = Instant::now();
-                for (protocol, into) in [
-                    (&protocol, &mut evaluations),
-                    (&out_of_box, &mut out_of_box_evaluations),
-                ] {
-                    let evaluation = evaluate(method.as_ref(), protocol, spec.converged_radius)
-                        .with_context(|| format!("evaluating {name} on {}", spec.name))?;
-                    into.insert(name.clone(), evaluation);
-                }
-                stage(&format!("evaluate {name}"), t);
+                self.evaluate_method(run, method.as_ref(), &mut evaluations)?;
             }
-            matrix.inc(1);
+            self.matrix.inc(1);
         }
-        let paper_row = paper.systems.get(&table::paper_system_name(&spec.name));
-        let beyond_paper = methods
-            .iter()
-            .filter(|m| {
-                paper_row.is_some() && paper.value(&spec.name, table::Metric::Mae, m).is_none()
-            })
-            .map(|m| m.to_string())
-            .collect();
-        let system_results = SystemResults {
-            system: spec.name.clone(),
-            dim: spec.dim(),
-            converged_radius: spec.converged_radius,
-            evaluations,
-            beyond_paper,
-            truth_converged: protocol.ground_truth_converged(spec.converged_radius),
-            out_of_box: table::OutOfBox {
-                scale: spec.test.ood_scale,
-                scaled: spec.test.ood_scaled.clone(),
-                truth_converged: out_of_box.ground_truth_converged(spec.converged_radius),
-                evaluations: out_of_box_evaluations,
-            },
-        };
-        matrix.start(&spec.name, "figures");
-        let t = Instant::now();
-        crate::figures_of_run::draw(spec, &protocol, &trained, &root, &progress)?;
-        stage("figures", t);
-        results.push(system_results);
-        // The table so far, after every system: an interrupted run keeps what it finished.
-        write_tables(&root, &results, &paper, &columns)?;
+        Ok(evaluations)
     }
-    matrix.finish_and_clear();
 
-    let manifest = Manifest {
-        command: std::env::args().collect(),
-        commit: git(&["rev-parse", "HEAD"]).unwrap_or_else(|| "unknown".into()),
-        worktree_clean: git(&["status", "--porcelain"]).map(|s| s.is_empty()),
-        profile: args.profile.name().into(),
-        backend: args.backend.name().into(),
-        seed: args.seed,
-        machine: machine(),
-        models,
-        stages,
-        total_seconds: started.elapsed().as_secs_f64(),
-    };
-    write_atomic(
-        &root.join("manifest.json"),
-        serde_json::to_string_pretty(&manifest)?.as_bytes(),
-    )?;
-    print!("{}", table::markdown(&results, &paper, &columns));
-    eprintln!(
-        "wrote {} in {:.1} min",
-        root.display(),
-        manifest.total_seconds / 60.0
-    );
-    Ok(())
+    /// The stage `evaluate <method>`: rolls the method out on the in-box and the out-of-box
+    /// protocols and keeps both evaluations under its name.
+    fn evaluate_method(
+        &mut self,
+        run: &SystemRun,
+        method: &dyn DynamicsMethod,
+        evaluations: &mut Evaluations,
+    ) -> Result<()> {
+        let spec = run.spec;
+        let name = method.name().to_string();
+        self.matrix.start(&spec.name, &format!("evaluate {name}"));
+        let t = Instant::now();
+        for (protocol, into) in [
+            (&run.protocol, &mut evaluations.in_box),
+            (&run.out_of_box, &mut evaluations.out_of_box),
+        ] {
+            let evaluation = evaluate(method, protocol, spec.converged_radius)
+                .with_context(|| format!("evaluating {name} on {}", spec.name))?;
+            into.insert(name.clone(), evaluation);
+        }
+        self.stage_done(&spec.name, &format!("evaluate {name}"), t);
+        Ok(())
+    }
+
+    /// The stage `figures`: the system's figures of ICL and LILAD under `<root>/figures/`
+    /// (none unless both were trained).
+    fn figures(&mut self, run: &SystemRun, trained: &BTreeMap<&str, TrainedModel>) -> Result<()> {
+        let spec = run.spec;
+        self.matrix.start(&spec.name, "figures");
+        let t = Instant::now();
+        crate::figures_of_run::draw(spec, &run.protocol, trained, &self.root, self.progress)?;
+        self.stage_done(&spec.name, "figures", t);
+        Ok(())
+    }
+
+    /// Ends the run: writes `<root>/manifest.json` (command, commit, machine, every model and
+    /// stage, total time), prints the table and where the run wrote.
+    fn finish(
+        self,
+        started: Instant,
+        results: &[SystemResults],
+        paper: &PaperTable,
+        columns: &[&str],
+    ) -> Result<()> {
+        self.matrix.finish_and_clear();
+        let manifest = Manifest {
+            command: std::env::args().collect(),
+            commit: git(&["rev-parse", "HEAD"]).unwrap_or_else(|| "unknown".into()),
+            worktree_clean: git(&["status", "--porcelain"]).map(|s| s.is_empty()),
+            profile: self.args.profile.name().into(),
+            backend: self.args.backend.name().into(),
+            seed: self.args.seed,
+            machine: machine(),
+            models: self.models,
+            stages: self.stages,
+            total_seconds: started.elapsed().as_secs_f64(),
+        };
+        write_atomic(
+            &self.root.join("manifest.json"),
+            serde_json::to_string_pretty(&manifest)?.as_bytes(),
+        )?;
+        print!("{}", table::markdown(results, paper, columns));
+        eprintln!(
+            "wrote {} in {:.1} min",
+            self.root.display(),
+            manifest.total_seconds / 60.0
+        );
+        Ok(())
+    }
+}
+
+/// The system's results for the tables: both protocols' evaluations, how many ground-truth
+/// rollouts converge, and the methods the paper did not run on it.
+fn system_results(
+    run: &SystemRun,
+    paper: &PaperTable,
+    methods: &[&str],
+    evaluations: Evaluations,
+) -> SystemResults {
+    let spec = run.spec;
+    let paper_row = paper.systems.get(&table::paper_system_name(&spec.name));
+    let beyond_paper = methods
+        .iter()
+        .filter(|m| paper_row.is_some() && paper.value(&spec.name, table::Metric::Mae, m).is_none())
+        .map(|m| m.to_string())
+        .collect();
+    SystemResults {
+        system: spec.name.clone(),
+        dim: spec.dim(),
+        converged_radius: spec.converged_radius,
+        evaluations: evaluations.in_box,
+        beyond_paper,
+        truth_converged: run.protocol.ground_truth_converged(spec.converged_radius),
+        out_of_box: table::OutOfBox {
+            scale: spec.test.ood_scale,
+            scaled: spec.test.ood_scaled.clone(),
+            truth_converged: run.out_of_box.ground_truth_converged(spec.converged_radius),
+            evaluations: evaluations.out_of_box,
+        },
+    }
 }
 
 /// With `--force`, removes a cached model so it is trained again.
@@ -457,6 +679,8 @@ fn forget_if_forced(dir: &Path, force: bool) -> Result<()> {
     Ok(())
 }
 
+/// Writes `<root>/table1.md`, `table1.csv` and `table1.json` (every rollout's errors, each
+/// certificate) from the systems finished so far.
 fn write_tables(
     root: &Path,
     results: &[SystemResults],

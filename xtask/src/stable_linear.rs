@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use lilad_baselines::{StableLinearConfig, fit_stable_linear};
 
-use crate::util::read_pairs_csv;
+use crate::util::read_pairs;
 
 /// Arguments of `cargo xtask fit-stable-linear`.
 #[derive(clap::Args)]
@@ -35,7 +35,7 @@ struct Output {
 }
 
 pub fn run(args: Args) -> Result<()> {
-    let pairs = read_pairs_csv(&args.pairs)?;
+    let pairs = read_pairs(&args.pairs)?;
     let config = StableLinearConfig {
         eta: args.eta,
         ..Default::default()

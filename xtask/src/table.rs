@@ -188,7 +188,8 @@ impl CertificateSummary {
     }
 }
 
-fn format_summary(s: Summary) -> String {
+/// `mean ± std` to three significant digits (`diverged` for a non-finite mean).
+pub fn format_summary(s: Summary) -> String {
     if s.mean.is_finite() {
         format!("{} ± {}", significant(s.mean), significant(s.std))
     } else {

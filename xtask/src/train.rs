@@ -21,8 +21,16 @@ use crate::util::{load_system, workspace_root};
 #[derive(clap::Args)]
 pub struct Args {
     /// System: sp, dp, mg, seir, pde, or a path to a system .toml file.
+    #[arg(long, required_unless_present = "pool", conflicts_with = "pool")]
+    system: Option<String>,
+    /// A pool file to train on instead of a system's generated pool: your own data, from
+    /// `cargo xtask pool` (or any pool `cargo xtask generate` wrote).
     #[arg(long)]
-    system: String,
+    pool: Option<PathBuf>,
+    /// The decrease rate LILAD's V is trained for (default: the system's; for a --pool, the
+    /// suggestion of `cargo xtask beta`, recorded in the model's trained.json).
+    #[arg(long)]
+    beta: Option<f64>,
     /// Method: icl, lilad, maml or cvar.
     #[arg(long, value_enum)]
     method: TrainMethod,
@@ -65,33 +73,46 @@ pub enum TrainMethod {
 }
 
 pub fn run(args: Args) -> Result<()> {
-    let spec = load_system(&args.system)?;
+    if let Some(path) = args.pool.clone() {
+        return run_on_pool(&args, &path);
+    }
+    let spec = load_system(
+        args.system
+            .as_deref()
+            .expect("clap requires --system or --pool"),
+    )?;
     let method = match args.method {
         TrainMethod::Icl => Method::Icl,
         TrainMethod::Lilad => Method::Lilad,
-        TrainMethod::Maml | TrainMethod::Cvar => return run_baseline(&args, &spec),
+        TrainMethod::Maml | TrainMethod::Cvar => {
+            let in_context =
+                TrainConfig::profile(args.profile, Method::Lilad, &spec.name, spec.dim());
+            if args.print_config {
+                return print_baseline_config(&args, &in_context);
+            }
+            let progress = Reporter::new(&args.report);
+            let pool = pool_for(
+                &spec,
+                &in_context,
+                &args.pools.clone().unwrap_or_else(pools_dir),
+                &progress,
+            )?;
+            return run_baseline(&args, &spec.name, &pool, &in_context, &progress);
+        }
     };
     let config = match &args.config {
         Some(path) => TrainConfig::from_toml_file(path)?,
         None => TrainConfig::profile(args.profile, method, &spec.name, spec.dim()),
     };
-    anyhow::ensure!(
-        config.method == method,
-        "--method {} but the config trains {}; make them agree",
-        method.name(),
-        config.method.name()
-    );
+    check_method(&config, method)?;
     if args.print_config {
         print!("{}", config.to_toml());
         return Ok(());
     }
-    let out = args.out.clone().unwrap_or_else(|| {
-        workspace_root()
-            .join("results")
-            .join(args.profile.name())
-            .join("train")
-            .join(format!("{}-{}", spec.name, method.name()))
-    });
+    let (beta, beta_source) = match args.beta {
+        Some(beta) => (beta, Some("--beta".to_string())),
+        None => (spec.beta, None),
+    };
     let progress = Reporter::new(&args.report);
     let pool = pool_for(
         &spec,
@@ -99,28 +120,146 @@ pub fn run(args: Args) -> Result<()> {
         &args.pools.clone().unwrap_or_else(pools_dir),
         &progress,
     )?;
+    train_and_report(&args, &config, &pool, (beta, beta_source), &progress)
+}
+
+/// `--method` and the configuration's method agree.
+fn check_method(config: &TrainConfig, method: Method) -> Result<()> {
+    anyhow::ensure!(
+        config.method == method,
+        "--method {} but the config trains {}; make them agree",
+        method.name(),
+        config.method.name()
+    );
+    Ok(())
+}
+
+/// The run directory: `--out`, or `results/<profile>/train/<system>-<method>`.
+fn run_dir(args: &Args, system: &str, method: &str) -> PathBuf {
+    args.out.clone().unwrap_or_else(|| {
+        workspace_root()
+            .join("results")
+            .join(args.profile.name())
+            .join("train")
+            .join(format!("{system}-{method}"))
+    })
+}
+
+/// Trains ICL or LILAD on `pool` into the run directory and says where the model is.
+fn train_and_report(
+    args: &Args,
+    config: &TrainConfig,
+    pool: &TaskPool,
+    beta: (f64, Option<String>),
+    progress: &Reporter,
+) -> Result<()> {
+    let system = pool.system().to_string();
+    let out = run_dir(args, &system, config.method.name());
     let start = Instant::now();
     // The user's own run directory: whatever it holds is theirs, so an unreadable model or
     // checkpoint is an error here, never a reason to start over.
     train_run(
-        spec_label(&spec, method),
-        &spec,
-        &config,
-        &pool,
+        format!("{system}-{}", config.method.name()),
+        config,
+        pool,
+        beta,
         args.backend,
         &out,
         args.resume,
-        &progress,
+        progress,
     )
-    .map_err(|err| training_error(err, &spec, &config, &out))?;
+    .map_err(|err| training_error(err, &system, config, &out))?;
     eprintln!(
-        "trained {} on {} in {:.1} s: {}",
+        "trained {} on {system} in {:.1} s: {}",
         config.method.name(),
-        spec.name,
         start.elapsed().as_secs_f64(),
         out.join(lilad_trainer::MODEL_DIR).display()
     );
     Ok(())
+}
+
+/// `train --pool FILE`: the profile's settings fitted to the pool's size, `beta` from
+/// `--beta` or the pool's own suggestion.
+fn run_on_pool(args: &Args, path: &Path) -> Result<()> {
+    let pool = TaskPool::load(path)?;
+    let method = match args.method {
+        TrainMethod::Icl => Method::Icl,
+        TrainMethod::Lilad => Method::Lilad,
+        TrainMethod::Maml | TrainMethod::Cvar => {
+            let in_context = fit_to_pool(
+                TrainConfig::profile(args.profile, Method::Lilad, pool.system(), pool.dim()),
+                &pool,
+            )?;
+            if args.print_config {
+                return print_baseline_config(args, &in_context);
+            }
+            let progress = Reporter::new(&args.report);
+            return run_baseline(args, pool.system(), &pool, &in_context, &progress);
+        }
+    };
+    let config = match &args.config {
+        Some(file) => TrainConfig::from_toml_file(file)?,
+        None => fit_to_pool(
+            TrainConfig::profile(args.profile, method, pool.system(), pool.dim()),
+            &pool,
+        )?,
+    };
+    check_method(&config, method)?;
+    if args.print_config {
+        print!("{}", config.to_toml());
+        return Ok(());
+    }
+    let beta = match (args.beta, method) {
+        (Some(beta), _) => (beta, Some("--beta".to_string())),
+        (None, Method::Lilad) => {
+            let (beta, why) = crate::pool::suggested_beta(&pool, path)?;
+            eprintln!("beta = {beta}, {why}");
+            (beta, Some(why))
+        }
+        // ICL never uses beta; the suggestion, where there is one, documents the data.
+        (None, Method::Icl) => match crate::pool::suggested_beta(&pool, path) {
+            Ok((beta, why)) => (beta, Some(why)),
+            Err(_) => (
+                0.99,
+                Some("unused by ICL; no beta could be suggested for this pool".into()),
+            ),
+        },
+    };
+    train_and_report(args, &config, &pool, beta, &Reporter::new(&args.report))
+}
+
+/// A profile's configuration with the pool's sizes: every task but the validation ones
+/// trains, and the context fits the pairs a task has.
+fn fit_to_pool(mut config: TrainConfig, pool: &TaskPool) -> Result<TrainConfig> {
+    anyhow::ensure!(
+        pool.tasks() >= 2,
+        "the pool holds {} task(s); training needs two or more (one is held out for validation)",
+        pool.tasks()
+    );
+    anyhow::ensure!(
+        pool.pairs_per_task() >= 2,
+        "the pool's tasks hold {} pair(s) each; a prompt needs at least 2 (record longer \
+         trajectories)",
+        pool.pairs_per_task()
+    );
+    config.pool_tasks = pool.tasks();
+    config.pairs_per_task = pool.pairs_per_task();
+    // A fifth of the tasks validate, as many as the profile's at most, and at least one.
+    config.validation_tasks = (pool.tasks() / 5).clamp(1, config.validation_tasks);
+    if config.model.context + 1 > pool.pairs_per_task() {
+        let context = pool.pairs_per_task() - 1;
+        eprintln!(
+            "note: the profile's context of {} pairs needs {} pairs per task, the pool has {}; \
+             training with a context of {context}",
+            config.model.context,
+            config.model.context + 1,
+            pool.pairs_per_task()
+        );
+        config.model.context = context;
+    }
+    config.batch_shards = config.batch_shards.min(config.batch_tasks);
+    config.validate()?;
+    Ok(config)
 }
 
 /// Where generated pools are cached.
@@ -252,9 +391,9 @@ pub fn train_in_context(
     let train = || {
         train_run(
             label.clone(),
-            spec,
             config,
             pool,
+            (spec.beta, None),
             backend,
             dir,
             resume,
@@ -269,7 +408,9 @@ pub fn train_in_context(
                 let had_entry = dir.join(lilad_trainer::CONFIG_FILE).is_file();
                 match train() {
                     Err(err) if had_entry && is_unreadable_entry(&err, dir) => err.to_string(),
-                    other => return other.map_err(|err| training_error(err, spec, config, dir)),
+                    other => {
+                        return other.map_err(|err| training_error(err, &spec.name, config, dir));
+                    }
                 }
             }
         };
@@ -280,7 +421,7 @@ pub fn train_in_context(
         std::fs::remove_dir_all(dir)
             .with_context(|| format!("removing the rejected {}", dir.display()))?;
     }
-    train().map_err(|err| training_error(err, spec, config, dir))
+    train().map_err(|err| training_error(err, &spec.name, config, dir))
 }
 
 /// Why `dir` holds a run of another configuration than `config`, when it does: a cache
@@ -317,14 +458,13 @@ fn is_unreadable_entry(err: &TrainError, dir: &Path) -> bool {
 /// A training error with what was being trained where.
 fn training_error(
     err: TrainError,
-    spec: &SystemSpec,
+    system: &str,
     config: &TrainConfig,
     dir: &Path,
 ) -> anyhow::Error {
     anyhow::Error::new(err).context(format!(
-        "training {} on {} in {}",
+        "training {} on {system} in {}",
         config.method.name(),
-        spec.name,
         dir.display()
     ))
 }
@@ -333,9 +473,9 @@ fn training_error(
 #[allow(clippy::too_many_arguments)]
 fn train_run(
     label: String,
-    spec: &SystemSpec,
     config: &TrainConfig,
     pool: &TaskPool,
+    (beta, beta_source): (f64, Option<String>),
     backend: BackendKind,
     dir: &Path,
     resume: bool,
@@ -348,29 +488,29 @@ fn train_run(
         dir: dir.to_owned(),
         resume,
         stop_after: None,
+        beta_source,
     };
-    let outcome =
-        lilad_trainer::run(
-            config,
-            pool,
-            spec.beta,
-            device,
-            &options,
-            &mut |event| match event {
-                Event::Started { first_step, .. } => bar.start(first_step),
-                Event::Step(record) => {
-                    if let Some(v) = &record.validation {
-                        last_validation = validation_summary(v);
-                    }
-                    bar.update(
-                        record.step.step + 1,
-                        step_summary(record, &last_validation),
-                        record.validation.is_some(),
-                    );
+    let outcome = lilad_trainer::run(
+        config,
+        pool,
+        beta,
+        device,
+        &options,
+        &mut |event| match event {
+            Event::Started { first_step, .. } => bar.start(first_step),
+            Event::Step(record) => {
+                if let Some(v) = &record.validation {
+                    last_validation = validation_summary(v);
                 }
-                Event::Checkpoint(_) => {}
-            },
-        )?;
+                bar.update(
+                    record.step.step + 1,
+                    step_summary(record, &last_validation),
+                    record.validation.is_some(),
+                );
+            }
+            Event::Checkpoint(_) => {}
+        },
+    )?;
     bar.finish();
     if outcome.already_done {
         progress.line(format!(
@@ -403,55 +543,57 @@ fn step_summary(record: &MetricsRecord, last_validation: &str) -> String {
     )
 }
 
+/// The baseline configuration `train --method maml|cvar --print-config` prints.
+fn print_baseline_config(args: &Args, in_context: &TrainConfig) -> Result<()> {
+    let baseline = baseline_config(args, in_context);
+    println!("{}", serde_json::to_string_pretty(&baseline)?);
+    Ok(())
+}
+
+fn baseline_name(args: &Args) -> &'static str {
+    if args.method == TrainMethod::Maml {
+        "maml"
+    } else {
+        "cvar"
+    }
+}
+
+fn baseline_config(args: &Args, in_context: &TrainConfig) -> crate::baselines::BaselineConfig {
+    let train_tasks = in_context.pool_tasks - in_context.validation_tasks;
+    crate::baselines::BaselineConfig::of(baseline_name(args), args.profile, None, train_tasks)
+        .expect("maml and cvar are trained baselines")
+}
+
 /// `train --method maml|cvar`: the pool and split of the profile's in-context runs, the
 /// baseline's own configuration (`--config` as JSON is not offered; the profile decides).
-fn run_baseline(args: &Args, spec: &SystemSpec) -> Result<()> {
+fn run_baseline(
+    args: &Args,
+    system: &str,
+    pool: &TaskPool,
+    in_context: &TrainConfig,
+    progress: &Reporter,
+) -> Result<()> {
     anyhow::ensure!(
         args.config.is_none() && !args.resume,
         "--config and --resume apply to icl and lilad; MAML and CVaR runs take seconds and restart"
     );
-    let in_context = TrainConfig::profile(args.profile, Method::Lilad, &spec.name, spec.dim());
     let train_tasks: Vec<usize> =
         (0..in_context.pool_tasks - in_context.validation_tasks).collect();
-    let name = if args.method == TrainMethod::Maml {
-        "maml"
-    } else {
-        "cvar"
-    };
-    let baseline =
-        crate::baselines::BaselineConfig::of(name, args.profile, None, train_tasks.len())
-            .expect("maml and cvar are trained baselines");
-    if args.print_config {
-        println!("{}", serde_json::to_string_pretty(&baseline)?);
-        return Ok(());
-    }
-    let out = args.out.clone().unwrap_or_else(|| {
-        workspace_root()
-            .join("results")
-            .join(args.profile.name())
-            .join("train")
-            .join(format!("{}-{name}", spec.name))
-    });
-    let progress = Reporter::new(&args.report);
-    let pool = pool_for(
-        spec,
-        &in_context,
-        &args.pools.clone().unwrap_or_else(pools_dir),
-        &progress,
-    )?;
+    let name = baseline_name(args);
+    let baseline = baseline_config(args, in_context);
+    let out = run_dir(args, system, name);
     let run = crate::baselines::BaselineRun {
-        spec,
-        pool: &pool,
+        system,
+        pool,
         train_tasks: &train_tasks,
         dir: out.clone(),
         backend: args.backend,
-        progress: &progress,
+        progress,
     };
     let start = Instant::now();
     baseline.train(&run)?;
     eprintln!(
-        "trained {name} on {} in {:.1} s: {}",
-        spec.name,
+        "trained {name} on {system} in {:.1} s: {}",
         start.elapsed().as_secs_f64(),
         out.display()
     );

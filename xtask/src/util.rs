@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use lilad_systems::{BUILTIN_SYSTEMS, SystemSpec};
 
 /// The workspace root (xtask lives one level below it).
@@ -66,8 +66,8 @@ pub fn parse_assignments(option: &str, text: &str) -> Result<Vec<(String, f64)>>
         .collect()
 }
 
-/// State/next-state pairs read from a user's CSV file.
-pub struct CsvPairs {
+/// State/next-state pairs read from a user's file.
+pub struct Pairs {
     /// State dimension `d`.
     pub dim: usize,
     /// States `[n, d]`.
@@ -76,61 +76,55 @@ pub struct CsvPairs {
     pub next_states: Vec<f64>,
 }
 
-/// Reads pairs, one a row: `x_1..x_d, f(x)_1..f(x)_d`. A first row that is not all numbers is a
-/// header; lines starting with `#` are comments. Errors name the file, the row and the column.
-pub fn read_pairs_csv(path: &Path) -> Result<CsvPairs> {
-    let mut reader = csv::ReaderBuilder::new()
-        .has_headers(false)
-        .comment(Some(b'#'))
-        .trim(csv::Trim::All)
-        .from_path(path)
-        .with_context(|| format!("{}: cannot open the pairs file", path.display()))?;
-    let mut values = Vec::new();
-    let mut width = None;
-    for (row, record) in reader.records().enumerate() {
-        let record = record
-            .with_context(|| format!("{}: row {} is not valid CSV", path.display(), row + 1))?;
-        let parsed: Vec<Option<f64>> = record.iter().map(|s| s.parse::<f64>().ok()).collect();
-        if row == 0 && parsed.iter().any(Option::is_none) {
-            continue; // a header
-        }
-        let w = *width.get_or_insert(record.len());
-        anyhow::ensure!(
-            record.len() == w,
-            "{}: row {} has {} columns, earlier rows have {w}",
-            path.display(),
-            row + 1,
-            record.len()
-        );
-        anyhow::ensure!(
-            w % 2 == 0 && w > 0,
-            "{}: rows have {w} columns; a pair needs an even number (x then f(x), d columns each)",
-            path.display()
-        );
-        for (col, (v, s)) in parsed.iter().zip(record.iter()).enumerate() {
-            match v {
-                Some(v) if v.is_finite() => values.push(*v),
-                _ => anyhow::bail!(
-                    "{}: row {}, column {}: `{s}` is not a finite number",
-                    path.display(),
-                    row + 1,
-                    col + 1
-                ),
-            }
-        }
-    }
-    let Some(w) = width else {
-        anyhow::bail!("{}: no pairs in the file", path.display());
+/// Reads pairs, one a row: `x_1..x_d, f(x)_1..f(x)_d`, from a CSV file (a first row that is
+/// not all numbers is a header; lines starting with `#` are comments) or a `.npy` array
+/// `[n, 2 d]` of float32 or float64. Errors name the file, the row and the column.
+pub fn read_pairs(path: &Path) -> Result<Pairs> {
+    let is_npy = path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("npy"));
+    let (width, values) = if is_npy {
+        lilad_dataset::recorded::read_npy_matrix(path)?
+    } else {
+        let (width, values, _) = lilad_dataset::recorded::read_csv_matrix(path)?;
+        (width, values)
     };
-    let dim = w / 2;
+    anyhow::ensure!(
+        !values.is_empty(),
+        "{}: no pairs in the file",
+        path.display()
+    );
+    anyhow::ensure!(
+        width % 2 == 0,
+        "{}: rows have {width} columns; a pair needs an even number (x then f(x), d columns each)",
+        path.display()
+    );
+    let dim = width / 2;
     let (mut states, mut next_states) = (Vec::new(), Vec::new());
-    for row in values.chunks(w) {
+    for row in values.chunks(width) {
         states.extend_from_slice(&row[..dim]);
         next_states.extend_from_slice(&row[dim..]);
     }
-    Ok(CsvPairs {
+    Ok(Pairs {
         dim,
         states,
         next_states,
     })
+}
+
+/// Parses `--gamma-mode`: `bisection`, or `largest-root` with an optional grid size
+/// (`largest-root:16`, 16 by default).
+pub fn parse_gamma_mode(text: &str) -> Result<lilad_certify::GammaMode, String> {
+    let usage = "expected `bisection` or `largest-root[:K]` with K >= 2 grid intervals";
+    match text.split_once(':') {
+        None if text == "bisection" => Ok(lilad_certify::GammaMode::Bisection),
+        None if text == "largest-root" => Ok(lilad_certify::GammaMode::LargestRoot { grid: 16 }),
+        Some(("largest-root", grid)) => match grid.parse::<usize>() {
+            Ok(grid) if grid >= 2 => Ok(lilad_certify::GammaMode::LargestRoot { grid }),
+            _ => Err(format!(
+                "`{text}`: the grid `{grid}` is not a whole number >= 2; {usage}"
+            )),
+        },
+        _ => Err(format!("`{text}`: {usage}")),
+    }
 }

@@ -210,7 +210,7 @@ fn fit_stable_linear_reads_a_csv_and_prints_json() {
     let out = xtask(&["fit-stable-linear", "--pairs", file.to_str().unwrap()]);
     assert!(!out.status.success());
     assert!(
-        stderr(&out).contains("pairs.csv: row 2, column 4: `oops` is not a finite number"),
+        stderr(&out).contains("pairs.csv: line 2, column 4: `oops` is not a number"),
         "{}",
         stderr(&out)
     );
@@ -307,7 +307,7 @@ fn a_trained_model_predicts_from_a_users_pairs_and_rejects_a_wrong_dimension() {
     let out = predict_with_wrong_context();
     let message = stderr(&out);
     assert!(
-        !out.status.success() && message.contains("row 1, column 4"),
+        !out.status.success() && message.contains("line 1, column 4"),
         "{message}"
     );
 }

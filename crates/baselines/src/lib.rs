@@ -10,6 +10,9 @@
 //!
 //! All three implement [`lilad_dataset::DynamicsMethod`] (names `stable-linear`, `maml`,
 //! `cvar`), so they are scored through the same [`lilad_dataset::evaluate`] as LILAD.
+//!
+//! `cargo run -p lilad-baselines --example stable_linear` fits the stable-linear map to pairs
+//! of linear systems and prints its spectral norm.
 
 pub mod cvar;
 pub mod error;

@@ -125,6 +125,17 @@ pub enum StableLinearError {
 }
 
 /// Fits `A` with `|A|_2 <= 1 - eta` to pairs `states[j] -> next_states[j]` (both `[n, d]`).
+///
+/// ```
+/// use lilad_baselines::{StableLinearConfig, fit_stable_linear};
+///
+/// // Pairs of x -> 2 x in one dimension: the best map within |A| <= 0.99 is 0.99.
+/// let states = [1.0, -0.5, 0.25];
+/// let next_states = [2.0, -1.0, 0.5];
+/// let fit = fit_stable_linear(&states, &next_states, 1, &StableLinearConfig::default()).unwrap();
+/// assert!(fit.constrained && fit.converged);
+/// assert!((fit.matrix[0] - 0.99).abs() < 1e-9 && fit.spectral_norm <= fit.norm_bound);
+/// ```
 pub fn fit_stable_linear(
     states: &[f64],
     next_states: &[f64],

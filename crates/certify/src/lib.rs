@@ -14,6 +14,37 @@
 //! - [`rollout`]: certified and plain rollouts, and the [`Certificate`] of a rollout, which
 //!   re-checks every step independently.
 //! - [`method`]: trained ICL and LILAD models as methods of the shared evaluation path.
+//!
+//! ```
+//! use lilad_certify::{CertifiedModel, CertifyConfig};
+//! use lilad_icl_transformer::InContextTransformerConfig;
+//! use lilad_lyapunov::LyapunovConfig;
+//! use lilad_tensor::BackendKind;
+//!
+//! let device = BackendKind::default().device();
+//! let sizes = |output_dim| {
+//!     InContextTransformerConfig::new(2, output_dim)
+//!         .with_d_model(16)
+//!         .with_n_layer(1)
+//!         .with_n_head(2)
+//!         .with_max_context(8)
+//! };
+//! // Untrained models: the certificate holds whatever the weights.
+//! let g = sizes(2).init_seeded(1, &device);
+//! let v = LyapunovConfig::new(sizes(1)).init_seeded(1, &device);
+//! let certified = CertifiedModel::new(&g, &v, 0.9, CertifyConfig::default()).unwrap();
+//! let context = certified
+//!     .encode(&[1.0, 0.0, 0.0, 1.0], &[0.9, 0.0, 0.0, 0.9])
+//!     .unwrap();
+//! let gamma = certified.gamma(&context, &[0.5, -0.5]).unwrap();
+//! assert!((0.0..=1.0).contains(&gamma.gamma[0]));
+//! let rollouts = certified.rollout(&context, &[0.5, -0.5, 2.0, 1.0], 10).unwrap();
+//! assert!(rollouts.iter().all(|r| r.certificate.holds()));
+//! ```
+//!
+//! `cargo run -p lilad-certify --example certify_rollout [-- MODEL_DIR]` certifies rollouts of
+//! a saved model (a small untrained one without the argument) and prints `gamma` at every step
+//! and the certificate.
 
 mod error;
 pub mod gamma;

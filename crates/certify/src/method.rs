@@ -14,8 +14,8 @@ use lilad_dataset::{
     AdaptedDynamics, ContextPairs, DynamicsMethod, EvaluationError, MethodRollout,
 };
 use lilad_icl_transformer::ContextCache;
+use lilad_lyapunov::TrainedModel;
 use lilad_tensor::{tensor_from_f32, tensor_to_vec};
-use lilad_trainer::TrainedModel;
 
 use crate::gamma::{CertifiedModel, CertifyConfig, EncodedContext};
 use crate::rollout::CertifiedRollout;

@@ -78,3 +78,116 @@ pub enum PoolError {
         detail: String,
     },
 }
+
+/// Recorded trajectories that cannot be read or made into a pool ([`crate::recorded`]).
+///
+/// Every message names the file, and the row and column where there is one.
+#[derive(Debug, thiserror::Error)]
+pub enum RecordedError {
+    /// An operating-system error.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file or directory.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// A directory without task directories.
+    #[error(
+        "{}: no task directories{}; lay the data out as DIR/<task>/<trajectory>.csv (or .npy), one directory per operating condition",
+        path.display(),
+        if *loose_files > 0 { format!(" ({loose_files} trajectory files lie directly in it: move them into a task directory)") } else { String::new() }
+    )]
+    NoTasks {
+        /// The directory.
+        path: PathBuf,
+        /// Trajectory files found directly in it.
+        loose_files: usize,
+    },
+    /// A task directory without trajectory files.
+    #[error("{}: no .csv or .npy trajectory in this task directory", path.display())]
+    EmptyTask {
+        /// The task directory.
+        path: PathBuf,
+    },
+    /// A trajectory of another dimension than the first one read.
+    #[error("{}: {found}-dimensional states, but {} has {expected}; every task must record the same state", path.display(), first.display())]
+    Dimension {
+        /// The file.
+        path: PathBuf,
+        /// Its dimension.
+        found: usize,
+        /// The dimension of the first file.
+        expected: usize,
+        /// The first file read.
+        first: PathBuf,
+    },
+    /// A trajectory without a single pair.
+    #[error("{}: {rows} row(s); a trajectory needs at least 2 rows to make a state/next-state pair", path.display())]
+    TooShort {
+        /// The file.
+        path: PathBuf,
+        /// Rows found.
+        rows: usize,
+    },
+    /// A CSV row with another number of values than the first.
+    #[error("{}: line {line} has {found} values, expected {expected} like the rows before it", path.display())]
+    Ragged {
+        /// The file.
+        path: PathBuf,
+        /// Line in the file (1-based).
+        line: u64,
+        /// Values on it.
+        found: usize,
+        /// Values of the first row (or header).
+        expected: usize,
+    },
+    /// NaN or infinity.
+    #[error("{}: {row}, column {column} is {value}; every value must be a finite number (drop or interpolate the sample)", path.display())]
+    NonFinite {
+        /// The file.
+        path: PathBuf,
+        /// Where (`line 7` for CSV, `row 6 (0-based)` for `.npy`).
+        row: String,
+        /// Column (with its header name where there is one).
+        column: String,
+        /// The value as written.
+        value: String,
+    },
+    /// A CSV field that is not a number.
+    #[error("{}: line {line}, column {column}: `{value}` is not a number", path.display())]
+    NotANumber {
+        /// The file.
+        path: PathBuf,
+        /// Line in the file (1-based).
+        line: u64,
+        /// Column (with its header name where there is one).
+        column: String,
+        /// The field.
+        value: String,
+    },
+    /// A CSV file the parser rejects.
+    #[error("{}: {message}", path.display())]
+    Csv {
+        /// The file.
+        path: PathBuf,
+        /// The parser's message.
+        message: String,
+    },
+    /// A `.npy` file that cannot be read as a `[T, d]` float matrix.
+    #[error("{}: {detail}", path.display())]
+    Npy {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong and how to fix it.
+        detail: String,
+    },
+    /// Trajectories that do not make a pool (too few tasks for the hold-out, too few pairs).
+    #[error("{}: {detail}", path.display())]
+    Pool {
+        /// The directory read.
+        path: PathBuf,
+        /// What is wrong and how to fix it.
+        detail: String,
+    },
+}

@@ -6,9 +6,14 @@
 //! header_len   u32 LE
 //! header       header_len bytes of JSON (serde): system, dimension, sizes, seed, parameters
 //! header_crc   u32 LE    CRC-32 of the header bytes
-//! data         for each task: states [N, d] f32 LE, then next states [N, d] f32 LE
+//! data         for each task: states [N, d] f32 LE, then next states [N, d] f32 LE;
+//!              then, in a recorded pool, each held-out trajectory's rows [T, d] f32 LE
 //! data_crc     u32 LE    CRC-32 of the data bytes
 //! ```
+//! A pool made from recorded trajectories ([`crate::recorded`]) says so in its header
+//! (`recorded`: where the data came from, the equilibrium shift, the held-out trajectories and
+//! their lengths); a generated pool has no such field, so its bytes are those of every earlier
+//! build.
 //! The header fixes the data length, so a truncated file is caught before any data are read;
 //! the two CRCs catch damaged bytes. Data stream through a fixed-size buffer in both
 //! directions, so reading or writing never holds a second copy of the pool.
@@ -50,6 +55,49 @@ pub struct PoolHeader {
     pub parameter_names: Vec<String>,
     /// Parameters of each task, `[M][p]`.
     pub parameters: Vec<Vec<f64>>,
+    /// What a pool made from recorded trajectories was made from (absent for generated pools).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recorded: Option<RecordedHeader>,
+}
+
+/// The header of a pool made from recorded trajectories.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RecordedHeader {
+    /// The directory the trajectories were read from, as given.
+    pub source: String,
+    /// Names of the training tasks (their directories), `[M]`.
+    pub task_names: Vec<String>,
+    /// Names of the state coordinates (a CSV header), empty when the files had none.
+    pub state_names: Vec<String>,
+    /// The equilibrium subtracted from every state (all zeros when none was given).
+    pub shift: Vec<f64>,
+    /// Sampling interval of the rows, when the user gave it.
+    pub sampling_interval: Option<f64>,
+    /// Tasks held out for evaluation, with their trajectories' names and lengths; their rows
+    /// follow the training tasks in the data.
+    pub held_out: Vec<HeldOutHeader>,
+}
+
+/// One held-out task in a recorded pool's header.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HeldOutHeader {
+    /// The task (its directory name).
+    pub name: String,
+    /// Its trajectories: file name and number of rows.
+    pub trajectories: Vec<(String, usize)>,
+}
+
+impl RecordedHeader {
+    /// `f32` values of all held-out trajectories.
+    pub(crate) fn held_out_values(&self, dim: usize) -> usize {
+        dim * self
+            .held_out
+            .iter()
+            .flat_map(|task| task.trajectories.iter().map(|(_, rows)| rows))
+            .sum::<usize>()
+    }
 }
 
 impl PoolHeader {
@@ -58,8 +106,15 @@ impl PoolHeader {
         2 * self.pairs_per_task * self.dim
     }
 
+    /// `f32` values of the held-out trajectories (0 for a generated pool).
+    pub(crate) fn held_out_values(&self) -> usize {
+        self.recorded
+            .as_ref()
+            .map_or(0, |r| r.held_out_values(self.dim))
+    }
+
     fn data_bytes(&self) -> u64 {
-        4 * (self.tasks as u64) * (self.task_values() as u64)
+        4 * ((self.tasks as u64) * (self.task_values() as u64) + self.held_out_values() as u64)
     }
 }
 
@@ -79,6 +134,7 @@ pub(crate) struct PoolWriter {
     bytes: Vec<u8>,
     tasks_left: usize,
     task_values: usize,
+    held_out_left: usize,
 }
 
 impl PoolWriter {
@@ -106,6 +162,7 @@ impl PoolWriter {
             bytes: Vec::with_capacity(CHUNK),
             tasks_left: header.tasks,
             task_values: header.task_values(),
+            held_out_left: header.held_out_values(),
         })
     }
 
@@ -125,25 +182,42 @@ impl PoolWriter {
             self.task_values,
             "task has the wrong number of values"
         );
-        let out = self.out.as_mut().expect("writer is open");
-        for values in [states, next_states] {
-            for chunk in values.chunks(CHUNK / 4) {
-                self.bytes.clear();
-                self.bytes
-                    .extend(chunk.iter().flat_map(|v| v.to_le_bytes()));
-                self.crc.update(&self.bytes);
-                out.write_all(&self.bytes).map_err(io(&self.temporary))?;
-            }
-        }
+        self.write_values(states)?;
+        self.write_values(next_states)?;
         self.tasks_left -= 1;
+        Ok(())
+    }
+
+    /// Appends the rows of the next held-out trajectory (`[T, d]`), after every task.
+    #[track_caller]
+    pub(crate) fn write_held_out(&mut self, rows: &[f32]) -> Result<(), PoolError> {
+        assert!(
+            self.tasks_left == 0 && rows.len() <= self.held_out_left,
+            "held-out rows written before the tasks, or more than the header announces"
+        );
+        self.write_values(rows)?;
+        self.held_out_left -= rows.len();
+        Ok(())
+    }
+
+    fn write_values(&mut self, values: &[f32]) -> Result<(), PoolError> {
+        let out = self.out.as_mut().expect("writer is open");
+        for chunk in values.chunks(CHUNK / 4) {
+            self.bytes.clear();
+            self.bytes
+                .extend(chunk.iter().flat_map(|v| v.to_le_bytes()));
+            self.crc.update(&self.bytes);
+            out.write_all(&self.bytes).map_err(io(&self.temporary))?;
+        }
         Ok(())
     }
 
     /// Writes the checksum, syncs and moves the file into place.
     pub(crate) fn finish(mut self) -> Result<(), PoolError> {
         assert_eq!(
-            self.tasks_left, 0,
-            "fewer tasks written than the header announces"
+            (self.tasks_left, self.held_out_left),
+            (0, 0),
+            "fewer tasks or held-out rows written than the header announces"
         );
         let mut out = self.out.take().expect("writer is open");
         let crc = std::mem::take(&mut self.crc).finalize();
@@ -167,8 +241,17 @@ impl Drop for PoolWriter {
     }
 }
 
-/// Reads a pool file into `(header, states, next_states)`, checking everything.
-pub(crate) fn read(path: &Path) -> Result<(PoolHeader, Vec<f32>, Vec<f32>), PoolError> {
+/// What a pool file holds.
+pub(crate) struct PoolData {
+    pub(crate) header: PoolHeader,
+    pub(crate) states: Vec<f32>,
+    pub(crate) next_states: Vec<f32>,
+    /// The held-out trajectories' rows, one after the other (empty for a generated pool).
+    pub(crate) held_out: Vec<f32>,
+}
+
+/// Reads a pool file, checking everything.
+pub(crate) fn read(path: &Path) -> Result<PoolData, PoolError> {
     let corrupted = |detail: String| PoolError::Corrupted {
         path: path.to_path_buf(),
         detail,
@@ -212,6 +295,10 @@ pub(crate) fn read(path: &Path) -> Result<(PoolHeader, Vec<f32>, Vec<f32>), Pool
             .iter()
             .any(|p| p.len() != header.parameter_names.len())
         || header.dim == 0
+        || header
+            .recorded
+            .as_ref()
+            .is_some_and(|r| r.task_names.len() != header.tasks || r.shift.len() != header.dim)
     {
         return Err(corrupted("header sizes are inconsistent".into()));
     }
@@ -229,23 +316,33 @@ pub(crate) fn read(path: &Path) -> Result<(PoolHeader, Vec<f32>, Vec<f32>), Pool
     let mut next_states = vec![0f32; header.tasks * per_array];
     let mut crc = crc32fast::Hasher::new();
     let mut bytes = vec![0u8; CHUNK];
-    for t in 0..header.tasks {
-        let range = t * per_array..(t + 1) * per_array;
-        for values in [&mut states[range.clone()], &mut next_states[range]] {
-            for chunk in values.chunks_mut(CHUNK / 4) {
-                let buf = &mut bytes[..chunk.len() * 4];
-                input.read_exact(buf).map_err(io(path))?;
-                crc.update(buf);
-                for (v, b) in chunk.iter_mut().zip(buf.chunks_exact(4)) {
-                    *v = f32::from_le_bytes(b.try_into().unwrap());
-                }
+    let mut read_values = |values: &mut [f32]| -> Result<(), PoolError> {
+        for chunk in values.chunks_mut(CHUNK / 4) {
+            let buf = &mut bytes[..chunk.len() * 4];
+            input.read_exact(buf).map_err(io(path))?;
+            crc.update(buf);
+            for (v, b) in chunk.iter_mut().zip(buf.chunks_exact(4)) {
+                *v = f32::from_le_bytes(b.try_into().unwrap());
             }
         }
+        Ok(())
+    };
+    for t in 0..header.tasks {
+        let range = t * per_array..(t + 1) * per_array;
+        read_values(&mut states[range.clone()])?;
+        read_values(&mut next_states[range])?;
     }
+    let mut held_out = vec![0f32; header.held_out_values()];
+    read_values(&mut held_out)?;
     let mut trailer = [0u8; 4];
     input.read_exact(&mut trailer).map_err(io(path))?;
     if crc.finalize() != u32::from_le_bytes(trailer) {
         return Err(corrupted("data checksum mismatch".into()));
     }
-    Ok((header, states, next_states))
+    Ok(PoolData {
+        header,
+        states,
+        next_states,
+        held_out,
+    })
 }

@@ -10,12 +10,37 @@
 //!   context from each task's own data.
 //! - [`evaluation`]: the one path every method is scored through ([`DynamicsMethod`],
 //!   [`evaluate`]): adapt to each test context, roll out, MAE and RMSE against the truth.
+//! - [`beta`]: which decrease rate `beta` a pool's data allow (a linear fit near the origin
+//!   per task).
+//! - [`recorded`]: pools from a user's own recorded trajectories (one directory per task,
+//!   CSV or `.npy` files), with held-out tasks kept whole for evaluation.
 //! - [`StateScale`]: optional per-coordinate scaling for learning. Scale only, never shift: the
 //!   origin must stay the equilibrium.
 //!
 //! Every random choice draws from a stream keyed by `(seed, purpose, index)`
 //! ([`lilad_systems::rng`]), so results are bit-identical whatever the number of threads.
+//!
+//! ```
+//! use lilad_dataset::{PoolConfig, PrefixLength, PromptSampler, TaskPool, TestProtocol};
+//! use lilad_systems::SystemSpec;
+//!
+//! let spec = SystemSpec::builtin("sp").unwrap();
+//! let config = PoolConfig { tasks: 4, pairs_per_task: 64, rollout_steps: 16, seed: 1 };
+//! let pool = TaskPool::generate(&spec, &config, || {});
+//! assert_eq!((pool.tasks(), pool.pairs_per_task(), pool.dim()), (4, 64, 2));
+//! // Batch k of 2 prompts of 9 pairs: a pure function of (seed, k).
+//! let sampler = PromptSampler::new(&pool, 2, PrefixLength::Fixed(9), 7);
+//! let batch = sampler.batch(0);
+//! assert_eq!(batch.x.len(), 2 * 9 * 2);
+//! assert_eq!(batch, sampler.batch(0));
+//! let protocol = TestProtocol::with_context_pairs(&spec, 16);
+//! assert_eq!(protocol.tasks[0].context_x.len(), 16 * 2);
+//! ```
+//!
+//! `cargo run -p lilad-dataset --example pool_round_trip` generates a small pool, saves and
+//! loads it, draws a prompt batch and builds the test protocol.
 
+pub mod beta;
 mod error;
 pub mod evaluation;
 mod format;
@@ -23,15 +48,19 @@ mod pairs;
 mod pool;
 mod prompts;
 mod protocol;
+pub mod recorded;
 mod scale;
 
-pub use error::PoolError;
+pub use beta::{BetaSuggestion, TaskBeta, suggest_beta};
+pub use error::{PoolError, RecordedError};
 pub use evaluation::{
     AdaptedDynamics, ContextPairs, DynamicsMethod, Evaluation, EvaluationError, MethodRollout,
     RolloutScore, Summary, evaluate,
 };
+pub use format::{HeldOutHeader, RecordedHeader};
 pub use pairs::task_pairs;
 pub use pool::{PoolConfig, RECORDED_FINGERPRINT, TaskPool};
 pub use prompts::{PrefixLength, PromptBatch, PromptSampler};
 pub use protocol::{TestProtocol, TestTask};
+pub use recorded::{EquilibriumCheck, RecordedTask, Trajectory, TrajectorySet};
 pub use scale::StateScale;

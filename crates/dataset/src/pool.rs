@@ -6,8 +6,9 @@ use lilad_systems::SystemSpec;
 use rayon::prelude::*;
 
 use crate::error::PoolError;
-use crate::format::{self, PoolHeader, PoolWriter};
+use crate::format::{self, PoolHeader, PoolWriter, RecordedHeader};
 use crate::pairs::task_pairs;
+use crate::recorded::{RecordedTask, Trajectory};
 
 /// Sizes and seed of a pool.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -47,9 +48,11 @@ impl PoolConfig {
 /// `(states[i, j, :], next_states[i, j, :])` with `next_states[i, j] = f_i(states[i, j])`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct TaskPool {
-    header: PoolHeader,
-    states: Vec<f32>,
-    next_states: Vec<f32>,
+    pub(crate) header: PoolHeader,
+    pub(crate) states: Vec<f32>,
+    pub(crate) next_states: Vec<f32>,
+    /// Held-out tasks of a recorded pool, as trajectories (empty for a generated pool).
+    pub(crate) held_out: Vec<RecordedTask>,
 }
 
 /// A stable fingerprint of a system definition (CRC-32 of its canonical JSON).
@@ -77,6 +80,7 @@ fn header_for(spec: &SystemSpec, config: &PoolConfig) -> PoolHeader {
             .into_iter()
             .map(|t| t.params)
             .collect(),
+        recorded: None,
     }
 }
 
@@ -141,9 +145,11 @@ impl TaskPool {
                 seed: 0,
                 parameter_names: Vec::new(),
                 parameters: vec![Vec::new(); tasks],
+                recorded: None,
             },
             states,
             next_states,
+            held_out: Vec::new(),
         })
     }
 
@@ -175,6 +181,7 @@ impl TaskPool {
             header,
             states,
             next_states,
+            held_out: Vec::new(),
         }
     }
 
@@ -224,13 +231,22 @@ impl TaskPool {
         for i in 0..self.tasks() {
             writer.write_task(self.task_states(i), self.task_next_states(i))?;
         }
+        for trajectory in self.held_out.iter().flat_map(|t| &t.trajectories) {
+            let rows: Vec<f32> = trajectory.states.iter().map(|&v| v as f32).collect();
+            writer.write_held_out(&rows)?;
+        }
         writer.finish()
     }
 
     /// Loads and validates a pool: magic, version, length, checksums and finiteness.
     pub fn load(path: impl AsRef<Path>) -> Result<Self, PoolError> {
         let path = path.as_ref();
-        let (header, states, next_states) = format::read(path)?;
+        let format::PoolData {
+            header,
+            states,
+            next_states,
+            held_out: held_out_rows,
+        } = format::read(path)?;
         let d = header.dim;
         let per_task = header.pairs_per_task * d;
         for (which, values) in [(0, &states), (d, &next_states)] {
@@ -244,10 +260,16 @@ impl TaskPool {
                 });
             }
         }
+        let held_out =
+            held_out_tasks(&header, &held_out_rows).map_err(|detail| PoolError::Corrupted {
+                path: path.to_path_buf(),
+                detail,
+            })?;
         Ok(Self {
             header,
             states,
             next_states,
+            held_out,
         })
     }
 
@@ -335,11 +357,63 @@ impl TaskPool {
         &self.next_states
     }
 
+    /// Whether the pool was made from recorded trajectories ([`crate::recorded`]) rather than
+    /// generated from a system definition.
+    pub fn is_recorded(&self) -> bool {
+        self.header.recorded.is_some()
+    }
+
+    /// What a recorded pool was made from (`None` for a generated pool).
+    pub fn recorded(&self) -> Option<&RecordedHeader> {
+        self.header.recorded.as_ref()
+    }
+
+    /// The held-out tasks of a recorded pool, as trajectories in the pool's (shifted)
+    /// coordinates; empty for a generated pool.
+    pub fn held_out(&self) -> &[RecordedTask] {
+        &self.held_out
+    }
+
     /// Splits task indices into training and held-out validation tasks (the last `validation`).
     pub fn train_validation_split(&self, validation: usize) -> (Vec<usize>, Vec<usize>) {
         let cut = self.tasks().saturating_sub(validation);
         ((0..cut).collect(), (cut..self.tasks()).collect())
     }
+}
+
+/// The held-out trajectories of `header`, cut from their rows read one after the other.
+fn held_out_tasks(header: &PoolHeader, rows: &[f32]) -> Result<Vec<RecordedTask>, String> {
+    let Some(recorded) = &header.recorded else {
+        return Ok(Vec::new());
+    };
+    let d = header.dim;
+    let mut rest = rows;
+    let mut tasks = Vec::with_capacity(recorded.held_out.len());
+    for task in &recorded.held_out {
+        let mut trajectories = Vec::with_capacity(task.trajectories.len());
+        for (name, length) in &task.trajectories {
+            let (values, tail) = rest.split_at(length * d);
+            rest = tail;
+            if let Some(at) = values.iter().position(|v| !v.is_finite()) {
+                return Err(format!(
+                    "held-out trajectory {}/{name}, row {}, column {} is not finite",
+                    task.name,
+                    at / d,
+                    at % d
+                ));
+            }
+            trajectories.push(Trajectory {
+                name: name.clone(),
+                dim: d,
+                states: values.iter().map(|&v| f64::from(v)).collect(),
+            });
+        }
+        tasks.push(RecordedTask {
+            name: task.name.clone(),
+            trajectories,
+        });
+    }
+    Ok(tasks)
 }
 
 #[cfg(test)]

@@ -127,6 +127,30 @@ impl InContextTransformerConfig {
     ///
     /// If [`validate`](Self::validate) rejects the configuration; use
     /// [`try_init_seeded`](Self::try_init_seeded) to get the error instead.
+    ///
+    /// # Example
+    ///
+    /// ```
+    /// use lilad_icl_transformer::InContextTransformerConfig;
+    /// use lilad_tensor::{BackendKind, tensor_from_f32, tensor_to_vec};
+    ///
+    /// let device = BackendKind::default().device();
+    /// let config = InContextTransformerConfig::new(2, 2)
+    ///     .with_d_model(16)
+    ///     .with_n_layer(1)
+    ///     .with_n_head(2)
+    ///     .with_max_context(8);
+    /// let g = config.init_seeded(7, &device);
+    /// // One prompt of 3 pairs: a prediction for each prefix, and a cache for further queries.
+    /// let x = tensor_from_f32(&[1.0, 0.0, 0.0, 1.0, 0.5, 0.5], [1, 3, 2], &device);
+    /// let y = tensor_from_f32(&[0.9, 0.0, 0.0, 0.9, 0.45, 0.45], [1, 3, 2], &device);
+    /// let (out, cache) = g.forward_with_cache(x, y).unwrap();
+    /// assert_eq!(out.dims(), [1, 3, 2]);
+    /// let query = tensor_from_f32(&[0.5, 0.5], [1, 1, 2], &device);
+    /// let cached = tensor_to_vec(g.query(&cache, query, 2).unwrap());
+    /// let full = tensor_to_vec(out.narrow(1, 2, 1)); // the full pass's prediction at prefix 2
+    /// assert!(cached.iter().zip(&full).all(|(a, b)| (a - b).abs() <= 1e-5));
+    /// ```
     #[track_caller]
     pub fn init_seeded(&self, seed: u64, device: &Device) -> InContextTransformer {
         match self.try_init_seeded(seed, device) {

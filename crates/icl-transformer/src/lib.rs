@@ -13,6 +13,9 @@
 //!   model as a directory holding `config.json` and the weights.
 //!
 //! The token layout, masks and cache are described in `docs/models.md`.
+//!
+//! `cargo run -p lilad-icl-transformer --example in_context` builds a small `G` from a seed,
+//! runs it on a prompt and queries the context cache.
 
 mod attention;
 mod block;

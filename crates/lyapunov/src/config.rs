@@ -10,6 +10,27 @@ use crate::model::LyapunovModel;
 use crate::warp::Warp;
 
 /// Configuration of a [`LyapunovModel`], built with [`init`](LyapunovConfig::init).
+///
+/// ```
+/// use lilad_icl_transformer::InContextTransformerConfig;
+/// use lilad_lyapunov::LyapunovConfig;
+/// use lilad_tensor::{BackendKind, tensor_from_f32, tensor_to_vec};
+///
+/// let device = BackendKind::default().device();
+/// let transformer = InContextTransformerConfig::new(2, 1)
+///     .with_d_model(16)
+///     .with_n_layer(1)
+///     .with_n_head(2)
+///     .with_max_context(8);
+/// let v = LyapunovConfig::with_quadratic(transformer, 2).init_seeded(3, &device);
+/// let x = tensor_from_f32(&[1.0, 0.0, 0.0, 1.0], [1, 2, 2], &device);
+/// let y = tensor_from_f32(&[0.9, 0.0, 0.0, 0.9], [1, 2, 2], &device);
+/// let context = v.encode_context(x, y).unwrap();
+/// let states = tensor_from_f32(&[0.0, 0.0, 0.3, -0.4], [1, 2, 2], &device);
+/// let values = tensor_to_vec(v.values(&context, states, 2).unwrap());
+/// assert_eq!(values[0], 0.0); // V(0 | C) = 0 exactly
+/// assert!(values[1] >= 1e-3 * 0.25); // V(x | C) >= eps |x|^2
+/// ```
 #[derive(Config, Debug, PartialEq)]
 pub struct LyapunovConfig {
     /// The in-context transformer computing `Vraw` and `L(C)`; its `output_dim` must be

@@ -17,13 +17,20 @@
 //! - [`LyapunovModel::training_values`] evaluates, from one encoded context,
 //!   `V(x_j | C_j)`, `V(G(x_j) | C_j)` (differentiable through the given
 //!   `G(x_j)`) and `V(0 | C_j)` for every prefix `j` of a prompt.
+//! - [`TrainedModel`]: a trained `G`, with `V` for LILAD, and its state scale, saved as a
+//!   directory: what certification and prediction load, written by the trainer.
+//!
+//! `cargo run -p lilad-lyapunov --example lyapunov_values` builds a small `V`, checks
+//! `V(0 | C) = 0` and `V >= eps |x|^2` on a few states, and saves and loads a [`TrainedModel`].
 
 mod config;
 mod model;
+mod trained;
 pub mod warp;
 
 pub use config::LyapunovConfig;
 pub use model::{LyapunovContext, LyapunovModel, LyapunovValues};
+pub use trained::{DYNAMICS_DIR, LYAPUNOV_DIR, Method, TRAINED_FILE, TrainedInfo, TrainedModel};
 pub use warp::{Warp, quadratic, smoothed_relu, smoothed_relu_scalar};
 
 /// Errors are those of the underlying transformer.

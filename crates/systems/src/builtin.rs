@@ -1,5 +1,7 @@
 //! The five systems of the paper, embedded from `data/systems/*.toml` so the crate works on its
-//! own; the files in the repository are the ones to copy and edit for a variant.
+//! own; the files in the repository are the ones to copy and edit for a variant. The crate
+//! includes them from `crates/systems/data/`, symbolic links to the repository's files, so a
+//! packaged crate carries them.
 
 use std::path::Path;
 
@@ -8,11 +10,11 @@ use crate::spec::SystemSpec;
 
 /// `(name, file contents)` of the built-in systems, in the paper's order.
 const FILES: [(&str, &str); 5] = [
-    ("sp", include_str!("../../../data/systems/sp.toml")),
-    ("dp", include_str!("../../../data/systems/dp.toml")),
-    ("mg", include_str!("../../../data/systems/mg.toml")),
-    ("seir", include_str!("../../../data/systems/seir.toml")),
-    ("pde", include_str!("../../../data/systems/pde.toml")),
+    ("sp", include_str!("../data/sp.toml")),
+    ("dp", include_str!("../data/dp.toml")),
+    ("mg", include_str!("../data/mg.toml")),
+    ("seir", include_str!("../data/seir.toml")),
+    ("pde", include_str!("../data/pde.toml")),
 ];
 
 /// Names of the built-in systems, in the paper's order.
@@ -29,6 +31,19 @@ impl SystemSpec {
     }
 
     /// A built-in name, or else a path to a `.toml` file.
+    ///
+    /// ```
+    /// use lilad_systems::SystemSpec;
+    ///
+    /// let dp = SystemSpec::load("dp").unwrap(); // a built-in system
+    /// assert_eq!((dp.dim(), dp.state_names[0].as_str()), (4, "theta1"));
+    /// assert!(SystemSpec::load("no-such-system").is_err());
+    /// ```
+    ///
+    /// ```no_run
+    /// // A system file: a copy of one in `data/systems/`, edited.
+    /// let variant = lilad_systems::SystemSpec::load("my-systems/dp-heavy.toml").unwrap();
+    /// ```
     pub fn load(name_or_path: &str) -> Result<Self, SpecError> {
         if BUILTIN_SYSTEMS.contains(&name_or_path) {
             Self::builtin(name_or_path)

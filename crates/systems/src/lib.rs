@@ -17,6 +17,9 @@
 //! ```
 //!
 //! Everything is `f64`; the dataset crate converts to `f32` for learning.
+//!
+//! `cargo run -p lilad-systems --example simulate [-- SYSTEM [STEPS]]` loads a system (a
+//! built-in name or a file such as `data/systems/dp.toml`) and prints one trajectory.
 
 mod builtin;
 mod error;
@@ -30,7 +33,9 @@ mod task;
 pub use builtin::BUILTIN_SYSTEMS;
 pub use error::{SpecError, UsageError};
 pub use integrate::Stepper;
-pub use linearise::{discrete_jacobian_at_origin, spectral_radius_at_origin};
+pub use linearise::{
+    discrete_jacobian_at_origin, fit_linear_map, spectral_radius, spectral_radius_at_origin,
+};
 pub use models::{ModelSpec, VectorField};
 pub use spec::{
     Discretisation, InitialStateSampler, ParameterDistribution, PoolDefaults, Scheme, SystemSpec,

@@ -2,7 +2,7 @@
 
 use lilad_systems::{SpecError, SystemSpec};
 
-const SP: &str = include_str!("../../../data/systems/sp.toml");
+const SP: &str = include_str!("../data/sp.toml");
 
 fn error_of(text: &str) -> String {
     let err = SystemSpec::from_toml_str(text, "variants/my-sp.toml")
@@ -120,8 +120,7 @@ fn wrong_parameter_names_box_lengths_and_beta() {
 
 #[test]
 fn microgrid_line_to_a_missing_bus() {
-    let mg = include_str!("../../../data/systems/mg.toml")
-        .replace("{ from = 4, to = 5", "{ from = 4, to = 6");
+    let mg = include_str!("../data/mg.toml").replace("{ from = 4, to = 5", "{ from = 4, to = 6");
     let message = SystemSpec::from_toml_str(&mg, "mg.toml")
         .unwrap_err()
         .to_string();

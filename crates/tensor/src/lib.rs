@@ -16,6 +16,9 @@
 //! let x = tensor_from_f32(&[0.0, 1.0, 2.0, 3.0, 4.0, 5.0], [2, 3, 1], &device);
 //! assert_eq!(x.dims(), [2, 3, 1]);
 //! ```
+//!
+//! `cargo run -p lilad-tensor --example backend_round_trip [-- BACKEND]` picks a backend by
+//! name and round-trips a tensor through its device.
 
 mod backend;
 mod convert;

@@ -23,8 +23,8 @@ use lilad_lyapunov::LyapunovModel;
 use serde::{Deserialize, Serialize};
 
 use crate::error::TrainError;
-use crate::model::{DYNAMICS_DIR, LYAPUNOV_DIR};
 use crate::trainer::Trainer;
+use lilad_lyapunov::{DYNAMICS_DIR, LYAPUNOV_DIR};
 
 /// Sub-directory of a run holding its checkpoints.
 pub const CHECKPOINTS_DIR: &str = "checkpoints";

@@ -13,38 +13,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::TrainError;
 
-/// What is trained.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Method {
-    /// `G` alone on the data term: the paper's ICL baseline.
-    Icl,
-    /// Algorithm 1: `G` and `V` in alternation.
-    Lilad,
-}
-
-impl Method {
-    /// The name used on the command line and in tables.
-    pub fn name(self) -> &'static str {
-        match self {
-            Method::Icl => "icl",
-            Method::Lilad => "lilad",
-        }
-    }
-}
-
-impl std::str::FromStr for Method {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "icl" => Ok(Method::Icl),
-            "lilad" => Ok(Method::Lilad),
-            other => Err(format!(
-                "unknown method `{other}` for this trainer: expected icl or lilad"
-            )),
-        }
-    }
-}
+/// What is trained: ICL or LILAD (the trained bundle's own tag).
+pub use lilad_lyapunov::Method;
 
 /// The data term `l(G(x | C_j), f(x))` averaged over tasks and prefixes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

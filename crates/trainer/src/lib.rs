@@ -10,12 +10,33 @@
 //!   the trained model ([`TrainedModel`]).
 //! - [`shard`]: a step's gradient as the sum of its batch shards' gradients, computed in
 //!   parallel.
+//!
+//! ```
+//! use lilad_dataset::{PoolConfig, TaskPool};
+//! use lilad_systems::SystemSpec;
+//! use lilad_tensor::BackendKind;
+//! use lilad_trainer::{Method, Profile, TrainConfig, Trainer};
+//!
+//! let spec = SystemSpec::builtin("sp").unwrap();
+//! let mut config = TrainConfig::profile(Profile::Smoke, Method::Lilad, "sp", spec.dim());
+//! config.validate().unwrap();
+//! config.model.context = 8;
+//! let pool_config = PoolConfig { tasks: 4, pairs_per_task: 16, rollout_steps: 8, seed: 1 };
+//! let pool = TaskPool::generate(&spec, &pool_config, || {});
+//! let device = BackendKind::default().autodiff_device();
+//! let mut trainer = Trainer::new(config, &pool, spec.beta, device).unwrap();
+//! let step = trainer.train_step().unwrap();
+//! assert!(step.loss.is_finite());
+//! assert_eq!(trainer.step_index(), 1);
+//! ```
+//!
+//! `cargo run -p lilad-trainer --example train_smoke [-- icl|lilad [OUT_DIR]]` trains a few
+//! dozen steps in the smoke profile on a tiny pool and writes the run (and its model).
 
 mod checkpoint;
 mod config;
 mod error;
 mod loss;
-mod model;
 mod run;
 pub mod shard;
 mod trainer;
@@ -26,8 +47,9 @@ pub use config::{
     ViolationForm, WarpConfig,
 };
 pub use error::TrainError;
+/// The trained bundle lives beside the models, so inference never depends on training.
+pub use lilad_lyapunov::{DYNAMICS_DIR, LYAPUNOV_DIR, TRAINED_FILE, TrainedInfo, TrainedModel};
 pub use loss::{data_loss, violation_loss};
-pub use model::{DYNAMICS_DIR, LYAPUNOV_DIR, TRAINED_FILE, TrainedInfo, TrainedModel};
 pub use run::{
     CONFIG_FILE, Event, METRICS_FILE, MODEL_DIR, MetricsRecord, RunOptions, RunOutcome,
     read_metrics, run,

@@ -20,8 +20,8 @@ use serde::{Deserialize, Serialize};
 use crate::checkpoint::{replace_dir, write_atomic};
 use crate::config::TrainConfig;
 use crate::error::TrainError;
-use crate::model::{TrainedInfo, TrainedModel};
 use crate::trainer::{Phase, StepMetrics, Trainer, ValidationMetrics};
+use lilad_lyapunov::{TrainedInfo, TrainedModel};
 
 /// The configuration file of a run directory.
 pub const CONFIG_FILE: &str = "config.toml";
@@ -77,6 +77,9 @@ pub struct RunOptions {
     pub resume: bool,
     /// Stop after this many steps of this call (for tests of interrupted runs).
     pub stop_after: Option<u64>,
+    /// Where `beta` came from when it is not the system's own, recorded in the model's
+    /// `trained.json` ([`TrainedInfo::beta_source`]).
+    pub beta_source: Option<String>,
 }
 
 /// Trains `config` on `pool` into `options.dir`.
@@ -201,6 +204,7 @@ pub fn run(
             method: config.method,
             system: pool.system().to_string(),
             beta,
+            beta_source: options.beta_source.clone(),
             steps: config.steps,
             scale: trainer.scale().clone(),
         },

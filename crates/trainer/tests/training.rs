@@ -271,6 +271,7 @@ fn options(dir: &Path, resume: bool, stop_after: Option<u64>) -> RunOptions {
         dir: dir.to_owned(),
         resume,
         stop_after,
+        beta_source: None,
     }
 }
 

@@ -1,0 +1,592 @@
+//! Pools from recorded trajectories: a user's own system, many runs under unknown conditions.
+//!
+//! ```text
+//! DIR/<task>/<trajectory>.csv   rows of d numbers (a header of state names is optional)
+//! DIR/<task>/<trajectory>.npy   a [T, d] array, float32 or float64
+//! ```
+//! One directory per task (one operating condition: one drone, one battery, one grid operating
+//! point), one file per recorded trajectory in it, each row the state at a fixed sampling
+//! interval. Consecutive rows make state/next-state pairs `(x_t, x_{t+1})`.
+//!
+//! The method needs the equilibrium at the origin, `f(0) = 0`: [`TrajectorySet::shift`]
+//! subtracts a known equilibrium `x*` from every state, and [`TrajectorySet::equilibrium_check`]
+//! says whether the data settle near the origin.
+//!
+//! [`TrajectorySet::to_pool`] holds out `K` tasks chosen with a seed (kept whole, as
+//! trajectories, for evaluation) and turns every other task's pairs into a pool task: all its
+//! pairs, shuffled with the seed, cut to the same number `N` for every task. The result is a
+//! [`TaskPool`] in the usual file format, whose header records where the data came from.
+
+use std::path::{Path, PathBuf};
+
+use lilad_systems::rng::{Purpose, stream};
+use ndarray::Array2;
+use ndarray_npy::ReadNpyError;
+use rand::seq::SliceRandom;
+
+use crate::error::RecordedError;
+use crate::format::{HeldOutHeader, PoolHeader, RecordedHeader};
+use crate::pool::{RECORDED_FINGERPRINT, TaskPool};
+
+/// One recorded trajectory.
+///
+/// # Shapes
+/// - `states`: `[T, dim]` row-major, `T >= 2`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Trajectory {
+    /// The file's name (for messages and tables).
+    pub name: String,
+    /// State dimension `d`.
+    pub dim: usize,
+    /// The rows, `[T, d]`.
+    pub states: Vec<f64>,
+}
+
+impl Trajectory {
+    /// Number of rows `T`.
+    pub fn rows(&self) -> usize {
+        self.states.len() / self.dim.max(1)
+    }
+
+    /// Row `t`, `[d]`.
+    pub fn state(&self, t: usize) -> &[f64] {
+        &self.states[t * self.dim..(t + 1) * self.dim]
+    }
+
+    /// Number of state/next-state pairs, `T - 1`.
+    pub fn pairs(&self) -> usize {
+        self.rows().saturating_sub(1)
+    }
+}
+
+/// One task: the trajectories recorded under one operating condition.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RecordedTask {
+    /// The task (its directory's name).
+    pub name: String,
+    /// Its trajectories, in file-name order.
+    pub trajectories: Vec<Trajectory>,
+}
+
+impl RecordedTask {
+    /// Pairs over all trajectories.
+    pub fn pairs(&self) -> usize {
+        self.trajectories.iter().map(Trajectory::pairs).sum()
+    }
+}
+
+/// Every task read from a directory.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrajectorySet {
+    /// The directory read.
+    pub source: PathBuf,
+    /// State dimension `d`, the same for every trajectory.
+    pub dim: usize,
+    /// State names from a CSV header (empty when no file had one).
+    pub state_names: Vec<String>,
+    /// Tasks, in directory-name order.
+    pub tasks: Vec<RecordedTask>,
+    /// The equilibrium subtracted so far ([`Self::shift`]), `[d]`.
+    pub shift: Vec<f64>,
+}
+
+/// How far the data settle from the origin ([`TrajectorySet::equilibrium_check`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct EquilibriumCheck {
+    /// Mean of the trajectories' last rows, `[d]`: where the data settle.
+    pub final_mean: Vec<f64>,
+    /// `|final_mean|`.
+    pub final_mean_norm: f64,
+    /// Root mean square of `|x|` over every row: the data's scale.
+    pub rms_norm: f64,
+}
+
+impl EquilibriumCheck {
+    /// `|final_mean|` above this share of the data's scale means the trajectories settle
+    /// somewhere else than the origin.
+    pub const TOLERANCE: f64 = 0.5;
+
+    /// Whether the trajectories settle near the origin.
+    pub fn settles_near_origin(&self) -> bool {
+        self.final_mean_norm <= Self::TOLERANCE * self.rms_norm
+    }
+}
+
+/// The file extensions read as trajectories.
+const EXTENSIONS: [&str; 2] = ["csv", "npy"];
+
+impl TrajectorySet {
+    /// Reads every task directory of `dir` and every `.csv` / `.npy` trajectory in them.
+    ///
+    /// Errors name the file, and the row and column where there is one: an empty directory,
+    /// a task without trajectories, a value that is not a finite number, ragged rows, a
+    /// trajectory of one row, trajectories of different dimension, an unreadable `.npy`.
+    pub fn read_dir(dir: &Path) -> Result<Self, RecordedError> {
+        let mut task_dirs = Vec::new();
+        let mut loose_files = 0;
+        for entry in sorted_entries(dir)? {
+            if entry.is_dir() {
+                task_dirs.push(entry);
+            } else if is_trajectory_file(&entry) {
+                loose_files += 1;
+            }
+        }
+        if task_dirs.is_empty() {
+            return Err(RecordedError::NoTasks {
+                path: dir.to_owned(),
+                loose_files,
+            });
+        }
+        let mut set = Self {
+            source: dir.to_owned(),
+            dim: 0,
+            state_names: Vec::new(),
+            tasks: Vec::with_capacity(task_dirs.len()),
+            shift: Vec::new(),
+        };
+        // The first trajectory read fixes the dimension every other must have.
+        let mut first: Option<PathBuf> = None;
+        for task_dir in task_dirs {
+            let files: Vec<PathBuf> = sorted_entries(&task_dir)?
+                .into_iter()
+                .filter(|p| p.is_file() && is_trajectory_file(p))
+                .collect();
+            if files.is_empty() {
+                return Err(RecordedError::EmptyTask { path: task_dir });
+            }
+            let mut trajectories = Vec::with_capacity(files.len());
+            for file in files {
+                let (trajectory, names) = read_trajectory(&file)?;
+                match &first {
+                    None => {
+                        set.dim = trajectory.dim;
+                        first = Some(file.clone());
+                    }
+                    Some(first) if trajectory.dim != set.dim => {
+                        return Err(RecordedError::Dimension {
+                            path: file,
+                            found: trajectory.dim,
+                            expected: set.dim,
+                            first: first.clone(),
+                        });
+                    }
+                    Some(_) => {}
+                }
+                if set.state_names.is_empty() {
+                    set.state_names = names;
+                }
+                trajectories.push(trajectory);
+            }
+            set.tasks.push(RecordedTask {
+                name: file_name(&task_dir),
+                trajectories,
+            });
+        }
+        set.shift = vec![0.0; set.dim];
+        Ok(set)
+    }
+
+    /// Number of trajectories over all tasks.
+    pub fn trajectories(&self) -> usize {
+        self.tasks.iter().map(|t| t.trajectories.len()).sum()
+    }
+
+    /// Number of rows over all trajectories.
+    pub fn rows(&self) -> usize {
+        self.all_trajectories().map(Trajectory::rows).sum()
+    }
+
+    /// Number of pairs over all tasks.
+    pub fn pairs(&self) -> usize {
+        self.tasks.iter().map(RecordedTask::pairs).sum()
+    }
+
+    fn all_trajectories(&self) -> impl Iterator<Item = &Trajectory> {
+        self.tasks.iter().flat_map(|t| &t.trajectories)
+    }
+
+    /// Subtracts the equilibrium `x*` from every state, so that the origin is the equilibrium.
+    #[track_caller]
+    pub fn shift(&mut self, equilibrium: &[f64]) {
+        assert_eq!(
+            equilibrium.len(),
+            self.dim,
+            "the equilibrium has the states' dimension"
+        );
+        for trajectory in self.tasks.iter_mut().flat_map(|t| &mut t.trajectories) {
+            for row in trajectory.states.chunks_mut(self.dim) {
+                for (v, s) in row.iter_mut().zip(equilibrium) {
+                    *v -= s;
+                }
+            }
+        }
+        for (total, s) in self.shift.iter_mut().zip(equilibrium) {
+            *total += s;
+        }
+    }
+
+    /// Where the trajectories settle against the data's scale.
+    pub fn equilibrium_check(&self) -> EquilibriumCheck {
+        let d = self.dim;
+        let mut final_mean = vec![0.0; d];
+        let (mut squares, mut rows) = (0.0, 0usize);
+        for trajectory in self.all_trajectories() {
+            for (m, v) in final_mean
+                .iter_mut()
+                .zip(trajectory.state(trajectory.rows() - 1))
+            {
+                *m += v;
+            }
+            squares += trajectory.states.iter().map(|v| v * v).sum::<f64>();
+            rows += trajectory.rows();
+        }
+        let count = self.trajectories().max(1) as f64;
+        final_mean.iter_mut().for_each(|m| *m /= count);
+        EquilibriumCheck {
+            final_mean_norm: final_mean.iter().map(|v| v * v).sum::<f64>().sqrt(),
+            final_mean,
+            rms_norm: (squares / rows.max(1) as f64).sqrt(),
+        }
+    }
+
+    /// The pool of the tasks not held out, and the `holdout` tasks held out (chosen with
+    /// `seed`), as a [`TaskPool`] named `system`.
+    ///
+    /// Every training task contributes `pairs_per_task` of its pairs, drawn without
+    /// replacement with `seed`; by default the number of pairs of the task with the fewest.
+    /// At least two tasks must remain for training (the trainer validates on one of them).
+    pub fn to_pool(
+        &self,
+        system: &str,
+        holdout: usize,
+        seed: u64,
+        pairs_per_task: Option<usize>,
+        sampling_interval: Option<f64>,
+    ) -> Result<TaskPool, RecordedError> {
+        let invalid = |detail: String| RecordedError::Pool {
+            path: self.source.clone(),
+            detail,
+        };
+        let count = self.tasks.len();
+        if holdout + 2 > count {
+            return Err(invalid(format!(
+                "{count} tasks cannot hold {holdout} out for evaluation and leave the two or \
+                 more the trainer needs (one to train on, one to validate on): lower --holdout \
+                 to at most {} or record more tasks",
+                count.saturating_sub(2)
+            )));
+        }
+        let mut order: Vec<usize> = (0..count).collect();
+        order.shuffle(&mut stream(seed, Purpose::Other, 0));
+        let mut held_out_ids = order[..holdout].to_vec();
+        held_out_ids.sort_unstable();
+        let train_ids: Vec<usize> = (0..count).filter(|i| !held_out_ids.contains(i)).collect();
+
+        let fewest = train_ids
+            .iter()
+            .map(|&i| (self.tasks[i].pairs(), i))
+            .min()
+            .expect("at least two training tasks");
+        let n = match pairs_per_task {
+            Some(0) => return Err(invalid("--pairs-per-task must be at least 1".into())),
+            Some(n) if n > fewest.0 => {
+                return Err(invalid(format!(
+                    "--pairs-per-task {n}, but training task `{}` has only {} pairs; give at \
+                     most {} or leave it out (every task then gives as many as the task with \
+                     the fewest)",
+                    self.tasks[fewest.1].name, fewest.0, fewest.0
+                )));
+            }
+            Some(n) => n,
+            None => fewest.0,
+        };
+        let d = self.dim;
+        let mut states = Vec::with_capacity(train_ids.len() * n * d);
+        let mut next_states = Vec::with_capacity(train_ids.len() * n * d);
+        for &i in &train_ids {
+            let task = &self.tasks[i];
+            let mut pairs: Vec<(usize, usize)> = task
+                .trajectories
+                .iter()
+                .enumerate()
+                .flat_map(|(k, tr)| (0..tr.pairs()).map(move |t| (k, t)))
+                .collect();
+            pairs.shuffle(&mut stream(seed, Purpose::Shuffle, i as u64));
+            for &(k, t) in &pairs[..n] {
+                let trajectory = &task.trajectories[k];
+                states.extend(trajectory.state(t).iter().map(|&v| v as f32));
+                next_states.extend(trajectory.state(t + 1).iter().map(|&v| v as f32));
+            }
+        }
+        let mut pool = TaskPool::from_pairs(system, d, n, states, next_states)
+            .map_err(|err| invalid(err.to_string()))?;
+        // Held-out rows are stored as f32: round them now, so that a saved and reloaded pool
+        // equals this one.
+        let held_out: Vec<RecordedTask> = held_out_ids
+            .iter()
+            .map(|&i| RecordedTask {
+                name: self.tasks[i].name.clone(),
+                trajectories: self.tasks[i]
+                    .trajectories
+                    .iter()
+                    .map(|tr| Trajectory {
+                        states: tr.states.iter().map(|&v| f64::from(v as f32)).collect(),
+                        ..tr.clone()
+                    })
+                    .collect(),
+            })
+            .collect();
+        pool.header.seed = seed;
+        pool.header.spec_fingerprint = RECORDED_FINGERPRINT.to_string();
+        pool.header.recorded = Some(RecordedHeader {
+            source: self.source.display().to_string(),
+            task_names: train_ids
+                .iter()
+                .map(|&i| self.tasks[i].name.clone())
+                .collect(),
+            state_names: self.state_names.clone(),
+            shift: self.shift.clone(),
+            sampling_interval,
+            held_out: held_out
+                .iter()
+                .map(|task| HeldOutHeader {
+                    name: task.name.clone(),
+                    trajectories: task
+                        .trajectories
+                        .iter()
+                        .map(|tr| (tr.name.clone(), tr.rows()))
+                        .collect(),
+                })
+                .collect(),
+        });
+        pool.held_out = held_out;
+        debug_assert!(header_is_consistent(&pool.header));
+        Ok(pool)
+    }
+}
+
+fn header_is_consistent(header: &PoolHeader) -> bool {
+    header
+        .recorded
+        .as_ref()
+        .is_some_and(|r| r.task_names.len() == header.tasks && r.shift.len() == header.dim)
+}
+
+/// The entries of `dir`, sorted by name, hidden ones left out.
+fn sorted_entries(dir: &Path) -> Result<Vec<PathBuf>, RecordedError> {
+    let io = |source| RecordedError::Io {
+        path: dir.to_owned(),
+        source,
+    };
+    let mut entries = Vec::new();
+    for entry in std::fs::read_dir(dir).map_err(io)? {
+        let path = entry.map_err(io)?.path();
+        if !file_name(&path).starts_with('.') {
+            entries.push(path);
+        }
+    }
+    entries.sort();
+    Ok(entries)
+}
+
+fn file_name(path: &Path) -> String {
+    path.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default()
+}
+
+fn is_trajectory_file(path: &Path) -> bool {
+    path.extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
+}
+
+/// Reads one trajectory file (`.csv` or `.npy`), with the CSV header's state names if any.
+pub fn read_trajectory(path: &Path) -> Result<(Trajectory, Vec<String>), RecordedError> {
+    let is_npy = path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("npy"));
+    let (dim, states, names) = if is_npy {
+        let (dim, states) = read_npy_matrix(path)?;
+        (dim, states, Vec::new())
+    } else {
+        read_csv_matrix(path)?
+    };
+    let trajectory = Trajectory {
+        name: file_name(path),
+        dim,
+        states,
+    };
+    if trajectory.rows() < 2 {
+        return Err(RecordedError::TooShort {
+            path: path.to_owned(),
+            rows: trajectory.rows(),
+        });
+    }
+    Ok((trajectory, names))
+}
+
+/// A CSV matrix: `(columns, rows row-major, header names)`. Rows are file lines; a first line
+/// that is not all numbers is the header.
+pub fn read_csv_matrix(path: &Path) -> Result<(usize, Vec<f64>, Vec<String>), RecordedError> {
+    let mut reader = csv::ReaderBuilder::new()
+        .has_headers(false)
+        .flexible(true)
+        .trim(csv::Trim::All)
+        .comment(Some(b'#'))
+        .from_path(path)
+        .map_err(|err| csv_error(path, err))?;
+    let (mut names, mut values, mut dim) = (Vec::new(), Vec::new(), 0);
+    for record in reader.records() {
+        let record = record.map_err(|err| csv_error(path, err))?;
+        let line = record.position().map_or(0, csv::Position::line);
+        let parsed: Vec<Result<f64, _>> = record.iter().map(str::parse::<f64>).collect();
+        if dim == 0 && names.is_empty() && values.is_empty() && parsed.iter().any(Result::is_err) {
+            names = record.iter().map(str::to_string).collect();
+            dim = names.len();
+            continue;
+        }
+        if dim == 0 {
+            dim = record.len();
+        }
+        if record.len() != dim {
+            return Err(RecordedError::Ragged {
+                path: path.to_owned(),
+                line,
+                found: record.len(),
+                expected: dim,
+            });
+        }
+        for (column, (value, text)) in parsed.into_iter().zip(record.iter()).enumerate() {
+            let column_name = column_label(&names, column);
+            match value {
+                Ok(v) if v.is_finite() => values.push(v),
+                Ok(_) => {
+                    return Err(RecordedError::NonFinite {
+                        path: path.to_owned(),
+                        row: format!("line {line}"),
+                        column: column_name,
+                        value: text.to_string(),
+                    });
+                }
+                Err(_) => {
+                    return Err(RecordedError::NotANumber {
+                        path: path.to_owned(),
+                        line,
+                        column: column_name,
+                        value: text.to_string(),
+                    });
+                }
+            }
+        }
+    }
+    if dim == 0 {
+        return Err(RecordedError::TooShort {
+            path: path.to_owned(),
+            rows: 0,
+        });
+    }
+    Ok((dim, values, names))
+}
+
+fn column_label(names: &[String], column: usize) -> String {
+    match names.get(column) {
+        Some(name) => format!("{} (`{name}`)", column + 1),
+        None => (column + 1).to_string(),
+    }
+}
+
+fn csv_error(path: &Path, err: csv::Error) -> RecordedError {
+    let message = err.to_string();
+    match err.into_kind() {
+        csv::ErrorKind::Io(source) => RecordedError::Io {
+            path: path.to_owned(),
+            source,
+        },
+        _ => RecordedError::Csv {
+            path: path.to_owned(),
+            message,
+        },
+    }
+}
+
+/// A `.npy` matrix `[T, d]` of float32 or float64: `(d, rows row-major)`.
+pub fn read_npy_matrix(path: &Path) -> Result<(usize, Vec<f64>), RecordedError> {
+    let npy = |detail: String| RecordedError::Npy {
+        path: path.to_owned(),
+        detail,
+    };
+    let explain = |err: ReadNpyError| match err {
+        ReadNpyError::WrongNdim(_, found) => npy(format!(
+            "holds a {found}-dimensional array; a trajectory is a 2-dimensional [T, d] array \
+             (one row per sample; reshape a single state series with x.reshape(-1, 1))"
+        )),
+        ReadNpyError::WrongDescriptor(descr) => npy(format!(
+            "holds elements of type {descr}; lilad reads float32 or float64 (save with \
+             np.save(path, x.astype(np.float64)))"
+        )),
+        other => npy(other.to_string()),
+    };
+    let array: Array2<f64> = match ndarray_npy::read_npy::<_, Array2<f64>>(path) {
+        Ok(array) => array,
+        Err(ReadNpyError::WrongDescriptor(_)) => ndarray_npy::read_npy::<_, Array2<f32>>(path)
+            .map_err(explain)?
+            .mapv(f64::from),
+        Err(ReadNpyError::Io(source)) => {
+            return Err(RecordedError::Io {
+                path: path.to_owned(),
+                source,
+            });
+        }
+        Err(other) => return Err(explain(other)),
+    };
+    let dim = array.ncols();
+    if dim == 0 {
+        return Err(npy(
+            "has no columns: a trajectory is a [T, d] array with d >= 1".into(),
+        ));
+    }
+    // `iter` walks the logical (row-major) order whatever the file's memory order.
+    let values: Vec<f64> = array.iter().copied().collect();
+    if let Some(at) = values.iter().position(|v| !v.is_finite()) {
+        return Err(RecordedError::NonFinite {
+            path: path.to_owned(),
+            row: format!("row {} (0-based)", at / dim),
+            column: format!("{} (0-based)", at % dim),
+            value: values[at].to_string(),
+        });
+    }
+    Ok((dim, values))
+}
+
+/// Writes `[rows, columns]` row-major values as a float64 `.npy` file, atomically (a temporary
+/// file beside `path`, then a rename).
+#[track_caller]
+pub fn write_npy_matrix(path: &Path, columns: usize, values: &[f64]) -> Result<(), RecordedError> {
+    assert!(
+        columns > 0 && values.len().is_multiple_of(columns),
+        "values fill whole rows"
+    );
+    let array = Array2::from_shape_vec((values.len() / columns, columns), values.to_vec())
+        .expect("the shape fits the values");
+    let temporary = path.with_file_name(format!(
+        ".{}.partial-{}",
+        file_name(path),
+        std::process::id()
+    ));
+    let result = ndarray_npy::write_npy(&temporary, &array)
+        .map_err(|err| RecordedError::Npy {
+            path: path.to_owned(),
+            detail: err.to_string(),
+        })
+        .and_then(|()| {
+            std::fs::rename(&temporary, path).map_err(|source| RecordedError::Io {
+                path: path.to_owned(),
+                source,
+            })
+        });
+    if result.is_err() {
+        let _ = std::fs::remove_file(&temporary);
+    }
+    result
+}

@@ -1,0 +1,214 @@
+//! `cargo xtask pool` and `cargo xtask beta`: a pool from a user's recorded trajectories, and
+//! the decrease rate `beta` its data allow.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use lilad_dataset::{BetaSuggestion, TaskPool, TrajectorySet, suggest_beta};
+
+use crate::util::parse_vector;
+
+/// Arguments of `cargo xtask pool`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Directory of recorded trajectories: DIR/<task>/<trajectory>.csv or .npy, one directory
+    /// per task (operating condition), one file per trajectory, one row per sample.
+    #[arg(long)]
+    from: PathBuf,
+    /// Output pool file; written atomically.
+    #[arg(long)]
+    out: PathBuf,
+    /// The equilibrium x*, comma separated, subtracted from every state so that the origin is
+    /// the equilibrium (the method requires it).
+    #[arg(long, allow_hyphen_values = true)]
+    shift: Option<String>,
+    /// Tasks held out (kept whole) for `cargo xtask evaluate`.
+    #[arg(long, default_value_t = 0)]
+    holdout: usize,
+    /// Seed of the hold-out choice and of the pairs' shuffle.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Pairs per training task (default: as many as the task with the fewest has).
+    #[arg(long)]
+    pairs_per_task: Option<usize>,
+    /// Sampling interval of the rows, recorded in the pool (informational).
+    #[arg(long)]
+    dt: Option<f64>,
+    /// Name of the system in the pool and its models (default: the directory's name).
+    #[arg(long)]
+    name: Option<String>,
+    /// Build the pool even when the trajectories do not settle near the origin.
+    #[arg(long)]
+    allow_offset: bool,
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let mut set = TrajectorySet::read_dir(&args.from)?;
+    let name = match &args.name {
+        Some(name) => name.clone(),
+        None => directory_name(&args.from),
+    };
+    if let Some(text) = &args.shift {
+        let shift = parse_vector("--shift", text)?;
+        anyhow::ensure!(
+            shift.len() == set.dim,
+            "--shift has {} values, the states in {} have {}",
+            shift.len(),
+            args.from.display(),
+            set.dim
+        );
+        set.shift(&shift);
+    }
+    if let Some(dt) = args.dt {
+        anyhow::ensure!(
+            dt.is_finite() && dt > 0.0,
+            "--dt must be a positive number of time units, got {dt}"
+        );
+    }
+    eprintln!(
+        "read {}: {} tasks, {} trajectories, {} rows, {} pairs, d = {}{}{}",
+        args.from.display(),
+        set.tasks.len(),
+        set.trajectories(),
+        set.rows(),
+        set.pairs(),
+        set.dim,
+        if set.state_names.is_empty() {
+            String::new()
+        } else {
+            format!(" ({})", set.state_names.join(", "))
+        },
+        args.dt
+            .map_or(String::new(), |dt| format!(", sampled every {dt}"))
+    );
+    let check = set.equilibrium_check();
+    if !check.settles_near_origin() {
+        let settle = check
+            .final_mean
+            .iter()
+            .zip(&set.shift)
+            .map(|(m, s)| format!("{:.4}", m + s))
+            .collect::<Vec<_>>()
+            .join(",");
+        let message = format!(
+            "{}: the trajectories do not settle near the origin: their last rows average {:.3} \
+             from it, against a typical |x| of {:.3}. The method needs the equilibrium at the \
+             origin (f(0) = 0): pass it with --shift (the last rows' mean, in the files' \
+             coordinates, is --shift {settle}), or --allow-offset to build the pool anyway",
+            args.from.display(),
+            check.final_mean_norm,
+            check.rms_norm
+        );
+        if args.allow_offset {
+            eprintln!("warning: {message}");
+        } else {
+            anyhow::bail!(message);
+        }
+    }
+    let pool = set.to_pool(&name, args.holdout, args.seed, args.pairs_per_task, args.dt)?;
+    if let Some(dir) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    pool.save(&args.out)?;
+    let held_out: Vec<&str> = pool.held_out().iter().map(|t| t.name.as_str()).collect();
+    eprintln!(
+        "wrote {}: `{name}`, {} training tasks x {} pairs (of {} pairs read){}",
+        args.out.display(),
+        pool.tasks(),
+        pool.pairs_per_task(),
+        set.pairs(),
+        if held_out.is_empty() {
+            String::new()
+        } else {
+            format!(
+                "; held out for evaluation: {} ({} trajectories)",
+                held_out.join(", "),
+                pool.held_out()
+                    .iter()
+                    .map(|t| t.trajectories.len())
+                    .sum::<usize>()
+            )
+        }
+    );
+    Ok(())
+}
+
+/// The last component of `path` (`.` and `..` resolved), the pool's default name.
+fn directory_name(path: &Path) -> String {
+    let resolved = path.canonicalize().unwrap_or_else(|_| path.to_owned());
+    resolved
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .filter(|n| !n.is_empty())
+        .unwrap_or_else(|| "recorded".into())
+}
+
+/// Arguments of `cargo xtask beta`.
+#[derive(clap::Args)]
+pub struct BetaArgs {
+    /// A pool file (from `cargo xtask pool` or `cargo xtask generate`).
+    #[arg(long)]
+    pool: PathBuf,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run_beta(args: BetaArgs) -> Result<()> {
+    let pool = TaskPool::load(&args.pool)?;
+    let suggestion = suggest_beta(&pool);
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&suggestion)?);
+    } else {
+        print!("{}", beta_table(&suggestion));
+    }
+    match suggestion.beta {
+        Some(beta) => {
+            eprintln!("suggested beta = {beta}: {}", suggestion.reason);
+            Ok(())
+        }
+        None => anyhow::bail!(
+            "{}: no beta suggested: {}",
+            args.pool.display(),
+            suggestion.reason
+        ),
+    }
+}
+
+/// The suggestion for a pool `train` was given without `--beta`, with the sentence it records.
+pub fn suggested_beta(pool: &TaskPool, path: &Path) -> Result<(f64, String)> {
+    let suggestion = suggest_beta(pool);
+    match suggestion.beta {
+        Some(beta) => Ok((
+            beta,
+            format!(
+                "suggested by `cargo xtask beta --pool {}`: {}",
+                path.display(),
+                suggestion.reason
+            ),
+        )),
+        None => anyhow::bail!(
+            "{}: no beta can be suggested for LILAD ({}); pass --beta if you know one",
+            path.display(),
+            suggestion.reason
+        ),
+    }
+}
+
+/// The per-task figures as a Markdown table.
+fn beta_table(suggestion: &BetaSuggestion) -> String {
+    let mut out = String::from(
+        "| task | pairs fitted | fit radius | rho(A)^2 | shrinking share |\n|---|---|---|---|---|\n",
+    );
+    for task in &suggestion.tasks {
+        out.push_str(&format!(
+            "| {} | {} | {:.3} | {:.4} | {:.1}% |\n",
+            task.task,
+            task.pairs_fitted,
+            task.fit_radius,
+            task.rho_squared,
+            100.0 * task.shrinking_share
+        ));
+    }
+    out
+}

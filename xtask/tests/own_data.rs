@@ -1,0 +1,325 @@
+//! A user's own system end to end on a tiny recorded set: `pool`, `beta`, `train --pool`
+//! (ICL and LILAD, smoke profile), `evaluate` and `predict` with `.npy` files, and the errors
+//! a user's data can trigger.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn xtask(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_xtask"))
+        .args(args)
+        .output()
+        .expect("xtask runs")
+}
+
+fn stderr(out: &Output) -> String {
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+fn ok(out: Output) -> Output {
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(!stderr(&out).contains("panicked"), "{}", stderr(&out));
+    out
+}
+
+fn fails_with(out: Output, parts: &[&str]) {
+    let message = stderr(&out);
+    assert!(!out.status.success(), "succeeded: {message}");
+    assert!(!message.contains("panicked"), "{message}");
+    for part in parts {
+        assert!(message.contains(part), "`{part}` not in: {message}");
+    }
+}
+
+/// A damped linear oscillator per task (rotation by `theta` shrunk by `r`), recorded with the
+/// equilibrium at `offset`: `tasks` directories of 3 CSV trajectories of 30 rows.
+fn record(dir: &Path, tasks: usize, offset: [f64; 2]) {
+    for task in 0..tasks {
+        let (r, theta) = (0.85 + 0.02 * task as f64, 0.2 + 0.05 * task as f64);
+        let (s, c) = theta.sin_cos();
+        let task_dir = dir.join(format!("condition-{task}"));
+        std::fs::create_dir_all(&task_dir).unwrap();
+        for run in 0..3 {
+            let angle = 1.3 * (run + 2 * task) as f64;
+            let mut x = [1.5 * angle.cos(), 1.5 * angle.sin()];
+            let mut text = String::from("position,velocity\n");
+            for _ in 0..30 {
+                text.push_str(&format!("{},{}\n", x[0] + offset[0], x[1] + offset[1]));
+                x = [r * (c * x[0] - s * x[1]), r * (s * x[0] + c * x[1])];
+            }
+            std::fs::write(task_dir.join(format!("run-{run}.csv")), text).unwrap();
+        }
+    }
+}
+
+#[test]
+fn recorded_trajectories_go_from_pool_to_certified_prediction() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("oscillators");
+    record(&data, 6, [2.0, 0.0]);
+    let pool = dir.path().join("own.pool");
+    let (data_s, pool_s) = (data.to_str().unwrap(), pool.to_str().unwrap());
+
+    // The data settle at (2, 0): without --shift the pool is refused, with the fix named.
+    fails_with(
+        xtask(&["pool", "--from", data_s, "--out", pool_s, "--holdout", "1"]),
+        &["do not settle near the origin", "is --shift 1.9"],
+    );
+    assert!(!pool.exists());
+    let out = ok(xtask(&[
+        "pool",
+        "--from",
+        data_s,
+        "--out",
+        pool_s,
+        "--holdout",
+        "1",
+        "--shift",
+        "2,0",
+        "--dt",
+        "0.1",
+    ]));
+    let said = stderr(&out);
+    assert!(
+        said.contains("6 tasks, 18 trajectories, 540 rows, 522 pairs, d = 2 (position, velocity), sampled every 0.1"),
+        "{said}"
+    );
+    assert!(said.contains("5 training tasks x 87 pairs"), "{said}");
+
+    // beta: the tasks are linear with rho^2 = r^2, the slowest r = 0.95 (task 5) unless it
+    // is the held-out one; the suggestion lies between the slowest rho^2 and 1.
+    let out = ok(xtask(&["beta", "--pool", pool_s, "--json"]));
+    let beta: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let tasks = beta["tasks"].as_array().unwrap();
+    assert_eq!(tasks.len(), 5);
+    let slowest = tasks
+        .iter()
+        .map(|t| t["rho_squared"].as_f64().unwrap())
+        .fold(0.0, f64::max);
+    let suggested = beta["beta"].as_f64().unwrap();
+    assert!(slowest > 0.72 && slowest < 0.91, "{slowest}");
+    assert!(suggested > slowest && suggested < 1.0, "{suggested}");
+    for task in tasks {
+        // A rotation shrinks every state.
+        assert_eq!(task["shrinking_share"].as_f64().unwrap(), 1.0);
+    }
+
+    // ICL and LILAD, the smoke profile, on the pool; LILAD takes beta from the suggestion.
+    let mut models = Vec::new();
+    for method in ["icl", "lilad"] {
+        let run = dir.path().join(format!("own-{method}"));
+        let out = ok(xtask(&[
+            "train",
+            "--pool",
+            pool_s,
+            "--method",
+            method,
+            "--profile",
+            "smoke",
+            "--out",
+            run.to_str().unwrap(),
+            "--quiet",
+        ]));
+        let trained: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(run.join("model").join("trained.json")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(trained["system"], "oscillators");
+        assert_eq!(
+            trained["beta"].as_f64().unwrap(),
+            suggested,
+            "{}",
+            stderr(&out)
+        );
+        assert!(
+            trained["beta_source"]
+                .as_str()
+                .unwrap()
+                .contains("cargo xtask beta"),
+            "{trained}"
+        );
+        models.push(run);
+    }
+
+    // Evaluate both (the run directory is accepted for the model directory) and stable-linear.
+    let results = dir.path().join("evaluation");
+    let out = ok(xtask(&[
+        "evaluate",
+        "--pool",
+        pool_s,
+        "--model",
+        models[0].to_str().unwrap(),
+        "--model",
+        models[1].join("model").to_str().unwrap(),
+        "--stable-linear",
+        "--out",
+        results.to_str().unwrap(),
+    ]));
+    let table = String::from_utf8(out.stdout).unwrap();
+    assert!(
+        table.contains("| icl | 3 |") && table.contains("| lilad | 3 |"),
+        "{table}"
+    );
+    assert!(table.contains("| stable-linear | 3 |"), "{table}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(results.join("evaluation.json")).unwrap())
+            .unwrap();
+    assert_eq!(report["held_out_tasks"], 1);
+    // The smoke models take 16 context pairs; each trajectory then has 13 steps to predict.
+    let rows = report["trajectories"].as_array().unwrap();
+    assert_eq!(rows.len(), 9);
+    for row in rows {
+        assert_eq!(row["context_pairs"], 16);
+        assert_eq!(row["steps"], 13);
+        let mae = row["open_loop_mae"].as_f64().unwrap();
+        assert!(mae.is_finite() && mae >= 0.0, "{row}");
+        if row["method"] == "lilad" {
+            assert_eq!(row["certified"], true, "{row}");
+        } else {
+            assert!(row["certified"].is_null(), "{row}");
+        }
+    }
+    // Stable-linear fits the linear task exactly: its one-step error is rounding.
+    let linear = &report["methods"][2];
+    assert_eq!(linear["method"], "stable-linear");
+    assert!(
+        linear["one_step_mae"]["mean"].as_f64().unwrap() < 1e-4,
+        "{linear}"
+    );
+    let csv = std::fs::read_to_string(results.join("evaluation.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 10, "{csv}");
+    assert!(std::fs::read_to_string(results.join("evaluation.md")).unwrap() == table);
+
+    // predict from a .npy context into a .npy, with the largest-root gamma search.
+    let held_out = TaskPoolHeldOut::of(&pool);
+    let context = dir.path().join("context.npy");
+    lilad_dataset::recorded::write_npy_matrix(&context, 4, &held_out.pairs).unwrap();
+    let prediction = dir.path().join("prediction.npy");
+    ok(xtask(&[
+        "predict",
+        "--model",
+        models[1].join("model").to_str().unwrap(),
+        "--context",
+        context.to_str().unwrap(),
+        "--x0",
+        &held_out.x0,
+        "--steps",
+        "12",
+        "--gamma-mode",
+        "largest-root:8",
+        "--out",
+        prediction.to_str().unwrap(),
+    ]));
+    // NaN marks the last state's gamma: read the array as it is, without the finiteness check
+    // of trajectory files.
+    let array: ndarray::Array2<f64> = ndarray_npy::read_npy(&prediction).unwrap();
+    assert_eq!(array.dim(), (13, 4));
+    let values: Vec<f64> = array.iter().copied().collect();
+    // Each row: the state, gamma in [0, 1] (none after the last state), V decreasing by beta.
+    for k in 0..12 {
+        let gamma = values[k * 4 + 2];
+        assert!((0.0..=1.0).contains(&gamma), "gamma {gamma} at step {k}");
+        let (v, next) = (values[k * 4 + 3], values[(k + 1) * 4 + 3]);
+        assert!(next <= suggested * v + 1e-9, "V {v} -> {next} at step {k}");
+    }
+    assert!(values[12 * 4 + 2].is_nan());
+    fails_with(
+        xtask(&[
+            "predict",
+            "--model",
+            models[1].join("model").to_str().unwrap(),
+            "--context",
+            context.to_str().unwrap(),
+            "--x0",
+            &held_out.x0,
+            "--steps",
+            "3",
+            "--gamma-mode",
+            "largest-root:1",
+        ]),
+        &["largest-root:1", "K >= 2"],
+    );
+}
+
+/// The first held-out trajectory of a pool as a `.npy` context (`[n, 4]` pairs) and its
+/// first state.
+struct TaskPoolHeldOut {
+    pairs: Vec<f64>,
+    x0: String,
+}
+
+impl TaskPoolHeldOut {
+    fn of(pool: &Path) -> Self {
+        let pool = lilad_dataset::TaskPool::load(pool).unwrap();
+        let trajectory = &pool.held_out()[0].trajectories[0];
+        let mut pairs = Vec::new();
+        for t in 0..10 {
+            pairs.extend_from_slice(trajectory.state(t));
+            pairs.extend_from_slice(trajectory.state(t + 1));
+        }
+        let x0 = trajectory.state(10);
+        Self {
+            pairs,
+            x0: format!("{},{}", x0[0], x0[1]),
+        }
+    }
+}
+
+#[test]
+fn bad_recorded_data_and_misuse_get_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    record(&data, 3, [0.0, 0.0]);
+    let pool = dir.path().join("p.pool");
+    let (data_s, pool_s) = (data.to_str().unwrap(), pool.to_str().unwrap());
+
+    // A NaN in one file: the file, line and column are named, and no pool is written.
+    let bad = data.join("condition-1").join("run-2.csv");
+    let text = std::fs::read_to_string(&bad).unwrap();
+    std::fs::write(&bad, text.replacen("\n", "\nNaN,0\n", 1)).unwrap();
+    fails_with(
+        xtask(&["pool", "--from", data_s, "--out", pool_s]),
+        &["run-2.csv", "line 2", "column 1 (`position`)", "NaN"],
+    );
+    assert!(!pool.exists());
+    std::fs::write(&bad, &text).unwrap();
+
+    // Too many held out, a shift of the wrong size, an empty directory.
+    fails_with(
+        xtask(&["pool", "--from", data_s, "--out", pool_s, "--holdout", "2"]),
+        &["lower --holdout to at most 1"],
+    );
+    fails_with(
+        xtask(&[
+            "pool", "--from", data_s, "--out", pool_s, "--shift", "1,2,3",
+        ]),
+        &["--shift has 3 values", "have 2"],
+    );
+    let empty = dir.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    fails_with(
+        xtask(&["pool", "--from", empty.to_str().unwrap(), "--out", pool_s]),
+        &["no task directories"],
+    );
+
+    // A pool without held-out tasks cannot be evaluated on.
+    ok(xtask(&["pool", "--from", data_s, "--out", pool_s]));
+    fails_with(
+        xtask(&["evaluate", "--pool", pool_s, "--stable-linear"]),
+        &["no held-out task", "--holdout K"],
+    );
+    // Not a model directory.
+    ok(xtask(&[
+        "pool",
+        "--from",
+        data_s,
+        "--out",
+        pool_s,
+        "--holdout",
+        "1",
+    ]));
+    fails_with(
+        xtask(&["evaluate", "--pool", pool_s, "--model", data_s]),
+        &["not a trained model"],
+    );
+}
