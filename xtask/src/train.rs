@@ -558,10 +558,28 @@ fn baseline_name(args: &Args) -> &'static str {
     }
 }
 
+/// The profile's MAML or CVaR configuration for the in-context runs' split. MAML's support
+/// and query sets shrink to fit a pool with fewer pairs per task than they take (a recorded
+/// pool of short trajectories); the built-in pools are far larger.
 fn baseline_config(args: &Args, in_context: &TrainConfig) -> crate::baselines::BaselineConfig {
     let train_tasks = in_context.pool_tasks - in_context.validation_tasks;
-    crate::baselines::BaselineConfig::of(baseline_name(args), args.profile, None, train_tasks)
-        .expect("maml and cvar are trained baselines")
+    let mut config =
+        crate::baselines::BaselineConfig::of(baseline_name(args), args.profile, None, train_tasks)
+            .expect("maml and cvar are trained baselines");
+    let pairs = in_context.pairs_per_task;
+    if let crate::baselines::BaselineConfig::Maml(maml) = &mut config
+        && maml.support_pairs + maml.query_pairs > pairs
+    {
+        let support = maml.support_pairs.min((pairs / 3).max(1));
+        let query = maml.query_pairs.min(pairs - support);
+        eprintln!(
+            "note: MAML's {} support and {} query pairs exceed the pool's {pairs} pairs per \
+             task; using {support} and {query}",
+            maml.support_pairs, maml.query_pairs
+        );
+        (maml.support_pairs, maml.query_pairs) = (support, query);
+    }
+    config
 }
 
 /// `train --method maml|cvar`: the pool and split of the profile's in-context runs, the

@@ -2,19 +2,12 @@
 //! (ICL and LILAD, smoke profile), `evaluate` and `predict` with `.npy` files, and the errors
 //! a user's data can trigger.
 
+mod common;
+
 use std::path::Path;
-use std::process::{Command, Output};
+use std::process::Output;
 
-fn xtask(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_xtask"))
-        .args(args)
-        .output()
-        .expect("xtask runs")
-}
-
-fn stderr(out: &Output) -> String {
-    String::from_utf8_lossy(&out.stderr).into_owned()
-}
+use common::{stderr, xtask};
 
 fn ok(out: Output) -> Output {
     assert!(out.status.success(), "{}", stderr(&out));
@@ -140,6 +133,23 @@ fn recorded_trajectories_go_from_pool_to_certified_prediction() {
         );
         models.push(run);
     }
+    // MAML and CVaR on the same pool (MAML's support and query sets shrink to its 87 pairs).
+    for method in ["maml", "cvar"] {
+        let run = dir.path().join(format!("own-{method}"));
+        ok(xtask(&[
+            "train",
+            "--pool",
+            pool_s,
+            "--method",
+            method,
+            "--profile",
+            "smoke",
+            "--out",
+            run.to_str().unwrap(),
+            "--quiet",
+        ]));
+        models.push(run);
+    }
 
     // Evaluate both (the run directory is accepted for the model directory) and stable-linear.
     let results = dir.path().join("evaluation");
@@ -151,6 +161,10 @@ fn recorded_trajectories_go_from_pool_to_certified_prediction() {
         models[0].to_str().unwrap(),
         "--model",
         models[1].join("model").to_str().unwrap(),
+        "--model",
+        models[2].to_str().unwrap(),
+        "--model",
+        models[3].to_str().unwrap(),
         "--stable-linear",
         "--out",
         results.to_str().unwrap(),
@@ -160,14 +174,16 @@ fn recorded_trajectories_go_from_pool_to_certified_prediction() {
         table.contains("| icl | 3 |") && table.contains("| lilad | 3 |"),
         "{table}"
     );
-    assert!(table.contains("| stable-linear | 3 |"), "{table}");
+    for method in ["maml", "cvar", "stable-linear"] {
+        assert!(table.contains(&format!("| {method} | 3 |")), "{table}");
+    }
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(results.join("evaluation.json")).unwrap())
             .unwrap();
     assert_eq!(report["held_out_tasks"], 1);
     // The smoke models take 16 context pairs; each trajectory then has 13 steps to predict.
     let rows = report["trajectories"].as_array().unwrap();
-    assert_eq!(rows.len(), 9);
+    assert_eq!(rows.len(), 15);
     for row in rows {
         assert_eq!(row["context_pairs"], 16);
         assert_eq!(row["steps"], 13);
@@ -180,14 +196,14 @@ fn recorded_trajectories_go_from_pool_to_certified_prediction() {
         }
     }
     // Stable-linear fits the linear task exactly: its one-step error is rounding.
-    let linear = &report["methods"][2];
+    let linear = &report["methods"][4];
     assert_eq!(linear["method"], "stable-linear");
     assert!(
         linear["one_step_mae"]["mean"].as_f64().unwrap() < 1e-4,
         "{linear}"
     );
     let csv = std::fs::read_to_string(results.join("evaluation.csv")).unwrap();
-    assert_eq!(csv.lines().count(), 10, "{csv}");
+    assert_eq!(csv.lines().count(), 16, "{csv}");
     assert!(std::fs::read_to_string(results.join("evaluation.md")).unwrap() == table);
 
     // predict from a .npy context into a .npy, with the largest-root gamma search.
@@ -195,21 +211,31 @@ fn recorded_trajectories_go_from_pool_to_certified_prediction() {
     let context = dir.path().join("context.npy");
     lilad_dataset::recorded::write_npy_matrix(&context, 4, &held_out.pairs).unwrap();
     let prediction = dir.path().join("prediction.npy");
-    ok(xtask(&[
-        "predict",
-        "--model",
-        models[1].join("model").to_str().unwrap(),
-        "--context",
-        context.to_str().unwrap(),
-        "--x0",
-        &held_out.x0,
-        "--steps",
+    let model = models[1].join("model");
+    // `predict` from the LILAD model with the .npy context, for `steps` steps with the gamma
+    // search `mode`, and further arguments `rest`.
+    let predict = |steps: &str, mode: &str, rest: &[&str]| {
+        let mut args = vec![
+            "predict",
+            "--model",
+            model.to_str().unwrap(),
+            "--context",
+            context.to_str().unwrap(),
+            "--x0",
+            &held_out.x0,
+            "--steps",
+            steps,
+            "--gamma-mode",
+            mode,
+        ];
+        args.extend_from_slice(rest);
+        xtask(&args)
+    };
+    ok(predict(
         "12",
-        "--gamma-mode",
         "largest-root:8",
-        "--out",
-        prediction.to_str().unwrap(),
-    ]));
+        &["--out", prediction.to_str().unwrap()],
+    ));
     // NaN marks the last state's gamma: read the array as it is, without the finiteness check
     // of trajectory files.
     let array: ndarray::Array2<f64> = ndarray_npy::read_npy(&prediction).unwrap();
@@ -224,19 +250,7 @@ fn recorded_trajectories_go_from_pool_to_certified_prediction() {
     }
     assert!(values[12 * 4 + 2].is_nan());
     fails_with(
-        xtask(&[
-            "predict",
-            "--model",
-            models[1].join("model").to_str().unwrap(),
-            "--context",
-            context.to_str().unwrap(),
-            "--x0",
-            &held_out.x0,
-            "--steps",
-            "3",
-            "--gamma-mode",
-            "largest-root:1",
-        ]),
+        predict("3", "largest-root:1", &[]),
         &["largest-root:1", "K >= 2"],
     );
 }

@@ -38,7 +38,9 @@
 //! ```
 //!
 //! `cargo run -p lilad-dataset --example pool_round_trip` generates a small pool, saves and
-//! loads it, draws a prompt batch and builds the test protocol.
+//! loads it, draws a prompt batch and builds the test protocol;
+//! `cargo run --release -p lilad-dataset --example duffing_trajectories -- OUT_DIR` records
+//! trajectories of a damped Duffing oscillator in the layout [`TrajectorySet::read_dir`] reads.
 
 pub mod beta;
 mod error;
