@@ -396,19 +396,10 @@ impl Machine {
     fn this(cores: usize) -> Self {
         let cpuinfo = fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
         Self {
-            cpu: cpu_model(&cpuinfo).unwrap_or_else(|| "unknown CPU".to_owned()),
+            cpu: crate::util::cpu_model(&cpuinfo).unwrap_or_else(|| "unknown CPU".to_owned()),
             cores,
         }
     }
-}
-
-/// The first `model name` of a `/proc/cpuinfo`.
-fn cpu_model(cpuinfo: &str) -> Option<String> {
-    cpuinfo
-        .lines()
-        .filter_map(|line| line.split_once(':'))
-        .find(|(key, _)| key.trim() == "model name")
-        .map(|(_, value)| value.trim().to_owned())
 }
 
 /// One size: PyTorch's step and ours at each shard count.
@@ -715,10 +706,10 @@ mod tests {
         let cpuinfo = "processor\t: 0\nvendor_id\t: GenuineIntel\nmodel name\t: Intel(R) Xeon(R) \
                        Processor\nprocessor\t: 1\nmodel name\t: other\n";
         assert_eq!(
-            cpu_model(cpuinfo).as_deref(),
+            crate::util::cpu_model(cpuinfo).as_deref(),
             Some("Intel(R) Xeon(R) Processor")
         );
-        assert_eq!(cpu_model("flags: avx"), None);
+        assert_eq!(crate::util::cpu_model("flags: avx"), None);
         assert_eq!(median(vec![3.0, 1.0, 2.0]), 2.0);
         assert_eq!(median(vec![4.0, 1.0, 2.0, 3.0]), 2.5);
     }

@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use lilad_baselines::{CvarModel, MamlModel};
 use lilad_certify::{CertifyConfig, GammaMode, InContextMethod};
-use lilad_dataset::evaluation::rollout_errors;
+use lilad_dataset::evaluation::{diverged, rollout_errors};
 use lilad_dataset::{ContextPairs, DynamicsMethod, Summary, TaskPool, Trajectory};
 use lilad_tensor::BackendKind;
 use lilad_trainer::TrainedModel;
@@ -285,13 +285,11 @@ pub fn score_method(
                 );
                 continue;
             }
-            let score = score_trajectory(method, trajectory, context_pairs).with_context(|| {
-                format!("{} on {}/{}", method.name(), task.name, trajectory.name)
-            })?;
-            scores.push(TrajectoryScore {
-                task: task.name.clone(),
-                ..score
-            });
+            let score = score_trajectory(method, &task.name, trajectory, context_pairs)
+                .with_context(|| {
+                    format!("{} on {}/{}", method.name(), task.name, trajectory.name)
+                })?;
+            scores.push(score);
         }
     }
     anyhow::ensure!(
@@ -305,6 +303,7 @@ pub fn score_method(
 /// open-loop rollout from the first of them.
 fn score_trajectory(
     method: &dyn DynamicsMethod,
+    task: &str,
     trajectory: &Trajectory,
     context_pairs: usize,
 ) -> Result<TrajectoryScore> {
@@ -347,14 +346,10 @@ fn score_trajectory(
         truth.len()
     );
     let (open_loop_mae, open_loop_rmse) = rollout_errors(&open_loop.states, truth, d);
-    let norm = |x: &[f64]| x.iter().map(|v| v * v).sum::<f64>().sqrt();
-    let last = &open_loop.states[open_loop.states.len() - d..];
-    let diverged =
-        open_loop.states.iter().any(|v| !v.is_finite()) || norm(last) > norm(&truth[..d]);
     let details = open_loop.details.as_ref();
     Ok(TrajectoryScore {
         method: method.name().to_string(),
-        task: String::new(),
+        task: task.to_string(),
         trajectory: trajectory.name.clone(),
         context_pairs: n,
         steps,
@@ -362,7 +357,7 @@ fn score_trajectory(
         one_step_rmse,
         open_loop_mae,
         open_loop_rmse,
-        diverged,
+        diverged: diverged(&open_loop.states, d),
         certified: details.and_then(|d| d["certified"].as_bool()),
         attenuated_steps: details
             .and_then(|d| d["attenuated_steps"].as_u64())

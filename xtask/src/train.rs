@@ -257,7 +257,6 @@ fn fit_to_pool(mut config: TrainConfig, pool: &TaskPool) -> Result<TrainConfig> 
         );
         config.model.context = context;
     }
-    config.batch_shards = config.batch_shards.min(config.batch_tasks);
     config.validate()?;
     Ok(config)
 }

@@ -128,3 +128,12 @@ pub fn parse_gamma_mode(text: &str) -> Result<lilad_certify::GammaMode, String> 
         _ => Err(format!("`{text}`: {usage}")),
     }
 }
+
+/// The first `model name` of a `/proc/cpuinfo`.
+pub fn cpu_model(cpuinfo: &str) -> Option<String> {
+    cpuinfo
+        .lines()
+        .filter_map(|line| line.split_once(':'))
+        .find(|(key, _)| key.trim() == "model name")
+        .map(|(_, value)| value.trim().to_owned())
+}

@@ -97,9 +97,8 @@ fn recorded_trajectories_go_from_pool_to_certified_prediction() {
         assert_eq!(task["shrinking_share"].as_f64().unwrap(), 1.0);
     }
 
-    // ICL and LILAD, the smoke profile, on the pool; LILAD takes beta from the suggestion.
-    let mut models = Vec::new();
-    for method in ["icl", "lilad"] {
+    // `train` of `method` on the pool, smoke profile, into `own-<method>`.
+    let train = |method: &str| {
         let run = dir.path().join(format!("own-{method}"));
         let out = ok(xtask(&[
             "train",
@@ -113,6 +112,12 @@ fn recorded_trajectories_go_from_pool_to_certified_prediction() {
             run.to_str().unwrap(),
             "--quiet",
         ]));
+        (run, out)
+    };
+    // ICL and LILAD on the pool; LILAD takes beta from the suggestion.
+    let mut models = Vec::new();
+    for method in ["icl", "lilad"] {
+        let (run, out) = train(method);
         let trained: serde_json::Value = serde_json::from_str(
             &std::fs::read_to_string(run.join("model").join("trained.json")).unwrap(),
         )
@@ -135,20 +140,7 @@ fn recorded_trajectories_go_from_pool_to_certified_prediction() {
     }
     // MAML and CVaR on the same pool (MAML's support and query sets shrink to its 87 pairs).
     for method in ["maml", "cvar"] {
-        let run = dir.path().join(format!("own-{method}"));
-        ok(xtask(&[
-            "train",
-            "--pool",
-            pool_s,
-            "--method",
-            method,
-            "--profile",
-            "smoke",
-            "--out",
-            run.to_str().unwrap(),
-            "--quiet",
-        ]));
-        models.push(run);
+        models.push(train(method).0);
     }
 
     // Evaluate both (the run directory is accepted for the model directory) and stable-linear.

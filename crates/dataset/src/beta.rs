@@ -106,14 +106,17 @@ pub fn suggest_beta(pool: &TaskPool) -> BetaSuggestion {
 /// The figures of one task's pairs `[n, d]`.
 fn task_beta(task: String, states: &[f32], next_states: &[f32], d: usize) -> TaskBeta {
     let n = states.len() / d;
-    let norm = |v: &[f32]| v.iter().map(|&a| f64::from(a).powi(2)).sum::<f64>().sqrt();
-    let shrinking = (0..n)
-        .filter(|&j| norm(&next_states[j * d..(j + 1) * d]) < norm(&states[j * d..(j + 1) * d]))
-        .count();
+    // Each pair's |x| and |x'| once: the sort below compares them O(n log n) times.
+    let norms = |values: &[f32]| -> Vec<f64> {
+        values
+            .chunks(d)
+            .map(|v| v.iter().map(|&a| f64::from(a).powi(2)).sum::<f64>().sqrt())
+            .collect()
+    };
+    let (state_norms, next_norms) = (norms(states), norms(next_states));
+    let shrinking = (0..n).filter(|&j| next_norms[j] < state_norms[j]).count();
     let mut order: Vec<usize> = (0..n).collect();
-    order.sort_by(|&a, &b| {
-        norm(&states[a * d..(a + 1) * d]).total_cmp(&norm(&states[b * d..(b + 1) * d]))
-    });
+    order.sort_by(|&a, &b| state_norms[a].total_cmp(&state_norms[b]));
     // A quarter of the pairs, but enough to determine A well (several pairs per unknown row).
     let fitted = ((n as f64 * NEAR_ORIGIN_SHARE).ceil() as usize)
         .max(4 * d + 4)
@@ -135,9 +138,7 @@ fn task_beta(task: String, states: &[f32], next_states: &[f32], d: usize) -> Tas
     TaskBeta {
         task,
         pairs_fitted: fitted,
-        fit_radius: order[..fitted]
-            .last()
-            .map_or(0.0, |&j| norm(&states[j * d..(j + 1) * d])),
+        fit_radius: order[..fitted].last().map_or(0.0, |&j| state_norms[j]),
         rho_squared: rho * rho,
         shrinking_share: shrinking as f64 / n.max(1) as f64,
     }

@@ -210,6 +210,18 @@ pub(crate) fn euclidean_norm(x: &[f64]) -> f64 {
     x.iter().map(|v| v * v).sum::<f64>().sqrt()
 }
 
+/// Whether a rollout `[T + 1, dim]` diverged: it left the floating-point range, or its last
+/// state lies farther from the origin than its first.
+#[track_caller]
+pub fn diverged(states: &[f64], dim: usize) -> bool {
+    assert!(
+        dim > 0 && states.len() >= dim,
+        "a rollout holds at least its initial state"
+    );
+    let last = &states[states.len() - dim..];
+    states.iter().any(|v| !v.is_finite()) || euclidean_norm(last) > euclidean_norm(&states[..dim])
+}
+
 /// Evaluates `method` on every task and initial state of `protocol`.
 pub fn evaluate(
     method: &dyn DynamicsMethod,
@@ -248,10 +260,7 @@ pub fn evaluate(
             }
             let (mae, rmse) =
                 rollout_errors(&rollout.states, protocol.ground_truth(task_index, s), d);
-            let last = &rollout.states[expected - d..];
-            let final_norm = euclidean_norm(last);
-            let initial_norm = euclidean_norm(protocol.initial_state(s));
-            let left_range = rollout.states.iter().any(|v| !v.is_finite());
+            let final_norm = euclidean_norm(&rollout.states[expected - d..]);
             rollouts.push(RolloutScore {
                 task: task_index,
                 initial_state: s,
@@ -259,7 +268,7 @@ pub fn evaluate(
                 rmse,
                 final_norm,
                 converged: final_norm <= converged_radius,
-                diverged: left_range || final_norm > initial_norm,
+                diverged: diverged(&rollout.states, d),
                 details: rollout.details,
             });
         }

@@ -106,6 +106,14 @@ impl PoolHeader {
         2 * self.pairs_per_task * self.dim
     }
 
+    /// Whether a recorded section names every task and shifts every coordinate (true for a
+    /// generated pool, which has none).
+    pub(crate) fn recorded_fits(&self) -> bool {
+        self.recorded
+            .as_ref()
+            .is_none_or(|r| r.task_names.len() == self.tasks && r.shift.len() == self.dim)
+    }
+
     /// `f32` values of the held-out trajectories (0 for a generated pool).
     pub(crate) fn held_out_values(&self) -> usize {
         self.recorded
@@ -295,10 +303,7 @@ pub(crate) fn read(path: &Path) -> Result<PoolData, PoolError> {
             .iter()
             .any(|p| p.len() != header.parameter_names.len())
         || header.dim == 0
-        || header
-            .recorded
-            .as_ref()
-            .is_some_and(|r| r.task_names.len() != header.tasks || r.shift.len() != header.dim)
+        || !header.recorded_fits()
     {
         return Err(corrupted("header sizes are inconsistent".into()));
     }

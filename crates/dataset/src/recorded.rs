@@ -25,7 +25,7 @@ use ndarray_npy::ReadNpyError;
 use rand::seq::SliceRandom;
 
 use crate::error::RecordedError;
-use crate::format::{HeldOutHeader, PoolHeader, RecordedHeader};
+use crate::format::{HeldOutHeader, RecordedHeader};
 use crate::pool::{RECORDED_FINGERPRINT, TaskPool};
 
 /// One recorded trajectory.
@@ -360,16 +360,9 @@ impl TrajectorySet {
                 .collect(),
         });
         pool.held_out = held_out;
-        debug_assert!(header_is_consistent(&pool.header));
+        debug_assert!(pool.header.recorded_fits());
         Ok(pool)
     }
-}
-
-fn header_is_consistent(header: &PoolHeader) -> bool {
-    header
-        .recorded
-        .as_ref()
-        .is_some_and(|r| r.task_names.len() == header.tasks && r.shift.len() == header.dim)
 }
 
 /// The entries of `dir`, sorted by name, hidden ones left out.
