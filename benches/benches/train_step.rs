@@ -12,17 +12,18 @@
 //! ```
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
-use lilad_benches::{ON_MIMALLOC, SHARDS, STEP_SIZES, TrainStepBench};
+use lilad_benches::{SHARDS, STEP_SIZES, TrainStepBench};
 use lilad_tensor::BackendKind;
 use std::time::Duration;
 
+// Training and bisection allocate and free megabyte-sized tensors at every operation. glibc
+// hands such blocks back to the kernel and the next operation faults them in again, zeroed
+// page by page; mimalloc keeps freed pages for reuse (docs/performance.md).
+#[cfg(feature = "mimalloc")]
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn train_step(c: &mut Criterion) {
-    if cfg!(feature = "mimalloc") && !ON_MIMALLOC {
-        eprintln!(
-            "warning: built with `no-global-allocator` (features unified with xtask's): \
-             measuring on the system allocator; run `cargo bench -p lilad-benches`"
-        );
-    }
     let mut group = c.benchmark_group("train_step");
     group
         .sample_size(10)

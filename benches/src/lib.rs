@@ -1,32 +1,16 @@
 //! Shared helpers of the criterion benchmarks in `benches/`, and the training step of `G` that
 //! both the `train_step` benchmark and `cargo xtask compare-pytorch` time ([`TrainStepBench`]).
 //!
-//! With the default `mimalloc` feature every benchmark runs on mimalloc, the allocator of the
-//! `xtask` binary, so the numbers are those a user's training and certification runs see;
-//! `--no-default-features` measures with the system allocator. A binary that links this
-//! library and declares its own allocator (`xtask`) turns the library's off with the
-//! `no-global-allocator` feature.
+//! With the default `mimalloc` feature every benchmark binary declares mimalloc, the allocator
+//! of the `xtask` binary, as its `#[global_allocator]`, so the numbers are those a user's
+//! training and certification runs see; `--no-default-features` measures with the system
+//! allocator. The library itself declares none: a binary that links it (`xtask`) keeps its own.
 
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use lilad_icl_transformer::{InContextTransformer, InContextTransformerConfig, ModelError};
 use lilad_tensor::{BackendKind, Device, Tensor, tensor_from_f32, tensor_to_vec};
 use lilad_trainer::shard::{BatchShard, batch_shards, sum_gradients};
-
-// Training and bisection allocate and free megabyte-sized tensors at every operation. glibc
-// hands such blocks back to the kernel and the next operation faults them in again, zeroed
-// page by page; mimalloc keeps freed pages for reuse (docs/performance.md).
-#[cfg(all(feature = "mimalloc", not(feature = "no-global-allocator")))]
-#[global_allocator]
-static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
-
-/// Whether this build runs on mimalloc: `mimalloc` on and `no-global-allocator` off. Cargo
-/// unifies features, so a build that also selects `xtask` (`cargo bench` without
-/// `-p lilad-benches`) measures with the system allocator.
-pub const ON_MIMALLOC: bool = cfg!(all(
-    feature = "mimalloc",
-    not(feature = "no-global-allocator")
-));
 
 /// Deterministic inputs in `[-1, 1)`: the same buffer for the same `(seed, len)` on every run
 /// and machine, so benchmark inputs do not depend on a random number generator.

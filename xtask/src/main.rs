@@ -10,6 +10,7 @@
 //! - `cargo xtask predict`: a trained model adapted to a user's pairs, rolled out.
 //! - `cargo xtask evaluate`: trained models on a recorded pool's held-out trajectories.
 //! - `cargo xtask reproduce-table1`: the paper's Table 1 and figures, end to end.
+//! - `cargo xtask compare-pytorch`: the training step of `G` timed beside PyTorch's.
 //!
 //! Progress goes to stderr (module `report`): bars on a terminal, plain lines in a log file.
 

@@ -220,15 +220,20 @@ impl TrainConfig {
         let base = TrainConfig {
             method,
             seed: 7,
-            steps: 4000,
+            // G trains in 10 of every 15 LILAD steps: 6000 give LILAD's G the 4000 steps ICL's
+            // G gets, and V 2000 of its own (docs/REPRODUCTION.md, "What moved LILAD").
+            steps: match method {
+                Method::Icl => 4000,
+                Method::Lilad => 6000,
+            },
             batch_tasks: 16,
             // The reference machine's two cores (docs/performance.md).
             batch_shards: 2,
             data_loss: DataLoss::Norm,
             lambda: 1.0,
             switch_every: 10,
-            // G 10 steps, V 5: G gets two thirds of the steps (ICL gets all of them), which
-            // closed most of LILAD's accuracy gap to ICL (docs/REPRODUCTION.md).
+            // G 10 steps, V 5: G gets two thirds of the steps, which closed most of LILAD's
+            // accuracy gap to ICL (docs/REPRODUCTION.md).
             lyapunov_switch_every: Some(5),
             dynamics: Schedule {
                 learning_rate: 1e-3,

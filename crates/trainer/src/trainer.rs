@@ -8,6 +8,10 @@
 //! - `V` phase: `loss = violation(V, G.detach())`. `G`'s output is detached, so no gradient
 //!   reaches `G`, and only `V`'s optimiser steps.
 //!
+//! In each phase the frozen model runs with its parameters untracked (`no_grad` on the shard's
+//! fork), so autodiff builds no graph for what does not depend on the trained model and the
+//! backward pass computes no gradient that the step would throw away.
+//!
 //! `V` at the states, at `G`'s predictions and at the origin comes from one encoded context per
 //! step ([`LyapunovModel::training_values`]).
 //!
@@ -439,8 +443,16 @@ impl StepModels<'_> {
         y: &Tensor<3>,
         shard: &BatchShard,
     ) -> Result<ShardPass, TrainError> {
+        // The frozen partner's parameters are not tracked: autodiff then records none of its
+        // own operations (in G's phase V's encoding of the prompt and its values at the states
+        // and the origin are constants) and the backward pass computes no gradient for them.
+        // The gradient still flows through V's queries at G's predictions into G.
         let dynamics = self.dynamics.clone().fork(self.device);
         let lyapunov = self.lyapunov.map(|v| v.clone().fork(self.device));
+        let (dynamics, lyapunov) = match self.phase {
+            Phase::Dynamics => (dynamics, lyapunov.map(Module::no_grad)),
+            Phase::Lyapunov => (dynamics.no_grad(), lyapunov),
+        };
         let (x, y) = (shard.of(x), shard.of(y));
         let mut predictions = dynamics.forward(x.clone(), y.clone())?;
         if self.phase == Phase::Lyapunov {

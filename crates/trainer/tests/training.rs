@@ -4,12 +4,13 @@
 use std::path::Path;
 
 use burn::module::{Module, ModuleVisitor, Param};
-use lilad_dataset::{PoolConfig, TaskPool};
+use burn::optim::GradientsParams;
+use lilad_dataset::{PoolConfig, PrefixLength, PromptSampler, StateScale, TaskPool};
 use lilad_systems::SystemSpec;
-use lilad_tensor::{BackendKind, Tensor, tensor_to_vec};
+use lilad_tensor::{BackendKind, Tensor, tensor_from_f32, tensor_to_vec};
 use lilad_trainer::{
     Event, LyapunovLossConfig, Method, Phase, Profile, RunOptions, TrainConfig, TrainError,
-    Trainer, ViolationForm, read_metrics, run,
+    Trainer, ViolationForm, data_loss, read_metrics, run, violation_loss,
 };
 
 /// Every float parameter of a module, in visiting order.
@@ -161,6 +162,34 @@ fn norm<'a>(values: impl Iterator<Item = &'a f32>) -> f64 {
     values.map(|&x| (x as f64).powi(2)).sum::<f64>().sqrt()
 }
 
+/// Asserts that every parameter's gradient in `a` lies within `relative` of its own norm in
+/// `b`, plus `of_whole` of the norm of all of `b`.
+#[track_caller]
+fn assert_gradients_close(
+    a: &[Vec<f32>],
+    b: &[Vec<f32>],
+    relative: f64,
+    of_whole: f64,
+    what: &str,
+) {
+    assert_eq!(a.len(), b.len(), "{what}: parameter counts");
+    let whole_norm = norm(b.iter().flatten());
+    for (i, (a, b)) in a.iter().zip(b).enumerate() {
+        let difference = norm(
+            a.iter()
+                .zip(b)
+                .map(|(x, y)| x - y)
+                .collect::<Vec<_>>()
+                .iter(),
+        );
+        let bound = relative * norm(b.iter()) + of_whole * whole_norm;
+        assert!(
+            difference <= bound,
+            "{what}, parameter {i}: the gradients differ by {difference:e} > {bound:e}"
+        );
+    }
+}
+
 #[test]
 fn a_step_cut_into_uneven_shards_has_the_gradient_and_the_losses_of_one_graph() {
     let (pool, beta) = pendulum_pool(12, 100);
@@ -217,24 +246,9 @@ fn a_step_cut_into_uneven_shards_has_the_gradient_and_the_losses_of_one_graph() 
                     gradients(whole.lyapunov().unwrap(), &whole_grads),
                 ),
             };
-            assert_eq!(a.len(), b.len());
             // Per tensor, relative to its own size and (for gradients that nearly cancel, a
             // few 1e-9 against 1e-4 elsewhere) to the size of the whole gradient.
-            let whole_norm = norm(b.iter().flatten());
-            for (i, (a, b)) in a.iter().zip(&b).enumerate() {
-                let difference = norm(
-                    a.iter()
-                        .zip(b)
-                        .map(|(x, y)| x - y)
-                        .collect::<Vec<_>>()
-                        .iter(),
-                );
-                let bound = 1e-4 * norm(b.iter()) + 1e-6 * whole_norm;
-                assert!(
-                    difference <= bound,
-                    "{method:?} step {k}, parameter {i}: the gradients differ by {difference:e} > {bound:e}"
-                );
-            }
+            assert_gradients_close(&a, &b, 1e-4, 1e-6, &format!("{method:?} step {k}"));
             whole.train_step().unwrap();
             sharded.train_step().unwrap();
             let largest_difference = |a: Vec<Vec<f32>>, b: Vec<Vec<f32>>| {
@@ -566,4 +580,98 @@ fn v_trained_on_true_transitions_certifies_a_stable_linear_system() {
         after < 0.05,
         "violation rate on true transitions {before} -> {after}"
     );
+}
+
+/// A step's gradient computed the plain way: both models tracked, the paper's loss of the
+/// step's phase, one graph. The trainer leaves the frozen model untracked; the trained model's
+/// gradient must be the same.
+fn reference_gradients(trainer: &Trainer, pool: &TaskPool, k: u64) -> Vec<Vec<f32>> {
+    let config = trainer.config();
+    let device = device();
+    let mut batch = PromptSampler::new(
+        pool,
+        config.batch_tasks,
+        PrefixLength::Fixed(config.model.context + 1),
+        config.seed,
+    )
+    .with_tasks(pool.train_validation_split(config.validation_tasks).0)
+    .batch(k);
+    let scale = StateScale::from_pool(pool);
+    scale.apply(&mut batch.x);
+    scale.apply(&mut batch.y);
+    let shape = [batch.tasks, batch.pairs, batch.dim];
+    let x = tensor_from_f32(&batch.x, shape, &device);
+    let y = tensor_from_f32(&batch.y, shape, &device);
+    let dynamics = trainer.dynamics().clone().fork(&device);
+    let lyapunov = trainer.lyapunov().unwrap().clone().fork(&device);
+    let lyapunov_step = config.is_lyapunov_step(k);
+    let mut predictions = dynamics.forward(x.clone(), y.clone()).unwrap();
+    if lyapunov_step {
+        predictions = predictions.detach();
+    }
+    let settings = &config.lyapunov_loss;
+    let target = trainer.beta() * (1.0 - settings.margin);
+    let values = lyapunov
+        .training_values_with_truth(x, y.clone(), predictions.clone())
+        .unwrap();
+    let term = |at_next: Tensor<2>| {
+        violation_loss(at_next, values.at_state.clone(), target, settings.violation)
+    };
+    let violation = term(values.at_next.clone());
+    if lyapunov_step {
+        let truth = term(values.at_truth.clone().unwrap());
+        let loss = violation + truth.mul_scalar(settings.true_transitions);
+        let grads = GradientsParams::from_grads(loss.backward(), &lyapunov);
+        gradients(&lyapunov, &grads)
+    } else {
+        let loss =
+            data_loss(predictions, y, config.data_loss) + violation.mul_scalar(config.lambda);
+        let grads = GradientsParams::from_grads(loss.backward(), &dynamics);
+        gradients(&dynamics, &grads)
+    }
+}
+
+#[test]
+fn the_frozen_partner_untracked_leaves_each_phase_gradient_unchanged() {
+    let (pool, beta) = pendulum_pool(12, 100);
+    let mut config = tiny(Method::Lilad, 12);
+    config.batch_shards = 1;
+    config.switch_every = 3;
+    config.lyapunov_switch_every = Some(3);
+    // A training target far below beta and a heavy lambda: the untrained G's predictions
+    // violate it, so the violation's path through V into G carries a large part of G's
+    // gradient and a step that lost it would fail the comparison.
+    config.lambda = 30.0;
+    config.lyapunov_loss = LyapunovLossConfig {
+        violation: ViolationForm::Relative,
+        margin: 0.999,
+        true_transitions: 0.5,
+    };
+    let mut trainer = Trainer::new(config.clone(), &pool, beta, device()).unwrap();
+    let mut phases_seen = [false, false];
+    while !trainer.is_done() {
+        let k = trainer.step_index();
+        let (grads, metrics) = trainer.next_step_gradients().unwrap();
+        // V's phase trains on the violation alone; G's must carry a real share of it.
+        let violation = config.lambda * metrics.violation.unwrap() as f64;
+        assert!(
+            metrics.phase == Phase::Lyapunov || violation > 0.05 * metrics.data_loss as f64,
+            "step {k}: lambda x violation {violation} against data {}: too small to test its path",
+            metrics.data_loss
+        );
+        let trained = match metrics.phase {
+            Phase::Dynamics => gradients(trainer.dynamics(), &grads),
+            Phase::Lyapunov => gradients(trainer.lyapunov().unwrap(), &grads),
+        };
+        let reference = reference_gradients(&trainer, &pool, k);
+        assert!(
+            norm(reference.iter().flatten()) > 0.0,
+            "step {k}: a zero gradient checks nothing"
+        );
+        let what = format!("step {k} ({:?})", metrics.phase);
+        assert_gradients_close(&trained, &reference, 1e-5, 1e-7, &what);
+        phases_seen[(metrics.phase == Phase::Lyapunov) as usize] = true;
+        trainer.train_step().unwrap();
+    }
+    assert_eq!(phases_seen, [true, true]);
 }
