@@ -12,12 +12,8 @@ use lilad_icl_transformer::InContextTransformerConfig;
 use lilad_tensor::{BackendKind, tensor_from_f32, tensor_to_vec};
 use std::time::Duration;
 
-// Training and bisection allocate and free megabyte-sized tensors at every operation. glibc
-// hands such blocks back to the kernel and the next operation faults them in again, zeroed
-// page by page; mimalloc keeps freed pages for reuse (docs/performance.md).
-#[cfg(feature = "mimalloc")]
-#[global_allocator]
-static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+// mimalloc, as in xtask (see the crate docs).
+lilad_benches::benchmark_allocator!();
 
 const STATE_DIM: usize = 2;
 const CONTEXT: usize = 128;

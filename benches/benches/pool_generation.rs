@@ -10,12 +10,8 @@ use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_m
 use lilad_dataset::{PoolConfig, TaskPool, task_pairs};
 use lilad_systems::{BUILTIN_SYSTEMS, SystemSpec};
 
-// Training and bisection allocate and free megabyte-sized tensors at every operation. glibc
-// hands such blocks back to the kernel and the next operation faults them in again, zeroed
-// page by page; mimalloc keeps freed pages for reuse (docs/performance.md).
-#[cfg(feature = "mimalloc")]
-#[global_allocator]
-static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+// mimalloc, as in xtask (see the crate docs).
+lilad_benches::benchmark_allocator!();
 
 const PAIRS: usize = 4000;
 

@@ -16,12 +16,8 @@ use lilad_benches::{SHARDS, STEP_SIZES, TrainStepBench};
 use lilad_tensor::BackendKind;
 use std::time::Duration;
 
-// Training and bisection allocate and free megabyte-sized tensors at every operation. glibc
-// hands such blocks back to the kernel and the next operation faults them in again, zeroed
-// page by page; mimalloc keeps freed pages for reuse (docs/performance.md).
-#[cfg(feature = "mimalloc")]
-#[global_allocator]
-static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+// mimalloc, as in xtask (see the crate docs).
+lilad_benches::benchmark_allocator!();
 
 fn train_step(c: &mut Criterion) {
     let mut group = c.benchmark_group("train_step");

@@ -2,15 +2,36 @@
 //! both the `train_step` benchmark and `cargo xtask compare-pytorch` time ([`TrainStepBench`]).
 //!
 //! With the default `mimalloc` feature every benchmark binary declares mimalloc, the allocator
-//! of the `xtask` binary, as its `#[global_allocator]`, so the numbers are those a user's
-//! training and certification runs see; `--no-default-features` measures with the system
-//! allocator. The library itself declares none: a binary that links it (`xtask`) keeps its own.
+//! of the `xtask` binary, as its `#[global_allocator]` ([`benchmark_allocator!`]), so the
+//! numbers are those a user's training and certification runs see; `--no-default-features`
+//! measures with the system allocator. The library itself declares none: a binary that links
+//! it (`xtask`) keeps its own.
 
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use lilad_icl_transformer::{InContextTransformer, InContextTransformerConfig, ModelError};
 use lilad_tensor::{BackendKind, Device, Tensor, tensor_from_f32, tensor_to_vec};
 use lilad_trainer::shard::{BatchShard, batch_shards, sum_gradients};
+
+/// Declares the benchmarks' `#[global_allocator]`: mimalloc with the `mimalloc` feature, else
+/// none (the system allocator). Each benchmark binary invokes it once at its top level.
+///
+/// Training and bisection allocate and free megabyte-sized tensors at every operation. glibc
+/// hands such blocks back to the kernel and the next operation faults them in again, zeroed
+/// page by page; mimalloc keeps freed pages for reuse (docs/performance.md).
+#[macro_export]
+macro_rules! benchmark_allocator {
+    () => {
+        #[cfg(feature = "mimalloc")]
+        #[global_allocator]
+        static ALLOCATOR: $crate::MiMalloc = $crate::MiMalloc;
+    };
+}
+
+/// The allocator [`benchmark_allocator!`] declares.
+#[cfg(feature = "mimalloc")]
+#[doc(hidden)]
+pub use mimalloc::MiMalloc;
 
 /// Deterministic inputs in `[-1, 1)`: the same buffer for the same `(seed, len)` on every run
 /// and machine, so benchmark inputs do not depend on a random number generator.
