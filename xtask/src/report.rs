@@ -262,6 +262,21 @@ impl<'r> Progress<'r> {
         }
     }
 
+    /// The work ended early, at `position` (a V fit that met its target): the total becomes
+    /// `position` and the end gets its line off a terminal.
+    pub fn end_at(&mut self, position: u64, message: String) {
+        self.total = position;
+        if let Some(bar) = &self.bar {
+            bar.set_length(position);
+            bar.set_position(position);
+            bar.set_message(message);
+            return;
+        }
+        if self.reporter.mode == Mode::Lines {
+            self.print(position, &message, Instant::now());
+        }
+    }
+
     /// The work ended: the bar is cleared (as it is when the work fails and the progress is
     /// dropped).
     pub fn finish(self) {}

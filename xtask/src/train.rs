@@ -481,7 +481,7 @@ fn train_run(
     progress: &Reporter,
 ) -> Result<RunOutcome, TrainError> {
     let device = backend.autodiff_device();
-    let mut bar = progress.training(&label, config.steps);
+    let mut bar = progress.training(&label, config.max_steps());
     let mut last_validation = String::new();
     let options = RunOptions {
         dir: dir.to_owned(),
@@ -508,6 +508,9 @@ fn train_run(
                 );
             }
             Event::Checkpoint(_) => {}
+            Event::FitStopped { steps } => {
+                bar.end_at(steps, format!("V fit met its target{last_validation}"))
+            }
         },
     )?;
     bar.finish();

@@ -557,11 +557,13 @@ fn reproducing_into_a_log_file_prints_a_line_per_stage() {
             "no {stage} end in\n{text}"
         );
     }
-    for needle in [
-        "] sp-lilad step 20/20 ",
-        "] table 1: 2/2 methods evaluated",
-        "] figure 1: ",
-    ] {
+    // LILAD's 20 steps, and up to 10 of the V fit, which ends the run when it meets its
+    // target: either way the last line says the run is done.
+    assert!(
+        (20..=30).any(|n| has(&format!("] sp-lilad step {n}/{n} "))),
+        "no end of sp-lilad in\n{text}"
+    );
+    for needle in ["] table 1: 2/2 methods evaluated", "] figure 1: "] {
         assert!(has(needle), "no `{needle}` in\n{text}");
     }
 

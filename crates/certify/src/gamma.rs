@@ -20,6 +20,11 @@
 //! re-encoding of the prompt). Because every attenuated state halves its bracket at every
 //! step, all of them need the same number of steps, `ceil(log2(1 / tolerance))`.
 //!
+//! A batch of more than [`GAMMA_CHUNK`] states is cut into chunks of that many, certified in
+//! parallel on the rayon pool: the CPU backends run an element-wise kernel on one thread per
+//! graph, so one batched query leaves the other cores idle between matrix products. The chunks
+//! do not depend on the number of threads, so neither do the results.
+//!
 //! # The largest root
 //!
 //! The paper asks for the largest `gamma` in `[0, 1)` with `H(gamma) = 0`; bisection from
@@ -34,9 +39,14 @@
 use lilad_icl_transformer::{ContextCache, InContextTransformer};
 use lilad_lyapunov::{LyapunovContext, LyapunovModel};
 use lilad_tensor::{Device, Tensor, tensor_from_f32, tensor_to_vec};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::CertifyError;
+
+/// The most states one batched query of [`CertifiedModel::gamma`] takes; larger batches are
+/// cut into chunks of this many, certified in parallel.
+pub const GAMMA_CHUNK: usize = 1024;
 
 /// How `gamma` is searched for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -154,6 +164,26 @@ pub struct GammaBatch {
     pub v_state: Vec<f32>,
     /// `V(gamma G(x | C) | C)` as evaluated during the search, `[n]`.
     pub v_next: Vec<f32>,
+}
+
+impl GammaBatch {
+    /// The batches one after the other.
+    fn concat(parts: Vec<GammaBatch>) -> GammaBatch {
+        let mut parts = parts.into_iter();
+        let mut out = parts.next().expect("at least one chunk");
+        for part in parts {
+            out.gamma.extend(part.gamma);
+            out.gamma_upper.extend(part.gamma_upper);
+            out.attenuated.extend(part.attenuated);
+            out.fallback.extend(part.fallback);
+            out.iterations.extend(part.iterations);
+            out.prediction.extend(part.prediction);
+            out.next_states.extend(part.next_states);
+            out.v_state.extend(part.v_state);
+            out.v_next.extend(part.v_next);
+        }
+        out
+    }
 }
 
 impl<'a> CertifiedModel<'a> {
@@ -287,7 +317,8 @@ impl<'a> CertifiedModel<'a> {
         self.lyapunov_values(context, &states)
     }
 
-    /// `gamma(x)` for a batch of states `[n, d]` under one encoded context.
+    /// `gamma(x)` for a batch of states `[n, d]` under one encoded context (in chunks of
+    /// [`GAMMA_CHUNK`] states, in parallel, beyond that).
     pub fn gamma(
         &self,
         context: &EncodedContext,
@@ -296,6 +327,24 @@ impl<'a> CertifiedModel<'a> {
         let d = self.dim();
         // Also rejects non-finite states.
         let n = check_states("states", states, d)?;
+        if n <= GAMMA_CHUNK {
+            return self.gamma_chunk(context, states, n);
+        }
+        let chunks = states
+            .par_chunks(GAMMA_CHUNK * d)
+            .map(|chunk| self.gamma_chunk(context, chunk, chunk.len() / d))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(GammaBatch::concat(chunks))
+    }
+
+    /// [`gamma`](Self::gamma) for `n` checked states in one batched query per step.
+    fn gamma_chunk(
+        &self,
+        context: &EncodedContext,
+        states: &[f32],
+        n: usize,
+    ) -> Result<GammaBatch, CertifyError> {
+        let d = self.dim();
         let prediction = self.predict(context, states)?;
         let v_state = self.lyapunov_values(context, states)?;
         let v_full = self.lyapunov_values(context, &prediction)?;

@@ -52,6 +52,8 @@ pub mod method;
 pub mod rollout;
 
 pub use error::CertifyError;
-pub use gamma::{CertifiedModel, CertifyConfig, EncodedContext, GammaBatch, GammaMode};
+pub use gamma::{
+    CertifiedModel, CertifyConfig, EncodedContext, GAMMA_CHUNK, GammaBatch, GammaMode,
+};
 pub use method::{AdaptedInContext, InContextMethod, InContextRollout};
 pub use rollout::{Certificate, CertifiedRollout};

@@ -1,6 +1,8 @@
 //! The guarantee: for any weights, contexts and states the certified step decreases V.
 
-use lilad_certify::{CertifiedModel, CertifyConfig, CertifyError, GammaMode};
+use lilad_certify::{
+    CertifiedModel, CertifyConfig, CertifyError, GAMMA_CHUNK, GammaBatch, GammaMode,
+};
 use lilad_icl_transformer::{InContextTransformer, InContextTransformerConfig};
 use lilad_lyapunov::{LyapunovConfig, LyapunovModel};
 use lilad_tensor::BackendKind;
@@ -312,5 +314,51 @@ fn plain_rollouts_follow_g() {
                 assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()));
             }
         }
+    }
+}
+
+#[test]
+fn a_batch_of_several_chunks_is_certified_chunk_by_chunk_whatever_the_threads() {
+    let (g, v) = models_with_quadratic(4, 2);
+    let model = CertifiedModel::new(&g, &v, BETA, CertifyConfig::default()).unwrap();
+    let (cx, cy) = context(7, 8);
+    let ctx = model.encode(&cx, &cy).unwrap();
+    // Two whole chunks and a part: small states, where the untrained G's offset makes V grow
+    // and most states need bisection.
+    let n = 2 * GAMMA_CHUNK + 37;
+    let states = lcg(11, n * D, 0.02);
+    let threads = |n| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build()
+            .unwrap()
+    };
+    let one = threads(1).install(|| model.gamma(&ctx, &states).unwrap());
+    let two = threads(2).install(|| model.gamma(&ctx, &states).unwrap());
+    assert!(one == two, "the result depends on the number of threads");
+    assert_eq!(one.gamma.len(), n);
+    let attenuated = one.attenuated.iter().filter(|&&a| a).count();
+    assert!(
+        attenuated > 0 && attenuated < n,
+        "{attenuated} of {n} attenuated"
+    );
+    let chunks: Vec<GammaBatch> = states
+        .chunks(GAMMA_CHUNK * D)
+        .map(|chunk| model.gamma(&ctx, chunk).unwrap())
+        .collect();
+    let joined = |field: fn(&GammaBatch) -> Vec<f32>| -> Vec<f32> {
+        chunks.iter().flat_map(field).collect()
+    };
+    assert_eq!(one.next_states, joined(|c| c.next_states.clone()));
+    assert_eq!(one.v_next, joined(|c| c.v_next.clone()));
+    let gammas: Vec<f64> = chunks.iter().flat_map(|c| c.gamma.clone()).collect();
+    assert_eq!(one.gamma, gammas);
+    // The certified decrease, state by state, from a fresh evaluation of V.
+    let v_next = model.lyapunov_values(&ctx, &one.next_states).unwrap();
+    for (i, (&next, &state)) in v_next.iter().zip(&one.v_state).enumerate() {
+        assert!(
+            (next as f64) < BETA * state as f64 || state == 0.0,
+            "state {i}: V {state} -> {next}"
+        );
     }
 }

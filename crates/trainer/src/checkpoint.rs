@@ -12,7 +12,8 @@
 //!
 //! Nothing else needs saving for an exact resume: prompts of step `k` are a pure function of
 //! `(seed, k)`, the learning rate and the phase of step `k` are functions of `k`, and burn's
-//! records keep the parameter ids the optimiser states are keyed by.
+//! records keep the parameter ids the optimiser states are keyed by. `state.json` adds whether
+//! the `V` fit had already met its target.
 
 use std::fs;
 use std::path::{Path, PathBuf};
@@ -39,6 +40,9 @@ struct CheckpointState {
     step: u64,
     /// The configuration, as TOML, to refuse a resume under another one.
     config: String,
+    /// Whether the `V` fit had met its target (the run is over).
+    #[serde(default)]
+    fit_done: bool,
 }
 
 /// Writes `contents` to `path` atomically (temporary file in the same directory, then rename).
@@ -95,6 +99,7 @@ impl Trainer<'_> {
         let state = CheckpointState {
             step: self.step,
             config: self.config.to_toml(),
+            fit_done: self.fit_done,
         };
         write_atomic(
             &staged.join(STATE_FILE),
@@ -162,6 +167,7 @@ impl Trainer<'_> {
             self.lyapunov_optim = Some(optim.load_record(record));
         }
         self.step = state.step;
+        self.fit_done = state.fit_done;
         Ok(())
     }
 }

@@ -129,6 +129,43 @@ pub struct LyapunovLossConfig {
     pub true_transitions: f64,
 }
 
+/// `V` trained alone after the alternation, `G` frozen at its last weights (LILAD).
+///
+/// In the alternation every `V` step that certifies more of `G`'s predictions also pulls `G`
+/// (through `lambda`) away from the data; here `V` is fitted to the `G` that will be certified
+/// and `G` does not move. The fit stops at the first validation whose violation rate is at most
+/// `stop_at_violation` (the one at the end of the alternation included, so a `V` that already
+/// certifies `G` gets no extra step), or after `max_steps`. Stopping on held-out validation
+/// tasks keeps the test tasks out of the choice.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LyapunovFit {
+    /// At most this many steps of `V` after the alternation's `steps`.
+    pub max_steps: u64,
+    /// `V`'s learning rate at the fit's first step (its optimiser state carries over).
+    pub learning_rate: f64,
+    /// The last learning rate as a fraction of the first: cosine decay over `max_steps`.
+    pub final_fraction: f64,
+    /// Validate every this many steps of the fit.
+    pub validate_every: u64,
+    /// Stop at a validation violation rate at most this (in `[0, 1]`); without it the fit runs
+    /// all `max_steps`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stop_at_violation: Option<f64>,
+}
+
+impl LyapunovFit {
+    /// The learning rate of the fit's step `j` (0-based).
+    pub fn learning_rate_at(&self, j: u64) -> f64 {
+        Schedule {
+            learning_rate: self.learning_rate,
+            warmup_steps: 0,
+            final_fraction: self.final_fraction,
+        }
+        .at(j, self.max_steps)
+    }
+}
+
 /// Learning-rate schedule of one optimiser: linear warm-up, then cosine decay.
 ///
 /// `lr(k) = peak * (k + 1) / warmup` for `k < warmup`, then
@@ -188,6 +225,9 @@ pub struct TrainConfig {
     /// `V`'s loss terms beyond the paper's (a file without the table gets the paper's loss).
     #[serde(default)]
     pub lyapunov_loss: LyapunovLossConfig,
+    /// `V` alone after the alternation (LILAD; a file without the table has none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lyapunov_fit: Option<LyapunovFit>,
     /// Tasks in the training pool (the last `validation_tasks` of them are held out).
     pub pool_tasks: usize,
     /// Pairs per pool task.
@@ -271,6 +311,16 @@ impl TrainConfig {
                 margin: 0.002,
                 true_transitions: 1.0,
             },
+            // V fitted alone to the final G until it faults at most 3% of G's validation
+            // predictions (docs/REPRODUCTION.md, "What moved LILAD"): G is the alternation's,
+            // bit for bit, and the certificate attenuates less of it.
+            lyapunov_fit: (method == Method::Lilad).then_some(LyapunovFit {
+                max_steps: 1000,
+                learning_rate: 3e-4,
+                final_fraction: 0.05,
+                validate_every: 100,
+                stop_at_violation: Some(0.03),
+            }),
             pool_tasks: 100,
             pairs_per_task: 2000,
             validation_tasks: 10,
@@ -305,6 +355,11 @@ impl TrainConfig {
                 validation_batches: 1,
                 validate_every: 10,
                 checkpoint_every: 10,
+                lyapunov_fit: base.lyapunov_fit.clone().map(|fit| LyapunovFit {
+                    max_steps: 10,
+                    validate_every: 5,
+                    ..fit
+                }),
                 ..base
             },
             Profile::Quick => base,
@@ -340,6 +395,9 @@ impl TrainConfig {
                     pairs_per_task: pairs,
                     validate_every: 5000,
                     checkpoint_every: 10_000,
+                    // Algorithm 1 ends on the alternation; at the paper's V rate of 1e-8 a fit
+                    // would not move V.
+                    lyapunov_fit: None,
                     ..base
                 }
             }
@@ -444,6 +502,37 @@ impl TrainConfig {
                 ),
             );
         }
+        if let Some(fit) = &self.lyapunov_fit {
+            if self.method != Method::Lilad {
+                return bad(
+                    "lyapunov_fit",
+                    "only LILAD has a V to fit; remove the table for ICL".into(),
+                );
+            }
+            if !(fit.learning_rate.is_finite() && fit.learning_rate > 0.0) {
+                return bad(
+                    "lyapunov_fit.learning_rate",
+                    format!("must be positive, got {}", fit.learning_rate),
+                );
+            }
+            if !(0.0..=1.0).contains(&fit.final_fraction) {
+                return bad(
+                    "lyapunov_fit.final_fraction",
+                    format!("must lie in [0, 1], got {}", fit.final_fraction),
+                );
+            }
+            if fit.validate_every == 0 {
+                return bad("lyapunov_fit.validate_every", "must be at least 1".into());
+            }
+            if let Some(target) = fit.stop_at_violation
+                && !(0.0..=1.0).contains(&target)
+            {
+                return bad(
+                    "lyapunov_fit.stop_at_violation",
+                    format!("must lie in [0, 1] (leave it out to run all max_steps), got {target}"),
+                );
+            }
+        }
         if !(self.grad_clip.is_finite() && self.grad_clip >= 0.0) {
             return bad(
                 "grad_clip",
@@ -519,10 +608,17 @@ impl TrainConfig {
     /// Whether step `k` (0-based) trains `V` rather than `G`: cycles of `switch_every` steps of
     /// `G`, then `lyapunov_switch_every` (default `switch_every`) steps of `V`. Always false for
     /// ICL.
+    /// Steps past `steps` belong to the [`LyapunovFit`] and train `V`.
     pub fn is_lyapunov_step(&self, step: u64) -> bool {
         let lyapunov_steps = self.lyapunov_switch_every.unwrap_or(self.switch_every);
         self.method == Method::Lilad
-            && step % (self.switch_every + lyapunov_steps) >= self.switch_every
+            && (step >= self.steps
+                || step % (self.switch_every + lyapunov_steps) >= self.switch_every)
+    }
+
+    /// The most steps a run takes: the alternation's `steps` and the [`LyapunovFit`]'s.
+    pub fn max_steps(&self) -> u64 {
+        self.steps + self.lyapunov_fit.as_ref().map_or(0, |fit| fit.max_steps)
     }
 }
 

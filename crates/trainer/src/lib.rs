@@ -5,7 +5,8 @@
 //!   `quick` and `paper`.
 //! - [`Trainer`]: one step of ICL (`G` on the data term) or of Algorithm 1 (`G` on the data term
 //!   plus `lambda` times the Lyapunov violation with `V` frozen, then `V` on the violation with
-//!   `G` frozen, switching every `K_sw` steps), and validation on held-out tasks.
+//!   `G` frozen, switching every `K_sw` steps), optionally [`LyapunovFit`] (`V` alone at the
+//!   end, `G` frozen), and validation on held-out tasks.
 //! - [`run`]: a whole run into a directory, with metrics, atomic checkpoints, exact resume and
 //!   the trained model ([`TrainedModel`]).
 //! - [`shard`]: a step's gradient as the sum of its batch shards' gradients, computed in
@@ -43,7 +44,7 @@ mod trainer;
 
 pub use checkpoint::{CHECKPOINTS_DIR, replace_dir, write_atomic};
 pub use config::{
-    DataLoss, LyapunovLossConfig, Method, ModelSizes, Profile, Schedule, TrainConfig,
+    DataLoss, LyapunovFit, LyapunovLossConfig, Method, ModelSizes, Profile, Schedule, TrainConfig,
     ViolationForm, WarpConfig,
 };
 pub use error::TrainError;

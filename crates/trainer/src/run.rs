@@ -49,13 +49,18 @@ pub enum Event<'a> {
     Started {
         /// First step to run.
         first_step: u64,
-        /// Total steps.
+        /// The most steps the run takes (a V fit that meets its target ends it sooner).
         steps: u64,
     },
     /// A step ended.
     Step(&'a MetricsRecord),
     /// A checkpoint was written.
     Checkpoint(&'a Path),
+    /// The V fit met its target: the run ends after `steps` steps, before its most.
+    FitStopped {
+        /// Steps run in all.
+        steps: u64,
+    },
 }
 
 /// Where a run stands: finished, or where it stopped.
@@ -151,7 +156,7 @@ pub fn run(
 
     observer(Event::Started {
         first_step: trainer.step_index(),
-        steps: config.steps,
+        steps: config.max_steps(),
     });
     let mut ran = 0;
     while !trainer.is_done() {
@@ -176,8 +181,10 @@ pub fn run(
         ran += 1;
         let done = trainer.step_index();
         let elapsed = started.elapsed().as_secs_f64();
-        let validation = if done.is_multiple_of(config.validate_every) || trainer.is_done() {
-            Some(trainer.validate()?)
+        let validation = if trainer.validation_due() {
+            let validation = trainer.validate()?;
+            trainer.observe_validation(&validation);
+            Some(validation)
         } else {
             None
         };
@@ -189,6 +196,9 @@ pub fn run(
         let line = serde_json::to_string(&record).expect("always serialises");
         writeln!(metrics, "{line}").map_err(TrainError::io("writing", &metrics_path))?;
         observer(Event::Step(&record));
+        if trainer.is_done() && done < config.max_steps() {
+            observer(Event::FitStopped { steps: done });
+        }
         if done.is_multiple_of(config.checkpoint_every) || trainer.is_done() {
             metrics
                 .flush()
@@ -205,7 +215,7 @@ pub fn run(
             system: pool.system().to_string(),
             beta,
             beta_source: options.beta_source.clone(),
-            steps: config.steps,
+            steps: trainer.step_index(),
             scale: trainer.scale().clone(),
         },
         dynamics: trainer.dynamics().valid(),

@@ -12,6 +12,10 @@
 //! fork), so autodiff builds no graph for what does not depend on the trained model and the
 //! backward pass computes no gradient that the step would throw away.
 //!
+//! After the alternation's `steps`, an optional [`LyapunovFit`](crate::LyapunovFit) trains `V`
+//! alone (every step a `V` step, `G` frozen and run on the inner backend) until a validation
+//! finds `V` faulting few enough of `G`'s predictions ([`Trainer::observe_validation`]).
+//!
 //! `V` at the states, at `G`'s predictions and at the origin comes from one encoded context per
 //! step ([`LyapunovModel::training_values`]).
 //!
@@ -102,6 +106,8 @@ pub struct Trainer<'p> {
     pub(crate) lyapunov_optim: Option<ModuleOptimizer>,
     /// The next step to run.
     pub(crate) step: u64,
+    /// Whether the [`crate::config::LyapunovFit`] met its target and ended the run early.
+    pub(crate) fit_done: bool,
     train_prompts: PromptSampler<'p>,
     validation_prompts: PromptSampler<'p>,
 }
@@ -186,6 +192,7 @@ impl<'p> Trainer<'p> {
             beta,
             device,
             step: 0,
+            fit_done: false,
             config,
         })
     }
@@ -200,9 +207,42 @@ impl<'p> Trainer<'p> {
         self.step
     }
 
-    /// Whether every configured step has run.
+    /// Whether the run is over: every configured step has run, or the
+    /// [`LyapunovFit`](crate::config::LyapunovFit) met its target.
     pub fn is_done(&self) -> bool {
-        self.step >= self.config.steps
+        self.fit_done || self.step >= self.config.max_steps()
+    }
+
+    /// Whether the run validates after the step just done ([`step_index`](Self::step_index)
+    /// steps): every `validate_every` steps, at the end of the alternation, every
+    /// `lyapunov_fit.validate_every` steps of the fit, and at the end.
+    pub fn validation_due(&self) -> bool {
+        let done = self.step;
+        let steps = self.config.steps;
+        let in_fit =
+            self.config.lyapunov_fit.as_ref().is_some_and(|fit| {
+                done >= steps && (done - steps).is_multiple_of(fit.validate_every)
+            });
+        (done <= steps && done.is_multiple_of(self.config.validate_every))
+            || in_fit
+            || self.is_done()
+    }
+
+    /// Takes the validation run after the step just done: in the
+    /// [`LyapunovFit`](crate::config::LyapunovFit) (from the end of the alternation on), a
+    /// violation rate at or below its target ends the run.
+    pub fn observe_validation(&mut self, validation: &ValidationMetrics) {
+        let target = self
+            .config
+            .lyapunov_fit
+            .as_ref()
+            .and_then(|fit| fit.stop_at_violation);
+        if let (Some(target), Some(rate)) = (target, validation.violation_rate)
+            && self.step >= self.config.steps
+            && f64::from(rate) <= target
+        {
+            self.fit_done = true;
+        }
     }
 
     /// The dynamics model `G`.
@@ -267,11 +307,14 @@ impl<'p> Trainer<'p> {
     pub fn next_step_gradients(&self) -> Result<(GradientsParams, StepMetrics), TrainError> {
         let k = self.step;
         let steps = self.config.steps;
-        let lr_dynamics = self.config.dynamics.at(k, steps);
-        let lr_lyapunov = self
-            .lyapunov
-            .as_ref()
-            .map(|_| self.config.lyapunov.at(k, steps));
+        // In the fit G no longer steps: its rate stays at the alternation's last.
+        let lr_dynamics = self.config.dynamics.at(k.min(steps - 1), steps);
+        let lr_lyapunov = self.lyapunov.as_ref().map(|_| {
+            match (&self.config.lyapunov_fit, k.checked_sub(steps)) {
+                (Some(fit), Some(j)) => fit.learning_rate_at(j),
+                _ => self.config.lyapunov.at(k, steps),
+            }
+        });
         let (x, y) = self.tensors(self.train_prompts.batch(k), &self.device);
         let shards = batch_shards(x.dims()[0], self.config.batch_shards);
         let phase = if self.config.is_lyapunov_step(k) {
@@ -279,8 +322,10 @@ impl<'p> Trainer<'p> {
         } else {
             Phase::Dynamics
         };
+        let frozen_dynamics = (k >= steps).then(|| self.dynamics.valid());
         let step = StepModels {
             dynamics: &self.dynamics,
+            frozen_dynamics: frozen_dynamics.as_ref(),
             lyapunov: self.lyapunov.as_ref(),
             device: &self.device,
             data_loss: self.config.data_loss,
@@ -300,7 +345,8 @@ impl<'p> Trainer<'p> {
                 let pass = step.shard_pass(&x, &y, shard)?;
                 // Only G's parameters are read out of the gradients: V is frozen in this phase
                 // even though the gradient flowed through it.
-                let grads = GradientsParams::from_grads(pass.loss.backward(), &pass.dynamics);
+                let dynamics = pass.dynamics.expect("G's phase forks G");
+                let grads = GradientsParams::from_grads(pass.loss.backward(), &dynamics);
                 Ok::<_, TrainError>((grads, pass.values))
             })?,
         };
@@ -416,6 +462,8 @@ impl DiagnosticTally {
 /// What a step's shards share: the models, the loss settings and the phase.
 struct StepModels<'a> {
     dynamics: &'a InContextTransformer,
+    /// In the V fit, `G` on the inner backend (`valid()`), shared by the shards.
+    frozen_dynamics: Option<&'a InContextTransformer>,
     lyapunov: Option<&'a LyapunovModel>,
     device: &'a Device,
     data_loss: DataLoss,
@@ -427,7 +475,8 @@ struct StepModels<'a> {
 
 /// One shard's forward pass, on its own forks of the models.
 struct ShardPass {
-    dynamics: InContextTransformer,
+    /// `G`'s fork, in `G`'s phase (the only one whose gradient is read out of it).
+    dynamics: Option<InContextTransformer>,
     lyapunov: Option<LyapunovModel>,
     /// What the phase minimises, times the shard's weight: `data + lambda * violation` in
     /// `G`'s phase (`data` for ICL), `violation` in `V`'s.
@@ -447,18 +496,31 @@ impl StepModels<'_> {
         // own operations (in G's phase V's encoding of the prompt and its values at the states
         // and the origin are constants) and the backward pass computes no gradient for them.
         // The gradient still flows through V's queries at G's predictions into G.
-        let dynamics = self.dynamics.clone().fork(self.device);
         let lyapunov = self.lyapunov.map(|v| v.clone().fork(self.device));
-        let (dynamics, lyapunov) = match self.phase {
-            Phase::Dynamics => (dynamics, lyapunov.map(Module::no_grad)),
-            Phase::Lyapunov => (dynamics.no_grad(), lyapunov),
-        };
         let (x, y) = (shard.of(x), shard.of(y));
-        let mut predictions = dynamics.forward(x.clone(), y.clone())?;
-        if self.phase == Phase::Lyapunov {
-            // G's output as a constant: no gradient reaches G in V's phase.
-            predictions = predictions.detach();
-        }
+        let (dynamics, predictions, lyapunov) = match (self.phase, self.frozen_dynamics) {
+            (Phase::Lyapunov, Some(frozen)) => {
+                // The V fit: G runs on the inner backend, off the autodiff graph altogether. A
+                // fork of G's tracked parameters leaves a node in the graph that only a
+                // backward pass through G frees; in the alternation the next G phase frees
+                // them, but over the fit's many V steps they pile up and slow every step.
+                // (The alternation keeps the tracked fork: the inner backend rounds some
+                // operations otherwise, and the alternation's numbers stay those they were.)
+                let predictions = frozen.forward(x.clone().inner(), y.clone().inner())?;
+                (None, Tensor::from_inner(predictions), lyapunov)
+            }
+            (Phase::Lyapunov, None) => {
+                let dynamics = self.dynamics.clone().fork(self.device).no_grad();
+                // G's output as a constant: no gradient reaches G in V's phase.
+                let predictions = dynamics.forward(x.clone(), y.clone())?.detach();
+                (None, predictions, lyapunov)
+            }
+            (Phase::Dynamics, _) => {
+                let dynamics = self.dynamics.clone().fork(self.device);
+                let predictions = dynamics.forward(x.clone(), y.clone())?;
+                (Some(dynamics), predictions, lyapunov.map(Module::no_grad))
+            }
+        };
         let data = data_loss(predictions.clone(), y.clone(), self.data_loss);
         let settings = self.lyapunov_loss;
         let target = self.beta * (1.0 - settings.margin);

@@ -9,8 +9,9 @@ use lilad_dataset::{PoolConfig, PrefixLength, PromptSampler, StateScale, TaskPoo
 use lilad_systems::SystemSpec;
 use lilad_tensor::{BackendKind, Tensor, tensor_from_f32, tensor_to_vec};
 use lilad_trainer::{
-    Event, LyapunovLossConfig, Method, Phase, Profile, RunOptions, TrainConfig, TrainError,
-    Trainer, ViolationForm, data_loss, read_metrics, run, violation_loss,
+    Event, LyapunovFit, LyapunovLossConfig, Method, MetricsRecord, Phase, Profile, RunOptions,
+    TrainConfig, TrainError, TrainedModel, Trainer, ViolationForm, data_loss, read_metrics, run,
+    violation_loss,
 };
 
 /// Every float parameter of a module, in visiting order.
@@ -383,6 +384,104 @@ fn a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one() {
     assert!(again.already_done);
 }
 
+fn with_fit(config: &TrainConfig, stop_at_violation: Option<f64>) -> TrainConfig {
+    TrainConfig {
+        lyapunov_fit: Some(LyapunovFit {
+            max_steps: 12,
+            learning_rate: 3e-3,
+            final_fraction: 0.5,
+            validate_every: 4,
+            stop_at_violation,
+        }),
+        ..config.clone()
+    }
+}
+
+#[test]
+fn the_lyapunov_fit_trains_v_alone_stops_at_its_target_and_resumes_exactly() {
+    let (pool, beta) = pendulum_pool(12, 100);
+    let plain = tiny(Method::Lilad, 10);
+    let root = tempfile::tempdir().unwrap();
+    // The run's outcome, its metrics, and the steps of the run the V fit ended early, if it did.
+    let train = |config: &TrainConfig, name: &str, stop_after: Option<u64>, resume: bool| {
+        let dir = root.path().join(name);
+        let mut stopped = Vec::new();
+        let outcome = run(
+            config,
+            &pool,
+            beta,
+            device(),
+            &options(&dir, resume, stop_after),
+            &mut |event| {
+                if let Event::FitStopped { steps } = event {
+                    stopped.push(steps);
+                }
+            },
+        );
+        (outcome, read_metrics(&dir).unwrap(), stopped)
+    };
+    let losses = |m: &[MetricsRecord]| -> Vec<f32> { m.iter().map(|r| r.step.loss).collect() };
+    let v_of = |model: &TrainedModel| parameters(model.lyapunov.as_ref().unwrap());
+    let (reference, reference_metrics, _) = train(&plain, "plain", None, false);
+    let reference = reference.unwrap().model;
+
+    // No target: all 12 fit steps train V, and G does not move: it is the alternation's, bit
+    // for bit, while V is another.
+    let full_config = with_fit(&plain, None);
+    let (full, full_metrics, stopped) = train(&full_config, "full", None, false);
+    assert!(stopped.is_empty(), "{stopped:?}");
+    let full = full.unwrap().model;
+    assert_eq!(full.info.steps, 22);
+    assert_eq!(losses(&full_metrics[..10]), losses(&reference_metrics));
+    assert!(
+        full_metrics[10..]
+            .iter()
+            .all(|r| r.step.phase == Phase::Lyapunov)
+    );
+    assert!(parameters(&full.dynamics) == parameters(&reference.dynamics));
+    assert!(v_of(&full) != v_of(&reference));
+    // Validated at the end of the alternation, then every 4 steps of the fit (the last at the
+    // end).
+    let validations: Vec<(u64, f32)> = full_metrics
+        .iter()
+        .filter_map(|r| Some((r.step.step + 1, r.validation.as_ref()?.violation_rate?)))
+        .collect();
+    let validated: Vec<u64> = validations.iter().map(|&(done, _)| done).collect();
+    assert_eq!(validated, [10, 14, 18, 22]);
+
+    // A target every validation meets ends the run where the alternation ends: no fit step.
+    let (met, metrics, stopped) = train(&with_fit(&plain, Some(1.0)), "met", None, false);
+    let met = met.unwrap().model;
+    assert_eq!((met.info.steps, metrics.len()), (10, 10));
+    assert_eq!(stopped, [10]);
+    assert!(v_of(&met) == v_of(&reference));
+
+    // The target the full fit met at its third validation: the run ends at the first
+    // validation at or below it, with the full fit's weights at that step.
+    let target = validations[2].1;
+    let stop = validations
+        .iter()
+        .find(|&&(_, rate)| rate <= target)
+        .map(|&(done, _)| done)
+        .unwrap();
+    let stopped_config = with_fit(&plain, Some(f64::from(target)));
+    let (stopped, metrics, _) = train(&stopped_config, "stopped", None, false);
+    let stopped = stopped.unwrap().model;
+    assert_eq!((stopped.info.steps, metrics.len() as u64), (stop, stop));
+    assert_eq!(losses(&metrics), losses(&full_metrics[..stop as usize]));
+
+    // Killed inside the fit (the checkpoint of step 15 survives), then resumed: the weights
+    // and the metrics of the uninterrupted run.
+    let (err, _, _) = train(&full_config, "split", Some(17), false);
+    assert!(err.is_err());
+    let (resumed, resumed_metrics, _) = train(&full_config, "split", None, true);
+    let resumed = resumed.unwrap().model;
+    assert_eq!(resumed.info.steps, 22);
+    assert!(parameters(&resumed.dynamics) == parameters(&full.dynamics));
+    assert!(v_of(&resumed) == v_of(&full));
+    assert_eq!(losses(&resumed_metrics), losses(&full_metrics));
+}
+
 #[test]
 fn a_half_written_checkpoint_is_never_picked_up() {
     let (pool, beta) = pendulum_pool(12, 100);
@@ -507,10 +606,26 @@ fn config_errors_name_the_file_and_the_field() {
         "{message}"
     );
 
-    let mut bad = config;
+    let mut bad = config.clone();
     bad.model.context = bad.pairs_per_task;
     let message = bad.validate().unwrap_err().to_string();
     assert!(message.contains("model.context"), "{message}");
+
+    // The fit's table: a bad field is named, and ICL has no V to fit.
+    let mut bad = with_fit(&config, Some(0.02));
+    bad.lyapunov_fit.as_mut().unwrap().stop_at_violation = Some(5.0);
+    let text = bad.to_toml();
+    assert!(text.contains("[lyapunov_fit]"), "{text}");
+    std::fs::write(&path, text).unwrap();
+    let message = TrainConfig::from_toml_file(&path).unwrap_err().to_string();
+    assert!(
+        message.contains("train.toml") && message.contains("lyapunov_fit.stop_at_violation"),
+        "{message}"
+    );
+    let mut bad = with_fit(&config, Some(0.02));
+    bad.method = Method::Icl;
+    let message = bad.validate().unwrap_err().to_string();
+    assert!(message.contains("`lyapunov_fit`"), "{message}");
 }
 
 #[test]
