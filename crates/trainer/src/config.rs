@@ -155,14 +155,18 @@ pub struct LyapunovFit {
 }
 
 impl LyapunovFit {
-    /// The learning rate of the fit's step `j` (0-based).
-    pub fn learning_rate_at(&self, j: u64) -> f64 {
+    /// The fit's learning-rate schedule over its `max_steps`: no warm-up, then cosine decay.
+    pub fn schedule(&self) -> Schedule {
         Schedule {
             learning_rate: self.learning_rate,
             warmup_steps: 0,
             final_fraction: self.final_fraction,
         }
-        .at(j, self.max_steps)
+    }
+
+    /// The learning rate of the fit's step `j` (0-based).
+    pub fn learning_rate_at(&self, j: u64) -> f64 {
+        self.schedule().at(j, self.max_steps)
     }
 }
 
@@ -470,17 +474,8 @@ impl TrainConfig {
             );
         }
         for (name, s) in [("dynamics", &self.dynamics), ("lyapunov", &self.lyapunov)] {
-            if !(s.learning_rate.is_finite() && s.learning_rate > 0.0) {
-                return bad(
-                    &format!("{name}.learning_rate"),
-                    format!("must be positive, got {}", s.learning_rate),
-                );
-            }
-            if !(0.0..=1.0).contains(&s.final_fraction) {
-                return bad(
-                    &format!("{name}.final_fraction"),
-                    format!("must lie in [0, 1], got {}", s.final_fraction),
-                );
+            if let Some((field, message)) = schedule_error(name, s) {
+                return bad(&field, message);
             }
         }
         let loss = &self.lyapunov_loss;
@@ -509,17 +504,8 @@ impl TrainConfig {
                     "only LILAD has a V to fit; remove the table for ICL".into(),
                 );
             }
-            if !(fit.learning_rate.is_finite() && fit.learning_rate > 0.0) {
-                return bad(
-                    "lyapunov_fit.learning_rate",
-                    format!("must be positive, got {}", fit.learning_rate),
-                );
-            }
-            if !(0.0..=1.0).contains(&fit.final_fraction) {
-                return bad(
-                    "lyapunov_fit.final_fraction",
-                    format!("must lie in [0, 1], got {}", fit.final_fraction),
-                );
+            if let Some((field, message)) = schedule_error("lyapunov_fit", &fit.schedule()) {
+                return bad(&field, message);
             }
             if fit.validate_every == 0 {
                 return bad("lyapunov_fit.validate_every", "must be at least 1".into());
@@ -620,6 +606,23 @@ impl TrainConfig {
     pub fn max_steps(&self) -> u64 {
         self.steps + self.lyapunov_fit.as_ref().map_or(0, |fit| fit.max_steps)
     }
+}
+
+/// The first wrong field of schedule `s` (its table named `table`) and what is wrong with it.
+fn schedule_error(table: &str, s: &Schedule) -> Option<(String, String)> {
+    if !(s.learning_rate.is_finite() && s.learning_rate > 0.0) {
+        return Some((
+            format!("{table}.learning_rate"),
+            format!("must be positive, got {}", s.learning_rate),
+        ));
+    }
+    if !(0.0..=1.0).contains(&s.final_fraction) {
+        return Some((
+            format!("{table}.final_fraction"),
+            format!("must lie in [0, 1], got {}", s.final_fraction),
+        ));
+    }
+    None
 }
 
 /// A configuration file without `batch_shards` computes each step in one graph.

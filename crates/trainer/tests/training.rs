@@ -623,6 +623,13 @@ fn config_errors_name_the_file_and_the_field() {
         "{message}"
     );
     let mut bad = with_fit(&config, Some(0.02));
+    bad.lyapunov_fit.as_mut().unwrap().learning_rate = 0.0;
+    let message = bad.validate().unwrap_err().to_string();
+    assert!(
+        message.contains("`lyapunov_fit.learning_rate`"),
+        "{message}"
+    );
+    let mut bad = with_fit(&config, Some(0.02));
     bad.method = Method::Icl;
     let message = bad.validate().unwrap_err().to_string();
     assert!(message.contains("`lyapunov_fit`"), "{message}");
