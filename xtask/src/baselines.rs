@@ -99,7 +99,7 @@ impl BaselineConfig {
 
     /// Trains the baseline, or loads it when `run.dir` holds a finished model
     /// ([`BaselineRun::is_finished`]).
-    pub fn train(&self, run: &BaselineRun<'_>) -> Result<Box<dyn DynamicsMethod>> {
+    pub fn train(&self, run: &BaselineRun<'_>) -> Result<Box<dyn DynamicsMethod + Send>> {
         Ok(match self {
             Self::Maml(config) => Box::new(maml(run, config)?),
             Self::Cvar(config) => Box::new(cvar(run, config)?),

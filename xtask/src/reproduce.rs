@@ -106,14 +106,13 @@ const TRAINING_SECONDS_FILE: &str = "training-seconds.txt";
 
 /// The training time of the model in `dir`: measured now when this run trained it (and
 /// written beside it), read back when it was reused.
-fn training_seconds(dir: &Path, reused: bool, since: Instant) -> Result<Option<f64>> {
+fn training_seconds(dir: &Path, reused: bool, seconds: f64) -> Result<Option<f64>> {
     let file = dir.join(TRAINING_SECONDS_FILE);
     if reused {
         return Ok(std::fs::read_to_string(&file)
             .ok()
             .and_then(|s| s.trim().parse().ok()));
     }
-    let seconds = since.elapsed().as_secs_f64();
     write_atomic(&file, format!("{seconds:.3}\n").as_bytes())?;
     Ok(Some(seconds))
 }
@@ -378,7 +377,11 @@ impl<'r> Reproduction<'r> {
 
     /// Ends stage `name` of `system`, begun at `since`: reports it and records its wall time.
     fn stage_done(&mut self, system: &str, name: &str, since: Instant) {
-        let seconds = since.elapsed().as_secs_f64();
+        self.stage_took(system, name, since.elapsed().as_secs_f64());
+    }
+
+    /// Ends stage `name` of `system` after `seconds`: reports it and records its wall time.
+    fn stage_took(&mut self, system: &str, name: &str, seconds: f64) {
         self.matrix.done(system, name, seconds);
         self.stages.push(Stage {
             system: system.to_string(),
@@ -459,7 +462,7 @@ impl<'r> Reproduction<'r> {
                 train_in_context(spec, config, &run.pool, backend, &dir, true, self.progress)?;
             self.stage_done(&spec.name, &format!("train {name}"), t);
             let reused = outcome.already_done;
-            let training_seconds = training_seconds(&dir, reused, t)?;
+            let training_seconds = training_seconds(&dir, reused, t.elapsed().as_secs_f64())?;
             self.models.push(ModelEntry {
                 system: spec.name.clone(),
                 method: name.to_string(),
@@ -474,56 +477,90 @@ impl<'r> Reproduction<'r> {
         Ok(trained)
     }
 
-    /// Trains MAML or CVaR (`name`) on the pool's training tasks (a stage), or loads it when
-    /// finished in `<root>/models/<system>-<name>-<hash>/`; records it in the manifest. The
-    /// hash covers LILAD's configuration, whose pool and context the baseline shares.
-    fn train_baseline(
+    /// Trains the selected baselines of MAML and CVaR on the pool's training tasks (a stage
+    /// each), or loads those finished in `<root>/models/<system>-<name>-<hash>/`; records each
+    /// in the manifest. The hash covers LILAD's configuration, whose pool and context the
+    /// baselines share.
+    ///
+    /// The two train side by side, on a thread each: each trains an MLP on one thread (its
+    /// products are too small for the matrix-multiply pool), so one after the other they left
+    /// the second core idle. Neither draws from a generator the other touches, so each gives
+    /// the numbers it gives alone.
+    fn train_baselines(
         &mut self,
         run: &SystemRun,
-        name: &str,
         train_tasks: &[usize],
-    ) -> Result<Box<dyn DynamicsMethod>> {
+    ) -> Result<BTreeMap<&'static str, Box<dyn DynamicsMethod + Send>>> {
         let spec = run.spec;
-        let t = Instant::now();
-        self.matrix.start(&spec.name, &format!("train {name}"));
-        let baseline = crate::baselines::BaselineConfig::of(
-            name,
-            self.args.profile,
-            self.args.seed,
-            train_tasks.len(),
-        )
-        .expect("maml and cvar are trained baselines");
-        let config = serde_json::to_value(&baseline)?;
-        let hash = config_hash(&[
-            &config.to_string(),
-            &run.spec_json,
-            self.args.backend.name(),
-            &run.lilad_config.to_toml(),
-        ]);
-        let dir = self.model_dir(spec, name, &hash);
-        forget_if_forced(&dir, self.args.force)?;
-        let baseline_run = crate::baselines::BaselineRun {
-            system: &spec.name,
-            pool: &run.pool,
-            train_tasks,
-            dir: dir.clone(),
-            backend: self.args.backend,
-            progress: self.progress,
-        };
-        let reused = baseline_run.is_finished();
-        let method = baseline.train(&baseline_run)?;
-        self.stage_done(&spec.name, &format!("train {name}"), t);
-        let training_seconds = training_seconds(&dir, reused, t)?;
-        self.models.push(ModelEntry {
-            system: spec.name.clone(),
-            method: name.to_string(),
-            dir,
-            config_hash: hash,
-            config,
-            reused,
-            training_seconds,
+        let mut prepared = Vec::new();
+        for name in self.methods.clone() {
+            let Some(baseline) = crate::baselines::BaselineConfig::of(
+                name,
+                self.args.profile,
+                self.args.seed,
+                train_tasks.len(),
+            ) else {
+                continue;
+            };
+            let config = serde_json::to_value(&baseline)?;
+            let hash = config_hash(&[
+                &config.to_string(),
+                &run.spec_json,
+                self.args.backend.name(),
+                &run.lilad_config.to_toml(),
+            ]);
+            let dir = self.model_dir(spec, name, &hash);
+            forget_if_forced(&dir, self.args.force)?;
+            let baseline_run = crate::baselines::BaselineRun {
+                system: &spec.name,
+                pool: &run.pool,
+                train_tasks,
+                dir,
+                backend: self.args.backend,
+                progress: self.progress,
+            };
+            let reused = baseline_run.is_finished();
+            self.matrix.start(&spec.name, &format!("train {name}"));
+            prepared.push((name, baseline, config, hash, baseline_run, reused));
+        }
+        let outcomes: Vec<_> = std::thread::scope(|scope| {
+            let threads: Vec<_> = prepared
+                .iter()
+                .map(|(_, baseline, _, _, baseline_run, _)| {
+                    scope.spawn(move || {
+                        let t = Instant::now();
+                        (baseline.train(baseline_run), t.elapsed().as_secs_f64())
+                    })
+                })
+                .collect();
+            threads
+                .into_iter()
+                .map(|thread| {
+                    thread
+                        .join()
+                        .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+                })
+                .collect()
         });
-        Ok(method)
+        let mut trained = BTreeMap::new();
+        for ((name, _, config, hash, baseline_run, reused), (method, seconds)) in
+            prepared.into_iter().zip(outcomes)
+        {
+            let method = method?;
+            self.stage_took(&spec.name, &format!("train {name}"), seconds);
+            let training_seconds = training_seconds(&baseline_run.dir, reused, seconds)?;
+            self.models.push(ModelEntry {
+                system: spec.name.clone(),
+                method: name.to_string(),
+                dir: baseline_run.dir,
+                config_hash: hash,
+                config,
+                reused,
+                training_seconds,
+            });
+            trained.insert(name, method);
+        }
+        Ok(trained)
     }
 
     /// Every selected method in the table's order: the in-context models as trained (LILAD
@@ -537,6 +574,7 @@ impl<'r> Reproduction<'r> {
         let (train_tasks, _) = run
             .pool
             .train_validation_split(run.lilad_config.validation_tasks);
+        let mut baselines = self.train_baselines(run, &train_tasks)?;
         let mut evaluations = Evaluations::default();
         for name in self.methods.clone() {
             let method: Box<dyn DynamicsMethod + '_> = match name {
@@ -544,7 +582,9 @@ impl<'r> Reproduction<'r> {
                     Box::new(InContextMethod::new(&trained[name], name, self.certify))
                 }
                 "stable-linear" => crate::baselines::stable_linear(),
-                "maml" | "cvar" => self.train_baseline(run, name, &train_tasks)?,
+                "maml" | "cvar" => baselines
+                    .remove(name)
+                    .expect("every selected baseline was trained"),
                 other => bail!("no such method `{other}`"),
             };
             // LILAD's G without the certificate, beside LILAD: what training did to G apart

@@ -27,9 +27,10 @@
 
 use burn::module::Module;
 use burn::nn::Linear;
-use burn::tensor::activation::softmax;
 use burn::tensor::{Device, Tensor};
+// One fused operation: burn records the softmax as five, and its backward pass recomputes exp.
 use lilad_tensor::ParamInit;
+use lilad_tensor::ops::softmax_last;
 
 use crate::init;
 
@@ -140,7 +141,7 @@ impl SelfAttention {
     ) -> (Tensor<3>, KeyValue) {
         let (query, key, value) = self.project(input);
         let scores = query.matmul(key.clone().swap_dims(2, 3)) + causal_mask.clone(); // [b, h, t, t]
-        let attended = softmax(scores, 3).matmul(value.clone()); // [b, h, t, hd]
+        let attended = softmax_last(scores).matmul(value.clone()); // [b, h, t, hd]
         (self.merge(attended), KeyValue { key, value })
     }
 
@@ -176,7 +177,7 @@ impl SelfAttention {
         if let Some(mask) = mask {
             context_scores = context_scores + mask.clone();
         }
-        let weights = softmax(Tensor::cat(vec![context_scores, self_score], 3), 3); // [b, h, q, c + 1]
+        let weights = softmax_last(Tensor::cat(vec![context_scores, self_score], 3)); // [b, h, q, c + 1]
         let context_weights = weights.clone().narrow(3, 0, context_tokens); // [b, h, q, c]
         let self_weight = weights.narrow(3, context_tokens, 1); // [b, h, q, 1]
         let attended = context_weights.matmul(context.value) + self_weight * value; // [b, h, q, hd]

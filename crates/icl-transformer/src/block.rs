@@ -19,6 +19,7 @@ use crate::attention::{KeyValue, SelfAttention};
 use crate::config::InContextTransformerConfig;
 use crate::init;
 use crate::mlp::Mlp;
+use crate::norm::layer_norm;
 
 /// One transformer block.
 #[derive(Module, Debug)]
@@ -31,6 +32,9 @@ pub struct Block {
     pub ln_2: LayerNorm,
     /// Feed-forward layer.
     pub mlp: Mlp,
+    /// Epsilon of both LayerNorms.
+    #[module(skip)]
+    layer_norm_eps: f64,
 }
 
 impl Block {
@@ -61,6 +65,7 @@ impl Block {
                 &format!("{name}.mlp"),
                 device,
             ),
+            layer_norm_eps: config.layer_norm_eps,
         }
     }
 
@@ -76,11 +81,12 @@ impl Block {
         input: Tensor<3>,
         causal_mask: &Tensor<4>,
     ) -> (Tensor<3>, KeyValue) {
+        let eps = self.layer_norm_eps;
         let (attended, cache) = self
             .attn
-            .forward_context(self.ln_1.forward(input.clone()), causal_mask);
+            .forward_context(layer_norm(&self.ln_1, input.clone(), eps), causal_mask);
         let hidden = input + attended;
-        let output = hidden.clone() + self.mlp.forward(self.ln_2.forward(hidden));
+        let output = hidden.clone() + self.mlp.forward(layer_norm(&self.ln_2, hidden, eps));
         (output, cache)
     }
 
@@ -98,10 +104,10 @@ impl Block {
         visible: usize,
         mask: Option<&Tensor<4>>,
     ) -> Tensor<3> {
-        let attended =
-            self.attn
-                .forward_query(self.ln_1.forward(input.clone()), context, visible, mask);
+        let eps = self.layer_norm_eps;
+        let normed = layer_norm(&self.ln_1, input.clone(), eps);
+        let attended = self.attn.forward_query(normed, context, visible, mask);
         let hidden = input + attended;
-        hidden.clone() + self.mlp.forward(self.ln_2.forward(hidden))
+        hidden.clone() + self.mlp.forward(layer_norm(&self.ln_2, hidden, eps))
     }
 }

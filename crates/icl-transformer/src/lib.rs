@@ -27,6 +27,7 @@ mod init;
 mod io;
 mod mlp;
 mod model;
+mod norm;
 
 pub use attention::{KeyValue, SelfAttention};
 pub use block::Block;

@@ -8,9 +8,11 @@
 
 use burn::module::Module;
 use burn::nn::Linear;
-use burn::tensor::activation::gelu;
 use burn::tensor::{Device, Tensor};
 use lilad_tensor::ParamInit;
+// The exact GELU, one fused operation forward and backward (burn's calls a scalar erf per
+// element).
+use lilad_tensor::ops::gelu;
 
 use crate::init;
 

@@ -33,6 +33,7 @@ use crate::config::InContextTransformerConfig;
 use crate::embedding::TokenEmbedding;
 use crate::error::ModelError;
 use crate::init;
+use crate::norm::layer_norm;
 use lilad_tensor::ParamInit;
 
 /// The in-context transformer.
@@ -186,16 +187,75 @@ impl InContextTransformer {
     /// - queries: `[batch, tokens, state_dim]`
     /// - output: `[batch, tokens, output_dim]`
     fn read_out(&self, hidden: Tensor<3>, queries: Tensor<3>) -> Tensor<3> {
-        let out = self.head.forward(self.ln_f.forward(hidden)); // [b, t, head width]
+        let features = layer_norm(&self.ln_f, hidden, self.config.layer_norm_eps); // [b, t, d]
         if !self.config.fixed_origin {
-            return out;
+            return self.head.forward(features);
         }
+        if self.config.output_dim > self.config.d_model {
+            self.matrices_applied_by_outer_product(features, queries)
+        } else {
+            self.matrices_formed_and_applied(features, queries)
+        }
+    }
+
+    /// `M x` with `M = head(z)` formed as an `[output_dim, state_dim]` matrix per token.
+    ///
+    /// # Shapes
+    ///
+    /// - features (`ln_f`'s output `z`): `[batch, tokens, d_model]`
+    /// - queries: `[batch, tokens, state_dim]`
+    /// - output: `[batch, tokens, output_dim]`
+    fn matrices_formed_and_applied(&self, features: Tensor<3>, queries: Tensor<3>) -> Tensor<3> {
         let [batch, tokens, n] = queries.dims();
         let m = self.config.output_dim;
-        let matrices = out.reshape([batch, tokens, m, n]); // [b, t, m, n]
+        let matrices = self.head.forward(features).reshape([batch, tokens, m, n]); // [b, t, m, n]
         (matrices * queries.unsqueeze_dim::<4>(2)) // [b, t, m, n]
             .sum_dim(3)
             .reshape([batch, tokens, m])
+    }
+
+    /// `M x` without forming `M`: with `M[i, j] = sum_k z_k W[k, (i, j)] + b[(i, j)]`,
+    ///
+    /// ```text
+    /// (M x)_i = sum_{k, j} (z_k x_j) W[k, (i, j)] + sum_j b[(i, j)] x_j
+    /// ```
+    ///
+    /// one product of the outer products `z x^T` (`d * n` per token) with `W` rearranged to
+    /// `[(k, j), i]`. The same arithmetic as forming `M`, but the largest intermediate holds
+    /// `d * n` values per token instead of `m * n` (a 100-dimensional state: 10 000 entries of
+    /// `M` against 3 200 at `d = 32`), and the product has depth `d * n` instead of `d`, which
+    /// the matrix-multiply kernels run near their peak where the narrow one is bound by writing
+    /// `M` out. Only used where `m > d`: below, forming `M` is the smaller of the two.
+    ///
+    /// # Shapes
+    ///
+    /// - features (`ln_f`'s output `z`): `[batch, tokens, d_model]`
+    /// - queries: `[batch, tokens, state_dim]`
+    /// - output: `[batch, tokens, output_dim]`
+    fn matrices_applied_by_outer_product(
+        &self,
+        features: Tensor<3>,
+        queries: Tensor<3>,
+    ) -> Tensor<3> {
+        let [batch, tokens, n] = queries.dims();
+        let (d, m) = (self.config.d_model, self.config.output_dim);
+        let rows = batch * tokens;
+        let weight = self
+            .head
+            .weight
+            .val()
+            .reshape([d, m, n])
+            .swap_dims(1, 2)
+            .reshape([d * n, m]); // [(k, j), i]
+        let queries = queries.reshape([rows, n]); // [b t, n]
+        let outer = (features.reshape([rows, d, 1]) * queries.clone().reshape([rows, 1, n]))
+            .reshape([rows, d * n]); // [b t, (k, j)]
+        let mut out = outer.matmul(weight); // [b t, m]
+        if let Some(bias) = &self.head.bias {
+            let bias = bias.val().reshape([m, n]).transpose(); // [j, i]
+            out = out + queries.matmul(bias);
+        }
+        out.reshape([batch, tokens, m])
     }
 
     /// Runs the context tokens through every block.
@@ -366,4 +426,73 @@ fn additive_mask(
         })
         .collect();
     Tensor::from_data(TensorData::new(values, [1, 1, rows, cols]), device)
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::module::Param;
+    use lilad_tensor::{BackendKind, tensor_from_f32, tensor_to_vec};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    use rand_distr::StandardNormal;
+
+    use super::*;
+
+    fn normal(rng: &mut ChaCha8Rng, len: usize) -> Vec<f32> {
+        (0..len).map(|_| rng.sample(StandardNormal)).collect()
+    }
+
+    /// Both ways of applying the fixed-origin head give `(M x)_i = sum_j M[i, j] x_j` with
+    /// `M[i, j] = sum_k z_k W[k, i n + j] + b[i n + j]`, summed here on the host in `f64`,
+    /// on either side of the `m > d` switch and with a nonzero bias.
+    #[test]
+    fn both_head_products_equal_m_x_summed_on_the_host() {
+        let device = BackendKind::Flex.device();
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        // (state_dim, output_dim, d_model): m above d (the outer product is the one used) and
+        // below it.
+        for (n, m, d) in [(6, 6, 4), (3, 2, 8), (5, 3, 2)] {
+            let mut model = InContextTransformerConfig::new(n, m)
+                .with_d_model(d)
+                .with_n_head(1)
+                .with_n_layer(1)
+                .with_max_context(4)
+                .with_fixed_origin(true)
+                .init_seeded(3, &device);
+            let bias = normal(&mut rng, m * n);
+            model.head.bias = Some(Param::from_tensor(tensor_from_f32(&bias, [m * n], &device)));
+            let weight = tensor_to_vec(model.head.weight.val());
+            let (batch, tokens) = (2, 3);
+            let z = normal(&mut rng, batch * tokens * d);
+            let x = normal(&mut rng, batch * tokens * n);
+            let mut expected = vec![0.0f64; batch * tokens * m];
+            for row in 0..batch * tokens {
+                for i in 0..m {
+                    for j in 0..n {
+                        let entry = (0..d)
+                            .map(|k| z[row * d + k] as f64 * weight[k * m * n + i * n + j] as f64)
+                            .sum::<f64>()
+                            + bias[i * n + j] as f64;
+                        expected[row * m + i] += entry * x[row * n + j] as f64;
+                    }
+                }
+            }
+            let features = || tensor_from_f32(&z, [batch, tokens, d], &device);
+            let queries = || tensor_from_f32(&x, [batch, tokens, n], &device);
+            let outputs = [
+                model.matrices_formed_and_applied(features(), queries()),
+                model.matrices_applied_by_outer_product(features(), queries()),
+            ];
+            for output in outputs {
+                assert_eq!(output.dims(), [batch, tokens, m]);
+                for (got, want) in tensor_to_vec(output).iter().zip(&expected) {
+                    assert!(
+                        (*got as f64 - want).abs() <= 1e-5 * (1.0 + want.abs()),
+                        "(n, m, d) = {:?}: {got} against {want}",
+                        (n, m, d)
+                    );
+                }
+            }
+        }
+    }
 }

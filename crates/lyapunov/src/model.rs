@@ -325,7 +325,7 @@ impl LyapunovModel {
             .net
             .forward_with_cache(context_x.clone(), context_y.clone())?; // [b, p, 1 + rn]
         // The next states (the true ones too, when asked) and the origin as queries at every
-        // prefix, one pass. V(y_j | C_j) conditions on pairs 0..j, which do not hold y_j.
+        // prefix. V(y_j | C_j) conditions on pairs 0..j, which do not hold y_j.
         let origins = next.zeros_like();
         let mut queries = vec![next.clone()];
         if with_truth {
@@ -333,11 +333,21 @@ impl LyapunovModel {
         }
         queries.push(origins.clone());
         let groups = queries.len();
-        let prefixes: Vec<usize> = (0..groups).flat_map(|_| 0..pairs).collect();
-        let raw_queries = self
-            .net
-            .query_prefixes(&cache, Tensor::cat(queries, 1), &prefixes)?; // [b, groups p, 1 + rn]
-        let group = |g: usize| raw_queries.clone().narrow(1, g * pairs, pairs); // [b, p, 1 + rn]
+        // Where V is frozen (G's phase: its parameters untracked, so its encoding of the prompt
+        // is a constant), only the queries at G's predictions carry a gradient: they run alone,
+        // and the other groups in a pass autodiff does not record, which keeps the backward
+        // pass off them. Where V trains every group is tracked, and one pass over all of them
+        // is fewer operations. Each query attends to the cache and to itself alone, so the
+        // grouping changes no value.
+        let raw_queries = if raw_state.is_require_grad() {
+            self.query_groups(&cache, queries, pairs)?
+        } else {
+            let constants = queries.split_off(1);
+            let mut raw = self.query_groups(&cache, queries, pairs)?;
+            raw.extend(self.query_groups(&cache, constants, pairs)?);
+            raw
+        };
+        let group = |g: usize| raw_queries[g].clone(); // [b, p, 1 + rn]
         let raw_origin = group(groups - 1);
         let origin = self.squashed(raw_origin.clone()); // [b, p]
         let matrices = self.matrices(raw_origin); // [b, p, r, n]
@@ -362,6 +372,29 @@ impl LyapunovModel {
                 .unwrap_or_else(|| state.network.zeros_like()),
             network_at_state: state.network,
         })
+    }
+
+    /// `Vraw` at each group of `[batch, pairs, state_dim]` states, state `j` of every group
+    /// conditioned on the first `j` pairs, in one pass of queries.
+    ///
+    /// # Shapes
+    ///
+    /// - groups: each `[batch, pairs, state_dim]`
+    /// - output: one `[batch, pairs, 1 + rank * state_dim]` per group
+    fn query_groups(
+        &self,
+        cache: &ContextCache,
+        groups: Vec<Tensor<3>>,
+        pairs: usize,
+    ) -> Result<Vec<Tensor<3>>, ModelError> {
+        let count = groups.len();
+        let prefixes: Vec<usize> = (0..count).flat_map(|_| 0..pairs).collect();
+        let raw = self
+            .net
+            .query_prefixes(cache, Tensor::cat(groups, 1), &prefixes)?; // [b, count p, 1 + rn]
+        Ok((0..count)
+            .map(|g| raw.clone().narrow(1, g * pairs, pairs))
+            .collect())
     }
 
     /// Saves the model into `dir` as `config.json` (the [`LyapunovConfig`])

@@ -23,6 +23,7 @@
 mod backend;
 mod convert;
 mod init;
+pub mod ops;
 
 pub use backend::{BackendKind, ParseBackendError};
 pub use convert::{ShapeError, tensor_from_f32, tensor_to_vec, try_tensor_from_f32};

@@ -1,0 +1,180 @@
+//! The fused operations against burn's own on every CPU backend: the same values, and through
+//! autodiff the same gradients, on random inputs; strided views included.
+
+use burn::module::Param;
+use burn::nn::LayerNormConfig;
+use burn::tensor::activation::{gelu, softmax};
+use lilad_tensor::ops::{layer_norm, softmax_last};
+use lilad_tensor::{BackendKind, Device, Tensor, tensor_from_f32, tensor_to_vec};
+use proptest::prelude::*;
+
+/// Values from a seed, spread over `[-scale, scale]`.
+fn values(seed: u64, len: usize, scale: f32) -> Vec<f32> {
+    let mut state = seed;
+    (0..len)
+        .map(|_| {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * scale
+        })
+        .collect()
+}
+
+#[track_caller]
+fn assert_close<const D: usize>(what: &str, got: Tensor<D>, want: Tensor<D>, tolerance: f32) {
+    assert_eq!(got.dims(), want.dims(), "{what}: shapes differ");
+    for (i, (g, w)) in tensor_to_vec(got)
+        .iter()
+        .zip(tensor_to_vec(want))
+        .enumerate()
+    {
+        assert!(
+            (g - w).abs() <= tolerance * (1.0 + w.abs()),
+            "{what}[{i}]: {g} against burn's {w}"
+        );
+    }
+}
+
+/// The gradient of `sum(weights * op(x))` at `x`, on `device` (an autodiff device).
+fn gradient_at(
+    device: &Device,
+    x: &[f32],
+    shape: [usize; 3],
+    weights: &[f32],
+    op: impl Fn(Tensor<3>) -> Tensor<3>,
+) -> Tensor<3> {
+    let x = tensor_from_f32(x, shape, device).require_grad();
+    let loss = (op(x.clone()) * tensor_from_f32(weights, shape, device)).sum();
+    let grads = loss.backward();
+    x.grad(&grads).expect("x is tracked")
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 16, failure_persistence: None, ..ProptestConfig::default() })]
+
+    #[test]
+    fn gelu_and_softmax_match_burns_in_value_and_gradient(
+        seed in any::<u64>(),
+        batch in 1usize..4,
+        rows in 1usize..7,
+        cols in 1usize..40,
+    ) {
+        let shape = [batch, rows, cols];
+        let len = batch * rows * cols;
+        let x = values(seed, len, 8.0);
+        let weights = values(seed ^ 1, len, 1.0);
+        for &backend in BackendKind::CPU {
+            let device = backend.device();
+            let input = || tensor_from_f32(&x, shape, &device);
+            assert_close("gelu", lilad_tensor::ops::gelu(input()), gelu(input()), 1e-6);
+            assert_close("softmax", softmax_last(input()), softmax(input(), 2), 1e-6);
+
+            let autodiff = backend.autodiff_device();
+            let fused = gradient_at(&autodiff, &x, shape, &weights, lilad_tensor::ops::gelu);
+            let burns = gradient_at(&autodiff, &x, shape, &weights, gelu);
+            assert_close("gelu gradient", fused, burns, 2e-6);
+            let fused = gradient_at(&autodiff, &x, shape, &weights, softmax_last);
+            let burns = gradient_at(&autodiff, &x, shape, &weights, |x| softmax(x, 2));
+            assert_close("softmax gradient", fused, burns, 2e-6);
+        }
+    }
+
+    #[test]
+    fn layer_norm_matches_burns_in_value_and_in_every_gradient(
+        seed in any::<u64>(),
+        batch in 1usize..4,
+        rows in 1usize..6,
+        n in 2usize..40,
+    ) {
+        let shape = [batch, rows, n];
+        let len = batch * rows * n;
+        let x = values(seed, len, 3.0);
+        let weights = values(seed ^ 1, len, 1.0);
+        let gamma = values(seed ^ 2, n, 1.5);
+        let beta = values(seed ^ 3, n, 0.5);
+        for &backend in BackendKind::CPU {
+            for autodiff in [false, true] {
+                let device = if autodiff { backend.autodiff_device() } else { backend.device() };
+                let mut ln = LayerNormConfig::new(n).with_epsilon(1e-5).init(&device);
+                ln.gamma = Param::from_tensor(tensor_from_f32(&gamma, [n], &device));
+                ln.beta = Some(Param::from_tensor(tensor_from_f32(&beta, [n], &device)));
+                let beta_param = ln.beta.clone().expect("set above");
+                let mut input = tensor_from_f32(&x, shape, &device);
+                if autodiff {
+                    input = input.require_grad();
+                }
+                let fused = layer_norm(input.clone(), ln.gamma.val(), beta_param.val(), 1e-5);
+                let burns = ln.forward(input.clone());
+                assert_close("layer norm", fused.clone(), burns.clone(), 2e-6);
+                if !autodiff {
+                    continue;
+                }
+                let w = tensor_from_f32(&weights, shape, &device);
+                let fused_grads = (fused * w.clone()).sum().backward();
+                let burns_grads = (burns * w).sum().backward();
+                assert_close(
+                    "layer norm gradient at x",
+                    input.grad(&fused_grads).unwrap(),
+                    input.grad(&burns_grads).unwrap(),
+                    2e-5,
+                );
+                assert_close(
+                    "layer norm gradient at gamma",
+                    ln.gamma.grad(&fused_grads).unwrap(),
+                    ln.gamma.grad(&burns_grads).unwrap(),
+                    2e-5,
+                );
+                assert_close(
+                    "layer norm gradient at beta",
+                    beta_param.grad(&fused_grads).unwrap(),
+                    beta_param.grad(&burns_grads).unwrap(),
+                    2e-5,
+                );
+            }
+        }
+    }
+}
+
+/// Strided views (a transposed tensor, a narrowed one) give what their contiguous copies give:
+/// the fused operations copy them into place first.
+#[test]
+fn strided_views_give_the_values_of_their_contiguous_copies() {
+    let device = BackendKind::Flex.device();
+    let x = tensor_from_f32(&values(5, 2 * 6 * 9, 6.0), [2, 6, 9], &device);
+    let transposed = x.clone().swap_dims(1, 2); // [2, 9, 6], strided
+    let copy = tensor_from_f32(&tensor_to_vec(transposed.clone()), [2, 9, 6], &device);
+    let gelu_fused = lilad_tensor::ops::gelu(transposed.clone());
+    assert_close("gelu", gelu_fused, gelu(copy.clone()), 1e-6);
+    assert_close("softmax", softmax_last(transposed), softmax(copy, 2), 1e-6);
+    let narrowed = x.narrow(2, 2, 5); // [2, 6, 5]
+    let copy = tensor_from_f32(&tensor_to_vec(narrowed.clone()), [2, 6, 5], &device);
+    assert_close("softmax", softmax_last(narrowed), softmax(copy, 2), 1e-6);
+}
+
+/// Masked scores (`-inf`) get weight zero and a zero gradient, as in burn's softmax.
+#[test]
+fn masked_scores_get_zero_weight_and_zero_gradient() {
+    for &backend in BackendKind::CPU {
+        let device = backend.autodiff_device();
+        let scores = [0.5, f32::NEG_INFINITY, -1.0, 2.0, f32::NEG_INFINITY, 0.0];
+        let weights = [1.0, 2.0, -1.0, 0.5, 3.0, 1.0];
+        let gradient = tensor_to_vec(gradient_at(
+            &device,
+            &scores,
+            [1, 2, 3],
+            &weights,
+            softmax_last,
+        ));
+        let output = tensor_to_vec(softmax_last(tensor_from_f32(&scores, [1, 2, 3], &device)));
+        for i in [1, 4] {
+            assert_eq!(output[i], 0.0, "{}: masked weight", backend.name());
+            assert_eq!(gradient[i], 0.0, "{}: masked gradient", backend.name());
+        }
+        assert!(
+            gradient.iter().all(|g| g.is_finite()),
+            "{}: {gradient:?}",
+            backend.name()
+        );
+    }
+}
