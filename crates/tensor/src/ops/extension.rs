@@ -152,13 +152,13 @@ fn zip_f32(
     a: FlexTensor,
     b: FlexTensor,
     kernel: impl FnOnce(&[f32], &[f32], &mut [f32]),
-) -> Result<FlexTensor, (FlexTensor, FlexTensor)> {
+) -> Result<FlexTensor, Box<(FlexTensor, FlexTensor)>> {
     if a.shape() != b.shape() {
-        return Err((a, b));
+        return Err(Box::new((a, b)));
     }
     let (a, b) = match (contiguous_f32(a), contiguous_f32(b)) {
         (Ok(a), Ok(b)) => (a, b),
-        (a, b) => return Err((a.unwrap_or_else(|t| t), b.unwrap_or_else(|t| t))),
+        (a, b) => return Err(Box::new((a.unwrap_or_else(|t| t), b.unwrap_or_else(|t| t)))),
     };
     let mut out = vec![0.0; values(&a).len()];
     kernel(values(&a), values(&b), &mut out);
@@ -178,8 +178,10 @@ impl FusedOps for Flex {
     }
 
     fn fused_gelu_backward(x: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self> {
-        zip_f32(x, grad, simd::gelu_backward)
-            .unwrap_or_else(|(x, grad)| Self::gelu_backward(x, grad))
+        zip_f32(x, grad, simd::gelu_backward).unwrap_or_else(|inputs| {
+            let (x, grad) = *inputs;
+            Self::gelu_backward(x, grad)
+        })
     }
 
     fn fused_softmax_backward(
@@ -195,7 +197,10 @@ impl FusedOps for Flex {
         zip_f32(output, grad, |y, g, out| {
             simd::softmax_backward(y, g, out, row_len)
         })
-        .unwrap_or_else(|(output, grad)| composed_softmax_backward::<Self>(output, grad, dim))
+        .unwrap_or_else(|inputs| {
+            let (output, grad) = *inputs;
+            composed_softmax_backward::<Self>(output, grad, dim)
+        })
     }
 
     fn fused_layer_norm_backward(

@@ -55,7 +55,7 @@ fn rational_erf(x: f32) -> f32 {
     p = p * x2 + -2.101_024e-6;
     p = p * x2 + -5.692_506_4e-5;
     p = p * x2 + -7.349_906_3e-4;
-    p = p * x2 + -2.954_600_0e-3;
+    p = p * x2 + -2.954_6e-3;
     p = p * x2 + -1.609_603_3e-2;
     let mut q = -1.456_607_2e-5_f32;
     q = q * x2 + -2.133_740_6e-4;
@@ -81,7 +81,7 @@ fn exp(x: f32) -> f32 {
     p = p * r + 8.333_452e-3;
     p = p * r + 4.166_579_6e-2;
     p = p * r + 1.666_666_5e-1;
-    p = p * r + 5.000_000_1e-1;
+    p = p * r + 0.5;
     let er = p * r * r + r + 1.0;
     er * f32::from_bits(((n_bits + 127) << 23) as u32)
 }
@@ -141,7 +141,7 @@ pub(crate) fn softmax_backward(output: &[f32], grad: &[f32], out: &mut [f32], ro
     );
     assert_eq!(output.len(), out.len(), "softmax backward: lengths differ");
     assert!(
-        row_len > 0 && output.len() % row_len == 0,
+        row_len > 0 && output.len().is_multiple_of(row_len),
         "softmax backward: {} elements are not rows of {row_len}",
         output.len()
     );
@@ -182,7 +182,7 @@ pub(crate) fn layer_norm_backward(
 ) {
     let n = gamma.len();
     assert!(
-        n > 0 && x.len() % n == 0,
+        n > 0 && x.len().is_multiple_of(n),
         "layer norm backward: {} values are not rows of {n}",
         x.len()
     );
