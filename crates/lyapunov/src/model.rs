@@ -339,7 +339,7 @@ impl LyapunovModel {
         // pass off them. Where V trains every group is tracked, and one pass over all of them
         // is fewer operations. Each query attends to the cache and to itself alone, so the
         // grouping changes no value.
-        let raw_queries = if raw_state.is_require_grad() {
+        let raw_queries = if raw_state.is_tracked() {
             self.query_groups(&cache, queries, pairs)?
         } else {
             let constants = queries.split_off(1);
