@@ -8,10 +8,11 @@
 //! ```
 //!
 //! They run on every backend through [`FusedOps`], a burn backend extension: flex computes them
-//! with the vectorised loops of `simd` (the exact GELU to within `4e-7` of its `f64` value),
-//! the other backends with their own operations. Same values on every thread count: each output
-//! element depends on its own inputs (the softmax and LayerNorm on their own row) only, and
-//! LayerNorm's parameter gradients are summed over the rows in order on one thread.
+//! with the vectorised loops of `simd` (`erf` within `4e-7`, so the GELU within `2e-7 |x|` of
+//! its `f64` value), the other backends with their own operations. Same values on every thread
+//! count: each output element depends on its own inputs (the softmax and LayerNorm on their own
+//! row) only, and LayerNorm's parameter gradients are summed over the rows in order on one
+//! thread.
 //!
 //! # Shapes
 //! Any shape; the output has the input's. The softmax and LayerNorm run along the last
