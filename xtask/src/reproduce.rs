@@ -78,6 +78,19 @@ fn method_config_file(path: &Path, method: Method, flag: &str) -> Result<TrainCo
     Ok(config)
 }
 
+/// A baseline about to train (or load) in [`Reproduction::train_baselines`]: what it is, where
+/// it goes, and what the manifest records of it.
+struct PendingBaseline<'a> {
+    name: &'static str,
+    baseline: crate::baselines::BaselineConfig,
+    /// The configuration as the manifest records it.
+    config: serde_json::Value,
+    hash: String,
+    run: crate::baselines::BaselineRun<'a>,
+    /// Whether the cache held it finished.
+    reused: bool,
+}
+
 /// Wall time of one stage.
 #[derive(Clone, Debug, Serialize)]
 struct Stage {
@@ -521,15 +534,23 @@ impl<'r> Reproduction<'r> {
             };
             let reused = baseline_run.is_finished();
             self.matrix.start(&spec.name, &format!("train {name}"));
-            prepared.push((name, baseline, config, hash, baseline_run, reused));
+            prepared.push(PendingBaseline {
+                name,
+                baseline,
+                config,
+                hash,
+                run: baseline_run,
+                reused,
+            });
         }
         let outcomes: Vec<_> = std::thread::scope(|scope| {
             let threads: Vec<_> = prepared
                 .iter()
-                .map(|(_, baseline, _, _, baseline_run, _)| {
+                .map(|pending| {
                     scope.spawn(move || {
                         let t = Instant::now();
-                        (baseline.train(baseline_run), t.elapsed().as_secs_f64())
+                        let method = pending.baseline.train(&pending.run);
+                        (method, t.elapsed().as_secs_f64())
                     })
                 })
                 .collect();
@@ -543,19 +564,18 @@ impl<'r> Reproduction<'r> {
                 .collect()
         });
         let mut trained = BTreeMap::new();
-        for ((name, _, config, hash, baseline_run, reused), (method, seconds)) in
-            prepared.into_iter().zip(outcomes)
-        {
+        for (pending, (method, seconds)) in prepared.into_iter().zip(outcomes) {
             let method = method?;
+            let name = pending.name;
             self.stage_took(&spec.name, &format!("train {name}"), seconds);
-            let training_seconds = training_seconds(&baseline_run.dir, reused, seconds)?;
+            let training_seconds = training_seconds(&pending.run.dir, pending.reused, seconds)?;
             self.models.push(ModelEntry {
                 system: spec.name.clone(),
                 method: name.to_string(),
-                dir: baseline_run.dir,
-                config_hash: hash,
-                config,
-                reused,
+                dir: pending.run.dir,
+                config_hash: pending.hash,
+                config: pending.config,
+                reused: pending.reused,
                 training_seconds,
             });
             trained.insert(name, method);
