@@ -11,50 +11,48 @@
 //! Two entry points share those weights:
 //!
 //! - [`forward_context`](SelfAttention::forward_context): the context tokens
-//!   of a prompt, with a causal mask; it also returns each token's keys and
-//!   values, the layer's part of the context cache.
+//!   of a prompt, causally (token `i` attends to tokens `0..=i`); it also
+//!   returns the tokens' projections, the layer's part of the context cache.
 //! - [`forward_query`](SelfAttention::forward_query): query tokens against
-//!   cached context keys and values. Every query attends to the context
-//!   tokens its prefix allows and to itself, never to the other queries, so
-//!   thousands of queries cost one `[queries, context]` score matrix per head
-//!   and give the same numbers as the same tokens in a full forward pass.
+//!   cached context projections. Every query attends to the context tokens
+//!   its prefix allows and to itself, never to the other queries, so
+//!   thousands of queries cost one pass over the context per query and give
+//!   the same numbers as the same tokens in a full forward pass.
+//!
+//! Both run as one fused operation from `c_attn`'s output to the heads
+//! concatenated ([`lilad_tensor::ops::causal_attention`] and
+//! [`prefix_attention`](lilad_tensor::ops::prefix_attention)): no split into
+//! heads, no score matrix, no mask in the autodiff graph.
 //!
 //! # Shapes
 //!
 //! - tokens: `[batch, tokens, d_model]`
-//! - cached keys and values: `[batch, n_head, context_tokens, head_dim]`
-//! - mask (additive, `0` or `-inf`): `[1, 1, tokens, context_tokens]`
+//! - cached projections: `[batch, context_tokens, 3 * d_model]`
+//! - prefixes: one per query, each at most `context_tokens`
 
 use burn::module::Module;
 use burn::nn::Linear;
 use burn::tensor::{Device, Tensor};
-// One fused operation: burn records the softmax as five, and its backward pass recomputes exp.
 use lilad_tensor::ParamInit;
-use lilad_tensor::ops::softmax_last;
+// One fused operation each: burn would record the head split, two products, the mask and the
+// softmax as a dozen nodes and keep the `[batch, heads, tokens, tokens]` scores for the backward
+// pass.
+use lilad_tensor::ops::{causal_attention, prefix_attention};
 
 use crate::init;
 
-/// Keys and values of a prompt's context tokens for one layer.
+/// `c_attn`'s projections (queries, keys and values) of a prompt's context tokens for one
+/// layer; queries read the keys and values.
 #[derive(Debug, Clone)]
 pub struct KeyValue {
-    /// `[batch, n_head, context_tokens, head_dim]`.
-    pub key: Tensor<4>,
-    /// `[batch, n_head, context_tokens, head_dim]`.
-    pub value: Tensor<4>,
+    /// `[batch, context_tokens, 3 * d_model]`.
+    pub qkv: Tensor<3>,
 }
 
 impl KeyValue {
-    /// The keys and values of the first `tokens` context tokens.
-    pub fn prefix(&self, tokens: usize) -> KeyValue {
-        KeyValue {
-            key: self.key.clone().narrow(2, 0, tokens),
-            value: self.value.clone().narrow(2, 0, tokens),
-        }
-    }
-
     /// Number of context tokens held.
     pub fn tokens(&self) -> usize {
-        self.key.dims()[2]
+        self.qkv.dims()[1]
     }
 }
 
@@ -90,97 +88,38 @@ impl SelfAttention {
         }
     }
 
-    /// Queries (already scaled by `1 / sqrt(head_dim)`), keys and values.
+    /// Causal self-attention over a prompt's context tokens: token `i`
+    /// attends to tokens `0..=i`.
     ///
     /// # Shapes
     ///
     /// - input: `[batch, tokens, d_model]`
-    /// - output: three `[batch, n_head, tokens, head_dim]`
-    fn project(&self, input: Tensor<3>) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
-        let [batch, tokens, d_model] = input.dims();
-        let head_dim = d_model / self.n_head;
-        let qkv = self.c_attn.forward(input); // [batch, tokens, 3 d]
-        let heads = |part: usize| {
-            qkv.clone()
-                .narrow(2, part * d_model, d_model)
-                .reshape([batch, tokens, self.n_head, head_dim])
-                .swap_dims(1, 2) // [batch, heads, tokens, head_dim]
-        };
-        let scale = (head_dim as f64).sqrt().recip();
-        (heads(0) * scale, heads(1), heads(2))
+    /// - output: `[batch, tokens, d_model]` and the tokens' projections
+    pub fn forward_context(&self, input: Tensor<3>) -> (Tensor<3>, KeyValue) {
+        let qkv = self.c_attn.forward(input); // [b, t, 3 d]
+        let attended = causal_attention(qkv.clone(), self.n_head); // [b, t, d]
+        (self.c_proj.forward(attended), KeyValue { qkv })
     }
 
-    /// Merges the heads and applies `c_proj`.
+    /// Query tokens against cached context projections.
     ///
-    /// # Shapes
-    ///
-    /// - input: `[batch, n_head, tokens, head_dim]`
-    /// - output: `[batch, tokens, d_model]`
-    fn merge(&self, heads: Tensor<4>) -> Tensor<3> {
-        let [batch, n_head, tokens, head_dim] = heads.dims();
-        let merged = heads
-            .swap_dims(1, 2) // [batch, tokens, heads, head_dim]
-            .reshape([batch, tokens, n_head * head_dim]);
-        self.c_proj.forward(merged)
-    }
-
-    /// Causal self-attention over a prompt's context tokens.
-    ///
-    /// `causal_mask` is `0` where token `i` may attend to token `k` (`k <= i`)
-    /// and `-inf` elsewhere.
-    ///
-    /// # Shapes
-    ///
-    /// - input: `[batch, tokens, d_model]`
-    /// - causal_mask: `[1, 1, tokens, tokens]`
-    /// - output: `[batch, tokens, d_model]` and the tokens' keys and values
-    pub fn forward_context(
-        &self,
-        input: Tensor<3>,
-        causal_mask: &Tensor<4>,
-    ) -> (Tensor<3>, KeyValue) {
-        let (query, key, value) = self.project(input);
-        let scores = query.matmul(key.clone().swap_dims(2, 3)) + causal_mask.clone(); // [b, h, t, t]
-        let attended = softmax_last(scores).matmul(value.clone()); // [b, h, t, hd]
-        (self.merge(attended), KeyValue { key, value })
-    }
-
-    /// Query tokens against cached context keys and values.
-    ///
-    /// Each query attends to the first `visible` cached context tokens (all
-    /// of them, or those `mask` leaves at `0`) and to itself. With no visible
-    /// context the query attends to itself alone.
+    /// Query `i` attends to the first `prefixes[i]` cached context tokens and
+    /// to itself (with no visible context, to itself alone).
     ///
     /// # Shapes
     ///
     /// - input: `[batch, queries, d_model]`
-    /// - context: `[batch, n_head, >= visible, head_dim]`
-    /// - mask: `[1, 1, queries, visible]`
+    /// - context: `[batch, >= max(prefixes), 3 * d_model]`
+    /// - prefixes: `queries` entries
     /// - output: `[batch, queries, d_model]`
     pub fn forward_query(
         &self,
         input: Tensor<3>,
         context: &KeyValue,
-        visible: usize,
-        mask: Option<&Tensor<4>>,
+        prefixes: &[usize],
     ) -> Tensor<3> {
-        let (query, key, value) = self.project(input); // [b, h, q, hd]
-        if visible == 0 {
-            // Softmax over the query's own score alone is 1: it reads its own value.
-            return self.merge(value);
-        }
-        let context = context.prefix(visible);
-        let context_tokens = visible;
-        // Score of each query against its own key.
-        let self_score = (query.clone() * key).sum_dim(3); // [b, h, q, 1]
-        let mut context_scores = query.matmul(context.key.swap_dims(2, 3)); // [b, h, q, c]
-        if let Some(mask) = mask {
-            context_scores = context_scores + mask.clone();
-        }
-        let weights = softmax_last(Tensor::cat(vec![context_scores, self_score], 3)); // [b, h, q, c + 1]
-        let context_weights = weights.clone().narrow(3, 0, context_tokens); // [b, h, q, c]
-        let self_weight = weights.narrow(3, context_tokens, 1); // [b, h, q, 1]
-        let attended = context_weights.matmul(context.value) + self_weight * value; // [b, h, q, hd]
-        self.merge(attended)
+        let qkv = self.c_attn.forward(input); // [b, q, 3 d]
+        let attended = prefix_attention(qkv, context.qkv.clone(), prefixes, self.n_head); // [b, q, d]
+        self.c_proj.forward(attended)
     }
 }

@@ -74,17 +74,12 @@ impl Block {
     /// # Shapes
     ///
     /// - input: `[batch, tokens, d_model]`
-    /// - causal_mask: `[1, 1, tokens, tokens]`
     /// - output: `[batch, tokens, d_model]`
-    pub fn forward_context(
-        &self,
-        input: Tensor<3>,
-        causal_mask: &Tensor<4>,
-    ) -> (Tensor<3>, KeyValue) {
+    pub fn forward_context(&self, input: Tensor<3>) -> (Tensor<3>, KeyValue) {
         let eps = self.layer_norm_eps;
-        let (attended, cache) = self
-            .attn
-            .forward_context(layer_norm(&self.ln_1, input.clone(), eps), causal_mask);
+        let (attended, cache) =
+            self.attn
+                .forward_context(layer_norm(&self.ln_1, input.clone(), eps));
         let hidden = input + attended;
         let output = hidden.clone() + self.mlp.forward(layer_norm(&self.ln_2, hidden, eps));
         (output, cache)
@@ -95,18 +90,17 @@ impl Block {
     /// # Shapes
     ///
     /// - input: `[batch, queries, d_model]`
-    /// - mask: `[1, 1, queries, visible]`
+    /// - prefixes: `queries` entries, query `i` sees context tokens `0..prefixes[i]`
     /// - output: `[batch, queries, d_model]`
     pub fn forward_query(
         &self,
         input: Tensor<3>,
         context: &KeyValue,
-        visible: usize,
-        mask: Option<&Tensor<4>>,
+        prefixes: &[usize],
     ) -> Tensor<3> {
         let eps = self.layer_norm_eps;
         let normed = layer_norm(&self.ln_1, input.clone(), eps);
-        let attended = self.attn.forward_query(normed, context, visible, mask);
+        let attended = self.attn.forward_query(normed, context, prefixes);
         let hidden = input + attended;
         hidden.clone() + self.mlp.forward(layer_norm(&self.ln_2, hidden, eps))
     }

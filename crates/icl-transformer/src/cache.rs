@@ -1,7 +1,7 @@
 //! [`ContextCache`]: a context encoded once, to be queried at any prefix.
 //!
 //! Encoding a prompt's context runs its tokens through every layer once and
-//! keeps, per layer, the tokens' keys and values. A query against prefix `p`
+//! keeps, per layer, the tokens' projections (their keys and values). A query against prefix `p`
 //! then needs only the first `p` cached tokens of each layer and the pair
 //! `p - 1` (which its own token reads), so any number of queries at any
 //! prefix cost one pass of the query tokens alone.
@@ -10,7 +10,7 @@ use burn::tensor::{Device, Tensor};
 
 use crate::attention::KeyValue;
 
-/// Per-layer keys and values of a batch of encoded contexts.
+/// Per-layer projections (keys and values) of a batch of encoded contexts.
 ///
 /// Holds tensors on the model's device; on an autodiff device they keep the
 /// graph back to the model's weights and the context inputs.
@@ -19,7 +19,7 @@ pub struct ContextCache {
     /// Row `p` is pair `p - 1` as `[x, y]`, row 0 is zeros: the pair read by
     /// a token at prefix `p`. `[batch, pairs + 1, 2 * state_dim]`.
     pub(crate) previous_pairs: Tensor<3>,
-    /// Keys and values of the context tokens, one entry per layer.
+    /// Projections of the context tokens, one entry per layer.
     pub(crate) layers: Vec<KeyValue>,
     pub(crate) batch: usize,
     pub(crate) pairs: usize,
@@ -52,8 +52,7 @@ impl ContextCache {
                 .layers
                 .into_iter()
                 .map(|kv| KeyValue {
-                    key: kv.key.detach(),
-                    value: kv.value.detach(),
+                    qkv: kv.qkv.detach(),
                 })
                 .collect(),
             ..self

@@ -278,12 +278,10 @@ impl InContextTransformer {
             self.embedding.positions(pairs),
         ); // [b, p, d]
 
-        // One mask for every layer and head: token i attends to tokens 0..=i.
-        let causal_mask = additive_mask(pairs, pairs, |i, k| k <= i, &device);
         let mut hidden = tokens;
         let mut layers = Vec::with_capacity(self.h.len());
         for block in &self.h {
-            let (next, kv) = block.forward_context(hidden, &causal_mask);
+            let (next, kv) = block.forward_context(hidden);
             hidden = next;
             layers.push(kv);
         }
@@ -321,8 +319,9 @@ impl InContextTransformer {
                 let previous_pair = cache.previous_pairs.clone().narrow(1, prefix, 1); // [b, 1, 2n]
                 let position = self.embedding.wpe.val().narrow(0, prefix, 1); // [1, d]
                 let mut hidden = self.embedding.forward(previous_pair, queries, position);
+                let prefixes = vec![prefix; count];
                 for (block, kv) in self.h.iter().zip(&cache.layers) {
-                    hidden = block.forward_query(hidden, kv, prefix, None);
+                    hidden = block.forward_query(hidden, kv, &prefixes);
                 }
                 Ok(hidden)
             }
@@ -337,8 +336,6 @@ impl InContextTransformer {
                 for &prefix in prefixes {
                     self.check_prefix(cache, prefix)?;
                 }
-                // Only the context tokens some query may see.
-                let visible = prefixes.iter().copied().max().unwrap_or(0);
                 let index = Tensor::<1, Int>::from_data(
                     TensorData::new(
                         prefixes.iter().map(|&p| p as i64).collect::<Vec<_>>(),
@@ -349,9 +346,8 @@ impl InContextTransformer {
                 let previous_pair = cache.previous_pairs.clone().select(1, index.clone()); // [b, q, 2n]
                 let position = self.embedding.positions_at(index); // [q, d]
                 let mut hidden = self.embedding.forward(previous_pair, queries, position);
-                let mask = additive_mask(count, visible, |q, k| k < prefixes[q], &device);
                 for (block, kv) in self.h.iter().zip(&cache.layers) {
-                    hidden = block.forward_query(hidden, kv, visible, Some(&mask));
+                    hidden = block.forward_query(hidden, kv, prefixes);
                 }
                 Ok(hidden)
             }
@@ -405,27 +401,6 @@ enum Prefixes<'a> {
     Uniform(usize),
     /// Query `q` against prefix `prefixes[q]`.
     PerQuery(&'a [usize]),
-}
-
-/// An additive attention mask `[1, 1, rows, cols]`: `0` where `visible(row,
-/// col)`, `-inf` elsewhere.
-fn additive_mask(
-    rows: usize,
-    cols: usize,
-    visible: impl Fn(usize, usize) -> bool,
-    device: &Device,
-) -> Tensor<4> {
-    let values: Vec<f32> = (0..rows)
-        .flat_map(|row| (0..cols).map(move |col| (row, col)))
-        .map(|(row, col)| {
-            if visible(row, col) {
-                0.0
-            } else {
-                f32::NEG_INFINITY
-            }
-        })
-        .collect();
-    Tensor::from_data(TensorData::new(values, [1, 1, rows, cols]), device)
 }
 
 #[cfg(test)]

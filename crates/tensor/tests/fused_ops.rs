@@ -1,10 +1,12 @@
 //! The fused operations against burn's own on every CPU backend: the same values, and through
-//! autodiff the same gradients, on random inputs; strided views included.
+//! autodiff the same gradients, on random inputs; strided views included. The fused attention
+//! against a query-by-query composition of burn's operations (no mask: each query's visible
+//! keys cut out).
 
 use burn::module::Param;
 use burn::nn::LayerNormConfig;
 use burn::tensor::activation::{gelu, softmax};
-use lilad_tensor::ops::{layer_norm, softmax_last};
+use lilad_tensor::ops::{causal_attention, layer_norm, prefix_attention, softmax_last};
 use lilad_tensor::{BackendKind, Device, Tensor, tensor_from_f32, tensor_to_vec};
 use proptest::prelude::*;
 
@@ -50,8 +52,121 @@ fn gradient_at(
     x.grad(&grads).expect("x is tracked")
 }
 
+/// Multi-head attention query by query from burn's operations: query `i` against the first
+/// `prefixes[i]` context keys and its own, `softmax(q K^T / sqrt(hd)) V`, heads concatenated.
+///
+/// # Shapes
+/// - query_qkv: `[batch, queries, 3 d]`, context_qkv: `[batch, context, 3 d]`
+/// - output: `[batch, queries, d]`
+fn attention_query_by_query(
+    query_qkv: Tensor<3>,
+    context_qkv: Tensor<3>,
+    prefixes: &[usize],
+    n_head: usize,
+) -> Tensor<3> {
+    let [batch, queries, width] = query_qkv.dims();
+    let d = width / 3;
+    let head_dim = d / n_head;
+    let heads = |qkv: &Tensor<3>, part: usize| {
+        let tokens = qkv.dims()[1];
+        qkv.clone()
+            .narrow(2, part * d, d)
+            .reshape([batch, tokens, n_head, head_dim])
+            .swap_dims(1, 2) // [batch, heads, tokens, head_dim]
+    };
+    let (query, own_key, own_value) = (
+        heads(&query_qkv, 0),
+        heads(&query_qkv, 1),
+        heads(&query_qkv, 2),
+    );
+    let (key, value) = (heads(&context_qkv, 1), heads(&context_qkv, 2));
+    let outputs = prefixes
+        .iter()
+        .enumerate()
+        .map(|(i, &prefix)| {
+            let mut keys = vec![own_key.clone().narrow(2, i, 1)];
+            let mut values = vec![own_value.clone().narrow(2, i, 1)];
+            if prefix > 0 {
+                keys.insert(0, key.clone().narrow(2, 0, prefix));
+                values.insert(0, value.clone().narrow(2, 0, prefix));
+            }
+            let scores = query
+                .clone()
+                .narrow(2, i, 1)
+                .matmul(Tensor::cat(keys, 2).swap_dims(2, 3))
+                / (head_dim as f64).sqrt(); // [b, h, 1, prefix + 1]
+            softmax(scores, 3).matmul(Tensor::cat(values, 2)) // [b, h, 1, hd]
+        })
+        .collect();
+    Tensor::cat(outputs, 2)
+        .swap_dims(1, 2)
+        .reshape([batch, queries, d])
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: 16, failure_persistence: None, ..ProptestConfig::default() })]
+
+    #[test]
+    fn attention_matches_burns_query_by_query_in_value_and_gradient(
+        seed in any::<u64>(),
+        batch in 1usize..3,
+        n_head in 1usize..4,
+        head_dim in 1usize..10,
+        queries in 1usize..7,
+        context in 0usize..6,
+        prefix_seeds in proptest::collection::vec(any::<usize>(), 7),
+        causal in any::<bool>(),
+    ) {
+        let width = 3 * n_head * head_dim;
+        let context = if causal { queries } else { context };
+        let prefixes: Vec<usize> = if causal {
+            (0..queries).collect()
+        } else {
+            prefix_seeds[..queries].iter().map(|p| p % (context + 1)).collect()
+        };
+        let query_values = values(seed, batch * queries * width, 2.0);
+        let context_values = values(seed ^ 1, batch * context * width, 2.0);
+        let weights = values(seed ^ 2, batch * queries * width / 3, 1.0);
+        for &backend in BackendKind::CPU {
+            let device = backend.autodiff_device();
+            let query_qkv = tensor_from_f32(&query_values, [batch, queries, width], &device).require_grad();
+            let context_qkv = if causal {
+                query_qkv.clone()
+            } else {
+                tensor_from_f32(&context_values, [batch, context, width], &device).require_grad()
+            };
+            let fused = if causal {
+                causal_attention(query_qkv.clone(), n_head)
+            } else {
+                prefix_attention(query_qkv.clone(), context_qkv.clone(), &prefixes, n_head)
+            };
+            let burns = attention_query_by_query(query_qkv.clone(), context_qkv.clone(), &prefixes, n_head);
+            assert_close(&format!("{} attention", backend.name()), fused.clone(), burns.clone(), 2e-6);
+            let w = tensor_from_f32(&weights, [batch, queries, width / 3], &device);
+            let fused_grads = (fused * w.clone()).sum().backward();
+            let burns_grads = (burns * w).sum().backward();
+            assert_close(
+                &format!("{} attention gradient at the queries' projections", backend.name()),
+                query_qkv.grad(&fused_grads).unwrap(),
+                query_qkv.grad(&burns_grads).unwrap(),
+                2e-5,
+            );
+            if causal {
+                continue;
+            }
+            let fused_at_context = context_qkv.grad(&fused_grads).unwrap();
+            match context_qkv.grad(&burns_grads) {
+                Some(burns_at_context) => assert_close(
+                    &format!("{} attention gradient at the context's projections", backend.name()),
+                    fused_at_context,
+                    burns_at_context,
+                    2e-5,
+                ),
+                // No query sees a context token.
+                None => prop_assert!(tensor_to_vec(fused_at_context).iter().all(|&g| g == 0.0)),
+            }
+        }
+    }
 
     #[test]
     fn gelu_and_softmax_match_burns_in_value_and_gradient(

@@ -17,12 +17,12 @@ use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind, unary};
 use burn::backend::flex::FlexTensor;
-use burn::backend::ops::ActivationOps;
+use burn::backend::ops::{ActivationOps, FloatTensorOps};
 use burn::backend::tensor::FloatTensor;
-use burn::backend::{Autodiff, Backend, Flex, TensorMetadata, backend_extension};
-use burn::tensor::{DType, Shape, TensorData};
+use burn::backend::{Autodiff, AutodiffBackend, Backend, Flex, TensorMetadata, backend_extension};
+use burn::tensor::{DType, Shape, Slice, TensorData};
 
-use super::simd;
+use super::{attention, simd};
 
 /// The fused operations (see the module's documentation).
 #[backend_extension(Flex, NdArray, Cube: cfg(feature = "wgpu"), Autodiff)]
@@ -70,6 +70,64 @@ pub trait FusedOps: Backend {
         epsilon: f64,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
         composed_layer_norm_backward::<Self>(x, gamma, grad, epsilon)
+    }
+
+    /// Causal multi-head self-attention read from `c_attn`'s projections: token `i` attends
+    /// to tokens `0..=i` (the formulas are those of `super::attention`).
+    ///
+    /// # Shapes
+    /// - qkv: `[batch, tokens, 3 d]`
+    /// - output: `[batch, tokens, d]`, the heads concatenated
+    fn fused_causal_attention(qkv: FloatTensor<Self>, n_head: usize) -> FloatTensor<Self> {
+        let tokens = qkv.shape()[1];
+        composed_attention::<Self>(qkv, None, &causal_prefixes(tokens), n_head)
+    }
+
+    /// The causal attention's backward pass: the gradient at `qkv` from `grad` at the output.
+    fn fused_causal_attention_backward(
+        qkv: FloatTensor<Self>,
+        n_head: usize,
+        grad: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
+        let tokens = qkv.shape()[1];
+        composed_attention_backward::<Self>(qkv, None, causal_prefixes(tokens), n_head, grad).0
+    }
+
+    /// Multi-head attention of query tokens over the first `prefixes[i]` context tokens and
+    /// themselves, never over the other queries, read from `c_attn`'s projections of both.
+    ///
+    /// # Shapes
+    /// - query_qkv: `[batch, queries, 3 d]`
+    /// - context_qkv: `[batch, context, 3 d]`, `prefixes[i] <= context`
+    /// - output: `[batch, queries, d]`
+    fn fused_prefix_attention(
+        query_qkv: FloatTensor<Self>,
+        context_qkv: FloatTensor<Self>,
+        prefixes: Vec<usize>,
+        n_head: usize,
+    ) -> FloatTensor<Self> {
+        composed_attention::<Self>(query_qkv, Some(context_qkv), &prefixes, n_head)
+    }
+
+    /// The prefix attention's backward pass: the gradients at `query_qkv` and `context_qkv`.
+    fn fused_prefix_attention_backward(
+        query_qkv: FloatTensor<Self>,
+        context_qkv: FloatTensor<Self>,
+        prefixes: Vec<usize>,
+        n_head: usize,
+        grad: FloatTensor<Self>,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        let (d_query, d_context) = composed_attention_backward::<Self>(
+            query_qkv,
+            Some(context_qkv),
+            prefixes,
+            n_head,
+            grad,
+        );
+        (
+            d_query,
+            d_context.expect("a context was given, so it has a gradient"),
+        )
     }
 }
 
@@ -120,6 +178,128 @@ fn composed_layer_norm_backward<B: Backend>(
         B::float_reshape(dgamma, Shape::new([n])),
         B::float_reshape(dbeta, Shape::new([n])),
     )
+}
+
+/// The prefixes of causal self-attention over `tokens` tokens: token `i` sees the `i` before it.
+fn causal_prefixes(tokens: usize) -> Vec<usize> {
+    (0..tokens).collect()
+}
+
+/// The fused attention from `B`'s own operations: the scores of the visible context keys
+/// (masked with `-inf`) and of the query's own key, one softmax, the weighted values.
+/// `context_qkv` `None`: the context is the queries' own tokens (causal with
+/// [`causal_prefixes`]).
+fn composed_attention<B: Backend>(
+    query_qkv: FloatTensor<B>,
+    context_qkv: Option<FloatTensor<B>>,
+    prefixes: &[usize],
+    n_head: usize,
+) -> FloatTensor<B> {
+    let shape = query_qkv.shape();
+    let (batch, queries, d) = (shape[0], shape[1], shape[2] / 3);
+    let head_dim = d / n_head;
+    let device = query_qkv.device();
+    // Part 0 (queries), 1 (keys) or 2 (values) as `[batch, n_head, tokens, head_dim]`.
+    let heads = |qkv: &FloatTensor<B>, part: usize| {
+        let tokens = qkv.shape()[1];
+        let columns = Slice::new((part * d) as isize, Some(((part + 1) * d) as isize), 1);
+        let part = B::float_slice(qkv.clone(), &[Slice::full(), Slice::full(), columns]);
+        let part = B::float_reshape(part, Shape::new([batch, tokens, n_head, head_dim]));
+        B::float_swap_dims(part, 1, 2)
+    };
+    let scale = (head_dim as f64).sqrt().recip();
+    let query = B::float_mul_scalar(heads(&query_qkv, 0), scale.into());
+    let (self_key, self_value) = (heads(&query_qkv, 1), heads(&query_qkv, 2));
+    let context = context_qkv.unwrap_or_else(|| query_qkv.clone());
+    let context_tokens = context.shape()[1];
+    let attended = if context_tokens == 0 {
+        // The softmax of the query's own score alone is 1.
+        self_value
+    } else {
+        let key = heads(&context, 1);
+        let value = heads(&context, 2);
+        let scores = B::float_matmul(query.clone(), B::float_swap_dims(key, 2, 3)); // [b, h, q, c]
+        let mask: Vec<f32> = prefixes
+            .iter()
+            .flat_map(|&p| {
+                (0..context_tokens).map(move |k| if k < p { 0.0 } else { f32::NEG_INFINITY })
+            })
+            .collect();
+        let mask = B::float_from_data(
+            TensorData::new(mask, [1, 1, queries, context_tokens]),
+            &device,
+        );
+        let scores = B::float_add(scores, mask);
+        let self_score = B::float_sum_dim(B::float_mul(query, self_key), 3); // [b, h, q, 1]
+        let weights = B::softmax(B::float_cat(vec![scores, self_score], 3), 3); // [b, h, q, c + 1]
+        let last = |range: std::ops::Range<usize>| {
+            let dims = Slice::new(range.start as isize, Some(range.end as isize), 1);
+            B::float_slice(
+                weights.clone(),
+                &[Slice::full(), Slice::full(), Slice::full(), dims],
+            )
+        };
+        let context_weights = last(0..context_tokens);
+        let self_weight = last(context_tokens..context_tokens + 1);
+        B::float_add(
+            B::float_matmul(context_weights, value),
+            B::float_mul(self_weight, self_value),
+        ) // [b, h, q, hd]
+    };
+    B::float_reshape(
+        B::float_swap_dims(attended, 1, 2),
+        Shape::new([batch, queries, d]),
+    )
+}
+
+/// [`composed_attention`]'s gradients at its inputs, from `grad` at its output: the composed
+/// forward pass run on `Autodiff<B>` and differentiated.
+fn composed_attention_backward<B: Backend>(
+    query_qkv: FloatTensor<B>,
+    context_qkv: Option<FloatTensor<B>>,
+    prefixes: Vec<usize>,
+    n_head: usize,
+    grad: FloatTensor<B>,
+) -> (FloatTensor<B>, Option<FloatTensor<B>>) {
+    type A<B> = Autodiff<B>;
+    let leaf = |t: FloatTensor<B>| A::<B>::float_set_require_grad(A::<B>::from_inner(t), true);
+    let query = leaf(query_qkv.clone());
+    let context = context_qkv.clone().map(leaf);
+    let out = composed_attention::<A<B>>(query.clone(), context.clone(), &prefixes, n_head);
+    let objective = A::<B>::float_sum(A::<B>::float_mul(out, A::<B>::from_inner(grad)));
+    let grads = A::<B>::backward(objective);
+    let or_zeros = |tensor: &FloatTensor<A<B>>, like: FloatTensor<B>| {
+        A::<B>::grad(tensor, &grads).unwrap_or_else(|| B::float_mul_scalar(like, 0.0.into()))
+    };
+    let d_query = or_zeros(&query, query_qkv);
+    let d_context = context.map(|c| or_zeros(&c, context_qkv.expect("given with context")));
+    (d_query, d_context)
+}
+
+/// The sizes of an attention over `[batch, tokens, 3 d]` projections, where they fit one
+/// (`3 d` divisible by 3 and `d` by `n_head`, one batch for query and context).
+fn attention_shape(
+    query_qkv: &FlexTensor,
+    context_qkv: Option<&FlexTensor>,
+    n_head: usize,
+) -> Option<attention::AttentionShape> {
+    let query = query_qkv.shape();
+    let context = context_qkv.map_or_else(|| query.clone(), |c| c.shape());
+    if query.num_dims() != 3 || context.num_dims() != 3 || n_head == 0 {
+        return None;
+    }
+    let width = query[2];
+    let fits = width % 3 == 0
+        && (width / 3) % n_head == 0
+        && context[2] == width
+        && context[0] == query[0];
+    fits.then(|| attention::AttentionShape {
+        batch: query[0],
+        queries: query[1],
+        context: context[1],
+        n_head,
+        head_dim: width / 3 / n_head,
+    })
 }
 
 /// The contiguous `f32` values of a flex tensor (copied into place when it is a strided view),
@@ -238,6 +418,124 @@ impl FusedOps for Flex {
             (x, gamma, grad) => {
                 let back = |t: Result<FlexTensor, FlexTensor>| t.unwrap_or_else(|t| t);
                 composed_layer_norm_backward::<Self>(back(x), back(gamma), back(grad), epsilon)
+            }
+        }
+    }
+
+    fn fused_causal_attention(qkv: FloatTensor<Self>, n_head: usize) -> FloatTensor<Self> {
+        let Some(shape) = attention_shape(&qkv, None, n_head) else {
+            let tokens = qkv.shape()[1];
+            return composed_attention::<Self>(qkv, None, &causal_prefixes(tokens), n_head);
+        };
+        match contiguous_f32(qkv) {
+            Ok(qkv) => {
+                let prefixes = causal_prefixes(shape.queries);
+                let out = attention::forward(values(&qkv), None, &prefixes, shape);
+                flex_tensor(
+                    out,
+                    Shape::new([shape.batch, shape.queries, shape.n_head * shape.head_dim]),
+                )
+            }
+            Err(qkv) => {
+                composed_attention::<Self>(qkv, None, &causal_prefixes(shape.queries), n_head)
+            }
+        }
+    }
+
+    fn fused_causal_attention_backward(
+        qkv: FloatTensor<Self>,
+        n_head: usize,
+        grad: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
+        let tokens = qkv.shape()[1];
+        let prefixes = causal_prefixes(tokens);
+        let shape = attention_shape(&qkv, None, n_head);
+        match (shape, contiguous_f32(qkv), contiguous_f32(grad)) {
+            (Some(shape), Ok(qkv), Ok(grad))
+                if grad.shape()
+                    == Shape::new([shape.batch, shape.queries, shape.n_head * shape.head_dim]) =>
+            {
+                let (d_qkv, _) =
+                    attention::backward(values(&qkv), None, &prefixes, shape, values(&grad));
+                flex_tensor(d_qkv, qkv.shape())
+            }
+            (_, qkv, grad) => {
+                let back = |t: Result<FlexTensor, FlexTensor>| t.unwrap_or_else(|t| t);
+                composed_attention_backward::<Self>(back(qkv), None, prefixes, n_head, back(grad)).0
+            }
+        }
+    }
+
+    fn fused_prefix_attention(
+        query_qkv: FloatTensor<Self>,
+        context_qkv: FloatTensor<Self>,
+        prefixes: Vec<usize>,
+        n_head: usize,
+    ) -> FloatTensor<Self> {
+        let shape = attention_shape(&query_qkv, Some(&context_qkv), n_head)
+            .filter(|s| prefixes.len() == s.queries && prefixes.iter().all(|&p| p <= s.context));
+        match (
+            shape,
+            contiguous_f32(query_qkv),
+            contiguous_f32(context_qkv),
+        ) {
+            (Some(shape), Ok(query), Ok(context)) => {
+                let out =
+                    attention::forward(values(&query), Some(values(&context)), &prefixes, shape);
+                flex_tensor(
+                    out,
+                    Shape::new([shape.batch, shape.queries, shape.n_head * shape.head_dim]),
+                )
+            }
+            (_, query, context) => {
+                let back = |t: Result<FlexTensor, FlexTensor>| t.unwrap_or_else(|t| t);
+                composed_attention::<Self>(back(query), Some(back(context)), &prefixes, n_head)
+            }
+        }
+    }
+
+    fn fused_prefix_attention_backward(
+        query_qkv: FloatTensor<Self>,
+        context_qkv: FloatTensor<Self>,
+        prefixes: Vec<usize>,
+        n_head: usize,
+        grad: FloatTensor<Self>,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        let shape = attention_shape(&query_qkv, Some(&context_qkv), n_head)
+            .filter(|s| prefixes.len() == s.queries && prefixes.iter().all(|&p| p <= s.context))
+            .filter(|s| grad.shape() == Shape::new([s.batch, s.queries, s.n_head * s.head_dim]));
+        match (
+            shape,
+            contiguous_f32(query_qkv),
+            contiguous_f32(context_qkv),
+            contiguous_f32(grad),
+        ) {
+            (Some(shape), Ok(query), Ok(context), Ok(grad)) => {
+                let (d_query, d_context) = attention::backward(
+                    values(&query),
+                    Some(values(&context)),
+                    &prefixes,
+                    shape,
+                    values(&grad),
+                );
+                (
+                    flex_tensor(d_query, query.shape()),
+                    flex_tensor(d_context, context.shape()),
+                )
+            }
+            (_, query, context, grad) => {
+                let back = |t: Result<FlexTensor, FlexTensor>| t.unwrap_or_else(|t| t);
+                let (d_query, d_context) = composed_attention_backward::<Self>(
+                    back(query),
+                    Some(back(context)),
+                    prefixes,
+                    n_head,
+                    back(grad),
+                );
+                (
+                    d_query,
+                    d_context.expect("a context was given, so it has a gradient"),
+                )
             }
         }
     }
@@ -365,6 +663,105 @@ impl<B: Backend + FusedOps, C: CheckpointStrategy> FusedOps for Autodiff<B, C> {
                 gamma.into_primitive(),
                 beta.into_primitive(),
                 epsilon,
+            )),
+        }
+    }
+
+    fn fused_causal_attention(qkv: FloatTensor<Self>, n_head: usize) -> FloatTensor<Self> {
+        #[derive(Debug)]
+        struct FusedCausalAttention;
+
+        impl<B: Backend + FusedOps> Backward<B, 1> for FusedCausalAttention {
+            /// The projections and the number of heads.
+            type State = (NodeId, usize);
+
+            fn backward(
+                self,
+                ops: Ops<Self::State, 1>,
+                grads: &mut Gradients,
+                checkpointer: &mut Checkpointer,
+            ) {
+                let (qkv_state, n_head) = ops.state;
+                let qkv = checkpointer.retrieve_node_output(qkv_state);
+                unary::<B, _>(ops.parents, ops.node, grads, |grad| {
+                    B::fused_causal_attention_backward(qkv, n_head, grad)
+                });
+            }
+        }
+
+        match FusedCausalAttention
+            .prepare::<C>([qkv.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(mut prep) => {
+                let state = prep.checkpoint(&qkv);
+                prep.finish(
+                    (state, n_head),
+                    B::fused_causal_attention(qkv.into_primitive(), n_head),
+                )
+            }
+            OpsKind::UnTracked(prep) => {
+                prep.finish(B::fused_causal_attention(qkv.into_primitive(), n_head))
+            }
+        }
+    }
+
+    fn fused_prefix_attention(
+        query_qkv: FloatTensor<Self>,
+        context_qkv: FloatTensor<Self>,
+        prefixes: Vec<usize>,
+        n_head: usize,
+    ) -> FloatTensor<Self> {
+        #[derive(Debug)]
+        struct FusedPrefixAttention;
+
+        impl<B: Backend + FusedOps> Backward<B, 2> for FusedPrefixAttention {
+            /// Both projections, the prefixes and the number of heads.
+            type State = (NodeId, NodeId, Vec<usize>, usize);
+
+            fn backward(
+                self,
+                ops: Ops<Self::State, 2>,
+                grads: &mut Gradients,
+                checkpointer: &mut Checkpointer,
+            ) {
+                let [node_query, node_context] = ops.parents;
+                let grad = grads.consume::<B>(&ops.node);
+                let (query_state, context_state, prefixes, n_head) = ops.state;
+                let query = checkpointer.retrieve_node_output::<FloatTensor<B>>(query_state);
+                let context = checkpointer.retrieve_node_output::<FloatTensor<B>>(context_state);
+                let (d_query, d_context) =
+                    B::fused_prefix_attention_backward(query, context, prefixes, n_head, grad);
+                for (node, grad) in [(node_query, d_query), (node_context, d_context)] {
+                    if let Some(node) = node {
+                        grads.register::<B>(node.id, grad);
+                    }
+                }
+            }
+        }
+
+        match FusedPrefixAttention
+            .prepare::<C>([query_qkv.node(), context_qkv.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(mut prep) => {
+                let query_state = prep.checkpoint(&query_qkv);
+                let context_state = prep.checkpoint(&context_qkv);
+                let output = B::fused_prefix_attention(
+                    query_qkv.into_primitive(),
+                    context_qkv.into_primitive(),
+                    prefixes.clone(),
+                    n_head,
+                );
+                prep.finish((query_state, context_state, prefixes, n_head), output)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::fused_prefix_attention(
+                query_qkv.into_primitive(),
+                context_qkv.into_primitive(),
+                prefixes,
+                n_head,
             )),
         }
     }

@@ -1,10 +1,12 @@
 //! Fused operations the models use in place of burn's compositions: the exact GELU, the
-//! softmax and LayerNorm, forward and backward, each one node of the autodiff graph.
+//! softmax, LayerNorm and multi-head attention, forward and backward, each one node of the
+//! autodiff graph.
 //!
 //! ```text
 //! gelu(x)       = x Phi(x)                 d/dx = Phi(x) + x phi(x)
 //! softmax(x)_i  = exp(x_i) / sum_k exp(x_k)   backward: y (g - sum(g y))
 //! layer_norm(x) = gamma (x - mean) / sqrt(var + eps) + beta      over the last dimension
+//! attention     = concat_h softmax(q_i k_j / sqrt(hd) over the keys query i sees) v
 //! ```
 //!
 //! They run on every backend through [`FusedOps`], a burn backend extension: flex computes them
@@ -12,12 +14,16 @@
 //! its `f64` value), the other backends with their own operations. Same values on every thread
 //! count: each output element depends on its own inputs (the softmax and LayerNorm on their own
 //! row) only, and LayerNorm's parameter gradients are summed over the rows in order on one
-//! thread.
+//! thread. The attention (`attention`) reads the heads straight from `c_attn`'s projections,
+//! multiplies with faer's products per batch element and head, and computes each batch
+//! element on one task in a fixed order.
 //!
 //! # Shapes
-//! Any shape; the output has the input's. The softmax and LayerNorm run along the last
-//! dimension, LayerNorm's `gamma` and `beta` are `[last dimension]`.
+//! The GELU, softmax and LayerNorm: any shape, the output has the input's; the softmax and
+//! LayerNorm run along the last dimension, LayerNorm's `gamma` and `beta` are
+//! `[last dimension]`. The attention: see [`causal_attention`] and [`prefix_attention`].
 
+mod attention;
 mod extension;
 mod simd;
 
@@ -56,5 +62,42 @@ pub fn layer_norm<const D: usize>(
         gamma.into_dispatch(),
         beta.into_dispatch(),
         epsilon,
+    ))
+}
+
+/// Causal multi-head self-attention (GPT-2's) read from `c_attn`'s projections: token `i`
+/// attends to tokens `0..=i`, `softmax(q k^T / sqrt(head_dim)) v` per head.
+///
+/// # Shapes
+/// - qkv: `[batch, tokens, 3 d]` (queries, keys, values; head `h` at columns `h head_dim..`
+///   of each)
+/// - output: `[batch, tokens, d]`, the heads concatenated
+pub fn causal_attention(qkv: Tensor<3>, n_head: usize) -> Tensor<3> {
+    Tensor::from_dispatch(<Dispatch as FusedOps>::fused_causal_attention(
+        qkv.into_dispatch(),
+        n_head,
+    ))
+}
+
+/// Multi-head attention of each query over the first `prefixes[i]` context tokens and
+/// itself (never over the other queries): the same numbers as query `i` placed after those
+/// tokens in a causal pass.
+///
+/// # Shapes
+/// - query_qkv: `[batch, queries, 3 d]`, `c_attn`'s projections of the queries
+/// - context_qkv: `[batch, context, 3 d]`, those of the context tokens
+/// - prefixes: one per query, each at most `context`
+/// - output: `[batch, queries, d]`
+pub fn prefix_attention(
+    query_qkv: Tensor<3>,
+    context_qkv: Tensor<3>,
+    prefixes: &[usize],
+    n_head: usize,
+) -> Tensor<3> {
+    Tensor::from_dispatch(<Dispatch as FusedOps>::fused_prefix_attention(
+        query_qkv.into_dispatch(),
+        context_qkv.into_dispatch(),
+        prefixes.to_vec(),
+        n_head,
     ))
 }

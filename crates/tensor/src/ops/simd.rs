@@ -67,7 +67,7 @@ fn rational_erf(x: f32) -> f32 {
 
 /// `exp(x)` for `x` in `[-87, 88]` (clamped there).
 #[inline(always)]
-fn exp(x: f32) -> f32 {
+pub(super) fn exp(x: f32) -> f32 {
     // 1.5 * 2^23: adding it rounds to an integer, held in the low mantissa bits.
     const ROUND: f32 = 12_582_912.0;
     let x = x.clamp(-87.0, 88.0);
