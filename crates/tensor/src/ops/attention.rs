@@ -119,6 +119,9 @@ fn axpy(alpha: f32, x: &[f32], y: &mut [f32]) {
     }
 }
 
+/// Queries per task of the forward pass.
+const QUERY_BLOCK: usize = 64;
+
 /// Row-major `[rows, cols]` views with a row stride, over a batch element's projections.
 fn view(values: &[f32], rows: usize, cols: usize, row_stride: usize) -> MatRef<'_, f32> {
     MatRef::from_row_major_slice_with_stride(values, rows, cols, row_stride)
@@ -220,42 +223,55 @@ pub(crate) fn forward(
     if out.is_empty() {
         return out;
     }
-    let visible = prefixes.iter().copied().max().unwrap_or(0);
+    let context_rows = shape.context * row;
     out.par_chunks_mut(queries * d)
         .enumerate()
         .for_each(|(b, out)| {
-            let rows = Rows {
-                query: &query_qkv[b * queries * row..][..queries * row],
-                context: &context_qkv[b * shape.context * row..][..shape.context * row],
-                queries,
-                visible,
-                d,
-                hd,
-                scale: (hd as f32).sqrt().recip(),
-            };
-            Arch::new().dispatch(
-                #[inline(always)]
-                || {
-                    let mut weights = vec![0.0f32; queries * visible];
-                    let mut own = vec![0.0f32; queries];
-                    for h in 0..shape.n_head {
-                        rows.weights(h, prefixes, &mut weights, &mut own);
-                        if visible > 0 {
-                            matmul(
-                                view_mut(&mut out[h * hd..], queries, hd, d),
-                                Accum::Replace,
-                                view(&weights, queries, visible, visible),
-                                rows.context_of(2, h),
-                                1.0,
-                                Par::Seq,
-                            );
-                        }
-                        for (i, &w) in own.iter().enumerate() {
-                            axpy(w, rows.query(i, 2, h), &mut out[i * d + h * hd..][..hd]);
-                        }
-                    }
-                },
-            );
+            let query_rows = &query_qkv[b * queries * row..][..queries * row];
+            let context = &context_qkv[b * context_rows..][..context_rows];
+            // Blocks of queries in parallel too: a single context may be queried by thousands
+            // of states (certification). The blocks are fixed, so the values do not depend on
+            // the number of threads.
+            out.par_chunks_mut(QUERY_BLOCK * d)
+                .enumerate()
+                .for_each(|(block, out)| {
+                    let start = block * QUERY_BLOCK;
+                    let count = out.len() / d;
+                    let prefixes = &prefixes[start..start + count];
+                    let visible = prefixes.iter().copied().max().unwrap_or(0);
+                    let rows = Rows {
+                        query: &query_rows[start * row..][..count * row],
+                        context,
+                        queries: count,
+                        visible,
+                        d,
+                        hd,
+                        scale: (hd as f32).sqrt().recip(),
+                    };
+                    Arch::new().dispatch(
+                        #[inline(always)]
+                        || {
+                            let mut weights = vec![0.0f32; count * visible];
+                            let mut own = vec![0.0f32; count];
+                            for h in 0..shape.n_head {
+                                rows.weights(h, prefixes, &mut weights, &mut own);
+                                if visible > 0 {
+                                    matmul(
+                                        view_mut(&mut out[h * hd..], count, hd, d),
+                                        Accum::Replace,
+                                        view(&weights, count, visible, visible),
+                                        rows.context_of(2, h),
+                                        1.0,
+                                        Par::Seq,
+                                    );
+                                }
+                                for (i, &w) in own.iter().enumerate() {
+                                    axpy(w, rows.query(i, 2, h), &mut out[i * d + h * hd..][..hd]);
+                                }
+                            }
+                        },
+                    );
+                });
         });
     out
 }
@@ -483,6 +499,16 @@ mod tests {
         let prefixes = [0, 1, 4, 2, 3, 4, 0];
         let out = forward(&query_qkv, Some(&context_qkv), &prefixes, s);
         let expected = reference(&query_qkv, &context_qkv, &prefixes, s);
+        for (o, e) in out.iter().zip(&expected) {
+            assert!((*o as f64 - e).abs() < 1e-6, "{o} against {e}");
+        }
+        // More queries than one task takes, against one context (certification's case).
+        let many = shape(1, 2 * QUERY_BLOCK + 5, 4);
+        let query_qkv = values(many.queries * 45, 8);
+        let context_qkv = values(4 * 45, 9);
+        let prefixes: Vec<usize> = (0..many.queries).map(|i| (i * 7) % 5).collect();
+        let out = forward(&query_qkv, Some(&context_qkv), &prefixes, many);
+        let expected = reference(&query_qkv, &context_qkv, &prefixes, many);
         for (o, e) in out.iter().zip(&expected) {
             assert!((*o as f64 - e).abs() < 1e-6, "{o} against {e}");
         }
