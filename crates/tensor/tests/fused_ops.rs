@@ -182,7 +182,9 @@ proptest! {
         for &backend in BackendKind::CPU {
             let device = backend.device();
             let input = || tensor_from_f32(&x, shape, &device);
-            assert_close("gelu", lilad_tensor::ops::gelu(input()), gelu(input()), 1e-6);
+            // The fused erf is within 4e-7 of erf, so the GELU within 2e-7 |x|: 1.6e-6 at the
+            // inputs' largest |x| of 8, where burn's rounds to within 1e-7.
+            assert_close("gelu", lilad_tensor::ops::gelu(input()), gelu(input()), 2e-6);
             assert_close("softmax", softmax_last(input()), softmax(input(), 2), 1e-6);
 
             let autodiff = backend.autodiff_device();
@@ -228,11 +230,15 @@ proptest! {
                 let w = tensor_from_f32(&weights, shape, &device);
                 let fused_grads = (fused * w.clone()).sum().backward();
                 let burns_grads = (burns * w).sum().backward();
+                // The gradient at x scales with 1 / std of its row: where two values of a short
+                // row nearly agree, two f32 evaluations of the same formula in another order
+                // part by up to about 1e-4 of it (measured: 4.264921 against 4.264469). The
+                // exact formula is checked in f64 against central differences (ops/simd.rs).
                 assert_close(
                     "layer norm gradient at x",
                     input.grad(&fused_grads).unwrap(),
                     input.grad(&burns_grads).unwrap(),
-                    2e-5,
+                    5e-4,
                 );
                 assert_close(
                     "layer norm gradient at gamma",
