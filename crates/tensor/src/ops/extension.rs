@@ -289,8 +289,8 @@ fn attention_shape(
         return None;
     }
     let width = query[2];
-    let fits = width % 3 == 0
-        && (width / 3) % n_head == 0
+    let fits = width.is_multiple_of(3)
+        && (width / 3).is_multiple_of(n_head)
         && context[2] == width
         && context[0] == query[0];
     fits.then(|| attention::AttentionShape {
