@@ -211,7 +211,20 @@ fn composed_attention<B: Backend>(
     let query = B::float_mul_scalar(heads(&query_qkv, 0), scale.into());
     let (self_key, self_value) = (heads(&query_qkv, 1), heads(&query_qkv, 2));
     let context = context_qkv.unwrap_or_else(|| query_qkv.clone());
-    let context_tokens = context.shape()[1];
+    // Keys past the longest prefix are visible to no query: the products stop before them
+    // (certification's queries at a short prefix of a long cached context, on wgpu).
+    let context_tokens = prefixes
+        .iter()
+        .copied()
+        .max()
+        .unwrap_or(0)
+        .min(context.shape()[1]);
+    let context = if context_tokens < context.shape()[1] {
+        let visible = Slice::new(0, Some(context_tokens as isize), 1);
+        B::float_slice(context, &[Slice::full(), visible, Slice::full()])
+    } else {
+        context
+    };
     let attended = if context_tokens == 0 {
         // The softmax of the query's own score alone is 1.
         self_value
@@ -277,10 +290,12 @@ fn composed_attention_backward<B: Backend>(
 }
 
 /// The sizes of an attention over `[batch, tokens, 3 d]` projections, where they fit one
-/// (`3 d` divisible by 3 and `d` by `n_head`, one batch for query and context).
+/// (`3 d` divisible by 3 and `d` by `n_head`, one batch for query and context, a prefix per
+/// query and none past the context).
 fn attention_shape(
     query_qkv: &FlexTensor,
     context_qkv: Option<&FlexTensor>,
+    prefixes: &[usize],
     n_head: usize,
 ) -> Option<attention::AttentionShape> {
     let query = query_qkv.shape();
@@ -292,7 +307,9 @@ fn attention_shape(
     let fits = width.is_multiple_of(3)
         && (width / 3).is_multiple_of(n_head)
         && context[2] == width
-        && context[0] == query[0];
+        && context[0] == query[0]
+        && prefixes.len() == query[1]
+        && prefixes.iter().all(|&p| p <= context[1]);
     fits.then(|| attention::AttentionShape {
         batch: query[0],
         queries: query[1],
@@ -423,22 +440,19 @@ impl FusedOps for Flex {
     }
 
     fn fused_causal_attention(qkv: FloatTensor<Self>, n_head: usize) -> FloatTensor<Self> {
-        let Some(shape) = attention_shape(&qkv, None, n_head) else {
-            let tokens = qkv.shape()[1];
-            return composed_attention::<Self>(qkv, None, &causal_prefixes(tokens), n_head);
+        let prefixes = causal_prefixes(qkv.shape()[1]);
+        let Some(shape) = attention_shape(&qkv, None, &prefixes, n_head) else {
+            return composed_attention::<Self>(qkv, None, &prefixes, n_head);
         };
         match contiguous_f32(qkv) {
             Ok(qkv) => {
-                let prefixes = causal_prefixes(shape.queries);
                 let out = attention::forward(values(&qkv), None, &prefixes, shape);
                 flex_tensor(
                     out,
                     Shape::new([shape.batch, shape.queries, shape.n_head * shape.head_dim]),
                 )
             }
-            Err(qkv) => {
-                composed_attention::<Self>(qkv, None, &causal_prefixes(shape.queries), n_head)
-            }
+            Err(qkv) => composed_attention::<Self>(qkv, None, &prefixes, n_head),
         }
     }
 
@@ -449,7 +463,7 @@ impl FusedOps for Flex {
     ) -> FloatTensor<Self> {
         let tokens = qkv.shape()[1];
         let prefixes = causal_prefixes(tokens);
-        let shape = attention_shape(&qkv, None, n_head);
+        let shape = attention_shape(&qkv, None, &prefixes, n_head);
         match (shape, contiguous_f32(qkv), contiguous_f32(grad)) {
             (Some(shape), Ok(qkv), Ok(grad))
                 if grad.shape()
@@ -472,8 +486,7 @@ impl FusedOps for Flex {
         prefixes: Vec<usize>,
         n_head: usize,
     ) -> FloatTensor<Self> {
-        let shape = attention_shape(&query_qkv, Some(&context_qkv), n_head)
-            .filter(|s| prefixes.len() == s.queries && prefixes.iter().all(|&p| p <= s.context));
+        let shape = attention_shape(&query_qkv, Some(&context_qkv), &prefixes, n_head);
         match (
             shape,
             contiguous_f32(query_qkv),
@@ -501,8 +514,7 @@ impl FusedOps for Flex {
         n_head: usize,
         grad: FloatTensor<Self>,
     ) -> (FloatTensor<Self>, FloatTensor<Self>) {
-        let shape = attention_shape(&query_qkv, Some(&context_qkv), n_head)
-            .filter(|s| prefixes.len() == s.queries && prefixes.iter().all(|&p| p <= s.context))
+        let shape = attention_shape(&query_qkv, Some(&context_qkv), &prefixes, n_head)
             .filter(|s| grad.shape() == Shape::new([s.batch, s.queries, s.n_head * s.head_dim]));
         match (
             shape,
