@@ -77,6 +77,12 @@ impl AttentionShape {
     }
 }
 
+/// The context keys that some query sees: the first `max(prefixes)`; the keys past the longest
+/// prefix are visible to none, so the products stop before them.
+pub(crate) fn visible_keys(prefixes: &[usize]) -> usize {
+    prefixes.iter().copied().max().unwrap_or(0)
+}
+
 #[inline(always)]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     // Eight partial sums, so that the loop vectorises without reordering a single sum.
@@ -238,7 +244,7 @@ pub(crate) fn forward(
                     let start = block * QUERY_BLOCK;
                     let count = out.len() / d;
                     let prefixes = &prefixes[start..start + count];
-                    let visible = prefixes.iter().copied().max().unwrap_or(0);
+                    let visible = visible_keys(prefixes);
                     let rows = Rows {
                         query: &query_rows[start * row..][..count * row],
                         context,
@@ -311,7 +317,7 @@ pub(crate) fn backward(
     // One chunk per batch element even without context tokens (then of one unused value).
     let context_chunk = (shape.context * row).max(1);
     let mut d_context = vec![0.0f32; shape.batch * context_chunk];
-    let visible = prefixes.iter().copied().max().unwrap_or(0);
+    let visible = visible_keys(prefixes);
     d_query
         .par_chunks_mut(queries * row)
         .zip(d_context.par_chunks_mut(context_chunk))

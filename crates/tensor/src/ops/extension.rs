@@ -213,12 +213,7 @@ fn composed_attention<B: Backend>(
     let context = context_qkv.unwrap_or_else(|| query_qkv.clone());
     // Keys past the longest prefix are visible to no query: the products stop before them
     // (certification's queries at a short prefix of a long cached context, on wgpu).
-    let context_tokens = prefixes
-        .iter()
-        .copied()
-        .max()
-        .unwrap_or(0)
-        .min(context.shape()[1]);
+    let context_tokens = attention::visible_keys(prefixes).min(context.shape()[1]);
     let context = if context_tokens < context.shape()[1] {
         let visible = Slice::new(0, Some(context_tokens as isize), 1);
         B::float_slice(context, &[Slice::full(), visible, Slice::full()])
