@@ -20,11 +20,13 @@
 //! `cargo run -p lilad-tensor --example backend_round_trip [-- BACKEND]` picks a backend by
 //! name and round-trips a tensor through its device.
 
+mod adam;
 mod backend;
 mod convert;
 mod init;
 pub mod ops;
 
+pub use adam::FusedAdam;
 pub use backend::{BackendKind, ParseBackendError};
 pub use convert::{ShapeError, tensor_from_f32, tensor_to_vec, try_tensor_from_f32};
 pub use init::ParamInit;

@@ -27,11 +27,11 @@
 
 use burn::module::Module;
 use burn::optim::grad_clipping::GradientClippingConfig;
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::{GradientsParams, ModuleOptimizer};
 use lilad_dataset::{PrefixLength, PromptBatch, PromptSampler, StateScale, TaskPool};
 use lilad_icl_transformer::InContextTransformer;
 use lilad_lyapunov::{LyapunovModel, LyapunovValues};
-use lilad_tensor::{Device, Tensor, tensor_from_f32, tensor_to_vec};
+use lilad_tensor::{Device, FusedAdam, Tensor, tensor_from_f32, tensor_to_vec};
 use serde::{Deserialize, Serialize};
 
 use crate::config::{DataLoss, LyapunovLossConfig, Method, TrainConfig};
@@ -160,12 +160,14 @@ impl<'p> Trainer<'p> {
             ),
             Method::Icl => None,
         };
+        // burn's Adam, its steps fused into one pass per parameter (the same numbers).
         let optimiser = |clip: f64| {
-            AdamConfig::new()
-                .with_grad_clipping(
-                    (clip > 0.0).then_some(GradientClippingConfig::Norm(clip as f32)),
-                )
-                .init()
+            let optimiser = ModuleOptimizer::from(FusedAdam::default());
+            if clip > 0.0 {
+                optimiser.with_grad_clipping(GradientClippingConfig::Norm(clip as f32).init())
+            } else {
+                optimiser
+            }
         };
         let scale = if config.scale_states {
             StateScale::from_pool(pool)

@@ -23,6 +23,7 @@ use burn::backend::{Autodiff, AutodiffBackend, Backend, Flex, TensorMetadata, ba
 use burn::tensor::{DType, Shape, Slice, TensorData};
 
 use super::{attention, simd};
+use simd::AdamCoefficients;
 
 /// The fused operations (see the module's documentation).
 #[backend_extension(Flex, NdArray, Cube: cfg(feature = "wgpu"), Autodiff)]
@@ -129,12 +130,52 @@ pub trait FusedOps: Backend {
             d_context.expect("a context was given, so it has a gradient"),
         )
     }
+
+    /// One Adam step after the first, from the parameter, its gradient and the two moments:
+    /// the new parameter and moments (the formula is `simd::adam_step`'s, in the same
+    /// operations as burn's `Adam`).
+    fn fused_adam_step(
+        param: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        moment_1: FloatTensor<Self>,
+        moment_2: FloatTensor<Self>,
+        coefficients: AdamCoefficients,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        composed_adam_step::<Self>(param, grad, moment_1, moment_2, coefficients)
+    }
 }
 
 impl FusedOps for NdArray {}
 
 #[cfg(feature = "wgpu")]
 impl FusedOps for burn::backend::Cube {}
+
+/// One Adam step from `B`'s own operations, those of burn's `Adam` in its order.
+fn composed_adam_step<B: Backend>(
+    param: FloatTensor<B>,
+    grad: FloatTensor<B>,
+    moment_1: FloatTensor<B>,
+    moment_2: FloatTensor<B>,
+    c: AdamCoefficients,
+) -> (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>) {
+    let moment_1 = B::float_add(
+        B::float_mul_scalar(moment_1, c.beta_1.into()),
+        B::float_mul_scalar(grad.clone(), (1.0 - c.beta_1).into()),
+    );
+    let moment_2 = B::float_add(
+        B::float_mul_scalar(moment_2, c.beta_2.into()),
+        B::float_mul_scalar(
+            B::float_powi_scalar(grad, 2.into()),
+            (1.0 - c.beta_2).into(),
+        ),
+    );
+    let update = B::float_div(
+        B::float_mul_scalar(moment_1.clone(), c.correction.into()),
+        B::float_add_scalar(B::float_sqrt(moment_2.clone()), c.epsilon.into()),
+    );
+    let param = B::float_sub(param, B::float_mul_scalar(update, c.learning_rate.into()));
+    (param, moment_1, moment_2)
+}
 
 /// The softmax's backward pass from `B`'s own operations.
 fn composed_softmax_backward<B: Backend>(
@@ -357,7 +398,65 @@ fn zip_f32(
     Ok(flex_tensor(out, a.shape()))
 }
 
+/// A flex tensor's contiguous `f32` values that can be written in place: its own storage
+/// when it holds exactly them and no other tensor shares it, else a copy (`contiguous_f32`'s
+/// error when it holds another type).
+fn writable_f32(tensor: FlexTensor) -> Result<FlexTensor, FlexTensor> {
+    let tensor = contiguous_f32(tensor)?;
+    let whole = tensor.layout().contiguous_offsets() == Some((0, tensor.shape().num_elements()))
+        && tensor.is_unique();
+    Ok(if whole {
+        tensor
+    } else {
+        flex_tensor(values(&tensor).to_vec(), tensor.shape())
+    })
+}
+
+/// The values of a tensor [`writable_f32`] returned, to write.
+fn values_mut(tensor: &mut FlexTensor) -> &mut [f32] {
+    let n = tensor.shape().num_elements();
+    &mut tensor.storage_mut::<f32>()[..n]
+}
+
 impl FusedOps for Flex {
+    fn fused_adam_step(
+        param: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        moment_1: FloatTensor<Self>,
+        moment_2: FloatTensor<Self>,
+        coefficients: AdamCoefficients,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let shape = param.shape();
+        let same = grad.shape() == shape && moment_1.shape() == shape && moment_2.shape() == shape;
+        match (
+            writable_f32(param),
+            contiguous_f32(grad),
+            writable_f32(moment_1),
+            writable_f32(moment_2),
+        ) {
+            (Ok(mut param), Ok(grad), Ok(mut moment_1), Ok(mut moment_2)) if same => {
+                simd::adam_step(
+                    values_mut(&mut param),
+                    values(&grad),
+                    values_mut(&mut moment_1),
+                    values_mut(&mut moment_2),
+                    coefficients,
+                );
+                (param, moment_1, moment_2)
+            }
+            (param, grad, moment_1, moment_2) => {
+                let back = |t: Result<FlexTensor, FlexTensor>| t.unwrap_or_else(|t| t);
+                composed_adam_step::<Self>(
+                    back(param),
+                    back(grad),
+                    back(moment_1),
+                    back(moment_2),
+                    coefficients,
+                )
+            }
+        }
+    }
+
     fn fused_gelu(x: FloatTensor<Self>) -> FloatTensor<Self> {
         match contiguous_f32(x) {
             Ok(x) => {

@@ -31,6 +31,7 @@ use burn::backend::Dispatch;
 use burn::tensor::Tensor;
 
 pub use extension::FusedOps;
+pub use simd::AdamCoefficients;
 
 /// The exact GELU, `x Phi(x)` with `Phi` the standard normal distribution function.
 pub fn gelu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
@@ -100,4 +101,31 @@ pub fn prefix_attention(
         prefixes.to_vec(),
         n_head,
     ))
+}
+
+/// One Adam step after the first: the new parameter and moments from the parameter, its
+/// gradient and the moments, the arithmetic of burn's `Adam` in one pass (see
+/// [`crate::FusedAdam`]).
+///
+/// # Shapes
+/// - param, grad, moment_1, moment_2: one shape; the outputs have it
+pub fn adam_step<const D: usize>(
+    param: Tensor<D>,
+    grad: Tensor<D>,
+    moment_1: Tensor<D>,
+    moment_2: Tensor<D>,
+    coefficients: AdamCoefficients,
+) -> (Tensor<D>, Tensor<D>, Tensor<D>) {
+    let (param, moment_1, moment_2) = <Dispatch as FusedOps>::fused_adam_step(
+        param.into_dispatch(),
+        grad.into_dispatch(),
+        moment_1.into_dispatch(),
+        moment_2.into_dispatch(),
+        coefficients,
+    );
+    (
+        Tensor::from_dispatch(param),
+        Tensor::from_dispatch(moment_1),
+        Tensor::from_dispatch(moment_2),
+    )
 }
