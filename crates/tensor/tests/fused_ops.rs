@@ -10,18 +10,8 @@ use lilad_tensor::ops::{causal_attention, layer_norm, prefix_attention, softmax_
 use lilad_tensor::{BackendKind, Device, Tensor, tensor_from_f32, tensor_to_vec};
 use proptest::prelude::*;
 
-/// Values from a seed, spread over `[-scale, scale]`.
-fn values(seed: u64, len: usize, scale: f32) -> Vec<f32> {
-    let mut state = seed;
-    (0..len)
-        .map(|_| {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((state >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * scale
-        })
-        .collect()
-}
+mod common;
+use common::values;
 
 #[track_caller]
 fn assert_close<const D: usize>(what: &str, got: Tensor<D>, want: Tensor<D>, tolerance: f32) {
