@@ -1,6 +1,7 @@
 //! The tensor layer shared by the LILAD models: which burn backend runs, the
 //! device it runs on, seeded parameter initialisation ([`ParamInit`]), and the conversions between the dataset's flat
-//! `f32` buffers and tensors.
+//! `f32` buffers and tensors. `ops` holds the fused operations the models use, and
+//! `FusedAdam` is burn's Adam with its steps fused into one pass per parameter.
 //!
 //! burn 0.22 picks its backend at run time through [`Device`]; models and
 //! tensors carry no backend type. This crate is the only place in the
