@@ -13,7 +13,7 @@
 //! the thread that steps, while the threads of the batch shards wait (docs/performance.md).
 //! On flex the fused step is one pass, in place where the tensors are not shared
 //! ([`crate::ops::adam_step`]); the other backends keep burn's composition. The first step
-//! (no moments yet) is burn's composition everywhere.
+//! (no moments yet) and the moves between devices are burn's `Adam`'s own.
 //!
 //! The state is burn's [`AdamState`], so optimiser records (checkpoints) are those of burn's
 //! `Adam` and load into either.
@@ -21,7 +21,7 @@
 //! # Shapes
 //! Any: the moments have the parameter's shape.
 
-use burn::optim::{AdamState, AdaptiveMomentumState, LearningRate, Optimizer};
+use burn::optim::{Adam, AdamConfig, AdamState, AdaptiveMomentumState, LearningRate, Optimizer};
 use burn::tensor::{Device, Tensor};
 
 use crate::ops::{AdamCoefficients, adam_step};
@@ -59,50 +59,45 @@ impl Optimizer for FusedAdam {
         grad: Tensor<D>,
         state: Option<Self::State<D>>,
     ) -> (Tensor<D>, Option<Self::State<D>>) {
-        let (tensor, momentum) = match state {
-            Some(state) => {
-                let time = state.momentum.time + 1;
-                let (correction, epsilon) = self.corrections(time);
-                let (tensor, moment_1, moment_2) = adam_step(
-                    tensor,
-                    grad,
-                    state.momentum.moment_1,
-                    state.momentum.moment_2,
-                    AdamCoefficients {
-                        beta_1: self.beta_1,
-                        beta_2: self.beta_2,
-                        correction,
-                        epsilon,
-                        learning_rate: lr,
-                    },
-                );
-                (tensor, AdaptiveMomentumState::new(time, moment_1, moment_2))
-            }
-            None => {
-                // burn's first step, in its operations.
-                let moment_1 = grad.clone().mul_scalar(1.0 - self.beta_1);
-                let moment_2 = grad.square().mul_scalar(1.0 - self.beta_2);
-                let (correction, epsilon) = self.corrections(1);
-                let update = moment_1
-                    .clone()
-                    .mul_scalar(correction)
-                    .div(moment_2.clone().sqrt().add_scalar(epsilon));
-                (
-                    tensor - update.mul_scalar(lr),
-                    AdaptiveMomentumState::new(1, moment_1, moment_2),
-                )
-            }
+        // The first step (no moments yet) is burn's own.
+        let Some(state) = state else {
+            return self.burn_adam().step(lr, tensor, grad, None);
         };
+        let time = state.momentum.time + 1;
+        let (correction, epsilon) = self.corrections(time);
+        let (tensor, moment_1, moment_2) = adam_step(
+            tensor,
+            grad,
+            state.momentum.moment_1,
+            state.momentum.moment_2,
+            AdamCoefficients {
+                beta_1: self.beta_1,
+                beta_2: self.beta_2,
+                correction,
+                epsilon,
+                learning_rate: lr,
+            },
+        );
+        let momentum = AdaptiveMomentumState::new(time, moment_1, moment_2);
         (tensor, Some(AdamState::new(momentum)))
     }
 
-    fn to_device<const D: usize>(mut state: Self::State<D>, device: &Device) -> Self::State<D> {
-        state.momentum = state.momentum.to_device(device);
-        state
+    fn to_device<const D: usize>(state: Self::State<D>, device: &Device) -> Self::State<D> {
+        <Adam as Optimizer>::to_device(state, device)
     }
 }
 
 impl FusedAdam {
+    /// burn's `Adam` with these coefficients: it takes the first step, whose arithmetic is
+    /// burn's composition on every backend.
+    fn burn_adam(&self) -> Adam {
+        AdamConfig::new()
+            .with_beta_1(self.beta_1)
+            .with_beta_2(self.beta_2)
+            .with_epsilon(self.epsilon)
+            .build()
+    }
+
     /// `c_t` and `epsilon s_t` at step `time`, in `f32` as burn computes them.
     fn corrections(&self, time: usize) -> (f32, f32) {
         let time = time as i32;
