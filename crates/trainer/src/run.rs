@@ -101,7 +101,22 @@ pub fn run(
     beta: f64,
     device: Device,
     options: &RunOptions,
-    observer: &mut dyn FnMut(Event<'_>),
+    observer: &mut (dyn FnMut(Event<'_>) + Send),
+) -> Result<RunOutcome, TrainError> {
+    // The loop runs on a thread of rayon's pool (the caller waits for it): from there each
+    // step's shards are split with the stepping thread computing the first, where from outside
+    // the pool every step is handed to the pool's threads and the stepping thread woken when
+    // they are done (docs/performance.md, "The stepping thread and the hand-offs").
+    rayon::scope(|_| run_on_this_thread(config, pool, beta, device, options, observer))
+}
+
+fn run_on_this_thread(
+    config: &TrainConfig,
+    pool: &TaskPool,
+    beta: f64,
+    device: Device,
+    options: &RunOptions,
+    observer: &mut (dyn FnMut(Event<'_>) + Send),
 ) -> Result<RunOutcome, TrainError> {
     config.validate()?;
     let dir = &options.dir;
