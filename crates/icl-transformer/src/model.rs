@@ -25,6 +25,7 @@
 
 use burn::module::Module;
 use burn::nn::{LayerNorm, Linear};
+use burn::tensor::module::linear;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use crate::block::Block;
@@ -122,8 +123,27 @@ impl InContextTransformer {
         context_x: Tensor<3>,
         context_y: Tensor<3>,
     ) -> Result<(Tensor<3>, ContextCache), ModelError> {
-        let (hidden, cache) = self.encode(context_x.clone(), context_y)?;
-        Ok((self.read_out(hidden, context_x), cache))
+        let (features, cache) = self.features_with_cache(context_x.clone(), context_y)?;
+        let outputs = self.config.output_dim;
+        Ok((self.head_outputs(features, context_x, outputs), cache))
+    }
+
+    /// The features `z = ln_f(h_L)` the head reads, for every prefix of a batch of prompts,
+    /// and the prompts' context cache: [`forward_with_cache`](Self::forward_with_cache) is
+    /// [`head_outputs`](Self::head_outputs) of them. For callers that read only some outputs
+    /// of some tokens.
+    ///
+    /// # Shapes
+    ///
+    /// - context_x, context_y: `[batch, pairs, state_dim]`
+    /// - output: `[batch, pairs, d_model]`
+    pub fn features_with_cache(
+        &self,
+        context_x: Tensor<3>,
+        context_y: Tensor<3>,
+    ) -> Result<(Tensor<3>, ContextCache), ModelError> {
+        let (hidden, cache) = self.encode(context_x, context_y)?;
+        Ok((self.final_norm(hidden), cache))
     }
 
     /// Encodes a batch of contexts once, for [`query`](Self::query) and
@@ -157,8 +177,26 @@ impl InContextTransformer {
         queries: Tensor<3>,
         prefix: usize,
     ) -> Result<Tensor<3>, ModelError> {
-        let hidden = self.query_hidden(cache, queries.clone(), Prefixes::Uniform(prefix))?;
-        Ok(self.read_out(hidden, queries))
+        let features = self.query_features(cache, queries.clone(), prefix)?;
+        let outputs = self.config.output_dim;
+        Ok(self.head_outputs(features, queries, outputs))
+    }
+
+    /// The features `z = ln_f(h_L)` of queries against the same prefix: [`query`](Self::query)
+    /// is [`head_outputs`](Self::head_outputs) of them.
+    ///
+    /// # Shapes
+    ///
+    /// - queries: `[batch, queries, state_dim]`, `batch == cache.batch()`
+    /// - output: `[batch, queries, d_model]`
+    pub fn query_features(
+        &self,
+        cache: &ContextCache,
+        queries: Tensor<3>,
+        prefix: usize,
+    ) -> Result<Tensor<3>, ModelError> {
+        let hidden = self.query_hidden(cache, queries, Prefixes::Uniform(prefix))?;
+        Ok(self.final_norm(hidden))
     }
 
     /// Like [`query`](Self::query) with a prefix per query: query `q` is
@@ -174,41 +212,99 @@ impl InContextTransformer {
         queries: Tensor<3>,
         prefixes: &[usize],
     ) -> Result<Tensor<3>, ModelError> {
-        let hidden = self.query_hidden(cache, queries.clone(), Prefixes::PerQuery(prefixes))?;
-        Ok(self.read_out(hidden, queries))
+        let features = self.query_prefixes_features(cache, queries.clone(), prefixes)?;
+        let outputs = self.config.output_dim;
+        Ok(self.head_outputs(features, queries, outputs))
     }
 
-    /// `head(ln_f(hidden))`, or with `fixed_origin` the matrix `M = head(ln_f(hidden))` of each
-    /// token applied to its query, `M x`.
+    /// The features `z = ln_f(h_L)` of queries, query `q` conditioned on the first
+    /// `prefixes[q]` pairs: [`query_prefixes`](Self::query_prefixes) is
+    /// [`head_outputs`](Self::head_outputs) of them.
     ///
     /// # Shapes
     ///
-    /// - hidden: `[batch, tokens, d_model]`
+    /// - queries: `[batch, queries, state_dim]`, `prefixes.len() == queries`
+    /// - output: `[batch, queries, d_model]`
+    pub fn query_prefixes_features(
+        &self,
+        cache: &ContextCache,
+        queries: Tensor<3>,
+        prefixes: &[usize],
+    ) -> Result<Tensor<3>, ModelError> {
+        let hidden = self.query_hidden(cache, queries, Prefixes::PerQuery(prefixes))?;
+        Ok(self.final_norm(hidden))
+    }
+
+    /// `ln_f(hidden)`.
+    fn final_norm(&self, hidden: Tensor<3>) -> Tensor<3> {
+        layer_norm(&self.ln_f, hidden, self.config.layer_norm_eps) // [b, t, d]
+    }
+
+    /// The first `outputs` outputs of the head at `features` (see
+    /// [`features_with_cache`](Self::features_with_cache)): `head(z)`, or with `fixed_origin`
+    /// the matrix `M = head(z)` of each token applied to its query, `M x`. Only the first
+    /// `outputs` columns of the head (with `fixed_origin`, rows of `M`) are computed: the
+    /// values are those of the whole head's first `outputs` outputs.
+    ///
+    /// # Shapes
+    ///
+    /// - features: `[batch, tokens, d_model]`
     /// - queries: `[batch, tokens, state_dim]`
-    /// - output: `[batch, tokens, output_dim]`
-    fn read_out(&self, hidden: Tensor<3>, queries: Tensor<3>) -> Tensor<3> {
-        let features = layer_norm(&self.ln_f, hidden, self.config.layer_norm_eps); // [b, t, d]
+    /// - output: `[batch, tokens, outputs]`, `1 <= outputs <= output_dim`
+    #[track_caller]
+    pub fn head_outputs(
+        &self,
+        features: Tensor<3>,
+        queries: Tensor<3>,
+        outputs: usize,
+    ) -> Tensor<3> {
+        let m = self.config.output_dim;
+        assert!(
+            (1..=m).contains(&outputs),
+            "head_outputs: {outputs} outputs asked of a head of {m}"
+        );
         if !self.config.fixed_origin {
-            return self.head.forward(features);
+            if outputs == m {
+                return self.head.forward(features);
+            }
+            let weight = self.head.weight.val().narrow(1, 0, outputs); // [d, outputs]
+            let bias = self
+                .head
+                .bias
+                .as_ref()
+                .map(|b| b.val().narrow(0, 0, outputs));
+            return linear(features, weight, bias);
         }
-        if self.config.output_dim > self.config.d_model {
-            self.matrices_applied_by_outer_product(features, queries)
+        if m > self.config.d_model {
+            self.matrices_applied_by_outer_product(features, queries, outputs)
         } else {
-            self.matrices_formed_and_applied(features, queries)
+            self.matrices_formed_and_applied(features, queries, outputs)
         }
     }
 
-    /// `M x` with `M = head(z)` formed as an `[output_dim, state_dim]` matrix per token.
+    /// `M x` with the first `m` rows of `M = head(z)` formed as an `[m, state_dim]` matrix per
+    /// token.
     ///
     /// # Shapes
     ///
     /// - features (`ln_f`'s output `z`): `[batch, tokens, d_model]`
     /// - queries: `[batch, tokens, state_dim]`
-    /// - output: `[batch, tokens, output_dim]`
-    fn matrices_formed_and_applied(&self, features: Tensor<3>, queries: Tensor<3>) -> Tensor<3> {
+    /// - output: `[batch, tokens, m]`
+    fn matrices_formed_and_applied(
+        &self,
+        features: Tensor<3>,
+        queries: Tensor<3>,
+        m: usize,
+    ) -> Tensor<3> {
         let [batch, tokens, n] = queries.dims();
-        let m = self.config.output_dim;
-        let matrices = self.head.forward(features).reshape([batch, tokens, m, n]); // [b, t, m, n]
+        let matrices = if m == self.config.output_dim {
+            self.head.forward(features)
+        } else {
+            let weight = self.head.weight.val().narrow(1, 0, m * n); // [d, m n]
+            let bias = self.head.bias.as_ref().map(|b| b.val().narrow(0, 0, m * n));
+            linear(features, weight, bias)
+        };
+        let matrices = matrices.reshape([batch, tokens, m, n]); // [b, t, m, n]
         (matrices * queries.unsqueeze_dim::<4>(2)) // [b, t, m, n]
             .sum_dim(3)
             .reshape([batch, tokens, m])
@@ -231,20 +327,22 @@ impl InContextTransformer {
     ///
     /// - features (`ln_f`'s output `z`): `[batch, tokens, d_model]`
     /// - queries: `[batch, tokens, state_dim]`
-    /// - output: `[batch, tokens, output_dim]`
+    /// - output: `[batch, tokens, m]`, the first `m` rows of `M` applied
     fn matrices_applied_by_outer_product(
         &self,
         features: Tensor<3>,
         queries: Tensor<3>,
+        m: usize,
     ) -> Tensor<3> {
         let [batch, tokens, n] = queries.dims();
-        let (d, m) = (self.config.d_model, self.config.output_dim);
+        let (d, rows_of_m) = (self.config.d_model, self.config.output_dim);
         let rows = batch * tokens;
         let weight = self
             .head
             .weight
             .val()
-            .reshape([d, m, n])
+            .reshape([d, rows_of_m, n])
+            .narrow(1, 0, m)
             .swap_dims(1, 2)
             .reshape([d * n, m]); // [(k, j), i]
         let queries = queries.reshape([rows, n]); // [b t, n]
@@ -252,7 +350,11 @@ impl InContextTransformer {
             .reshape([rows, d * n]); // [b t, (k, j)]
         let mut out = outer.matmul(weight); // [b t, m]
         if let Some(bias) = &self.head.bias {
-            let bias = bias.val().reshape([m, n]).transpose(); // [j, i]
+            let bias = bias
+                .val()
+                .reshape([rows_of_m, n])
+                .narrow(0, 0, m)
+                .transpose(); // [j, i]
             out = out + queries.matmul(bias);
         }
         out.reshape([batch, tokens, m])
@@ -455,8 +557,8 @@ mod tests {
             let features = || tensor_from_f32(&z, [batch, tokens, d], &device);
             let queries = || tensor_from_f32(&x, [batch, tokens, n], &device);
             let outputs = [
-                model.matrices_formed_and_applied(features(), queries()),
-                model.matrices_applied_by_outer_product(features(), queries()),
+                model.matrices_formed_and_applied(features(), queries(), m),
+                model.matrices_applied_by_outer_product(features(), queries(), m),
             ];
             for output in outputs {
                 assert_eq!(output.dims(), [batch, tokens, m]);

@@ -3,7 +3,8 @@
 mod common;
 
 use common::{max_abs_diff, normal_buffer, normal_tensor, tiny_config};
-use lilad_tensor::{BackendKind, tensor_from_f32};
+use lilad_icl_transformer::InContextTransformerConfig;
+use lilad_tensor::{BackendKind, tensor_from_f32, tensor_to_vec};
 use proptest::prelude::*;
 
 proptest! {
@@ -99,6 +100,55 @@ proptest! {
 
 proptest! {
     #![proptest_config(ProptestConfig { cases: 12, failure_persistence: None, ..ProptestConfig::default() })]
+
+    /// The features and the head compose to the forward pass and the cached queries exactly,
+    /// and the head's first `k` outputs alone are the whole head's first `k`: for a plain head
+    /// and both fixed-origin products (`output_dim` above `d_model` and below it).
+    #[test]
+    fn leading_outputs_of_the_head_are_the_whole_heads(
+        seed in any::<u64>(),
+        pairs in 1usize..=9,
+        (fixed_origin, output_dim) in prop_oneof![
+            (Just(false), 1usize..=7),
+            (Just(true), 1usize..=4),
+            (Just(true), 5usize..=7),
+        ],
+        k_frac in 0.0f64..1.0,
+    ) {
+        let k = 1 + ((output_dim as f64) * k_frac) as usize % output_dim; // 1..=output_dim
+        let device = BackendKind::Flex.device();
+        let n = 3;
+        let model = InContextTransformerConfig::new(n, output_dim)
+            .with_d_model(4)
+            .with_n_layer(1)
+            .with_n_head(2)
+            .with_max_context(8)
+            .with_fixed_origin(fixed_origin)
+            .init_seeded(seed, &device);
+        let shape = [2, pairs, n];
+        let x = normal_tensor(seed ^ 1, shape, &device);
+        let y = normal_tensor(seed ^ 2, shape, &device);
+        let (full, cache) = model.forward_with_cache(x.clone(), y.clone()).unwrap();
+        let (features, _) = model.features_with_cache(x.clone(), y).unwrap();
+        prop_assert_eq!(features.dims(), [2, pairs, 4]);
+        let whole = model.head_outputs(features.clone(), x.clone(), output_dim);
+        prop_assert_eq!(tensor_to_vec(whole), tensor_to_vec(full.clone()));
+
+        let prefixes: Vec<usize> = (0..pairs).collect();
+        let queried = model.query_prefixes(&cache, x.clone(), &prefixes).unwrap();
+        let queried_features = model.query_prefixes_features(&cache, x.clone(), &prefixes).unwrap();
+        let composed = model.head_outputs(queried_features, x.clone(), output_dim);
+        prop_assert_eq!(tensor_to_vec(composed), tensor_to_vec(queried));
+        let at_prefix = model.query(&cache, x.clone(), pairs - 1).unwrap();
+        let at_prefix_features = model.query_features(&cache, x.clone(), pairs - 1).unwrap();
+        let composed = model.head_outputs(at_prefix_features, x.clone(), output_dim);
+        prop_assert_eq!(tensor_to_vec(composed), tensor_to_vec(at_prefix));
+
+        let leading = model.head_outputs(features, x, k);
+        prop_assert_eq!(leading.dims(), [2, pairs, k]);
+        let diff = max_abs_diff(leading, full.narrow(2, 0, k));
+        prop_assert!(diff <= 1e-5, "the first {} of {} outputs differ by {}", k, output_dim, diff);
+    }
 
     /// With `fixed_origin`, `G(0 | C) = 0` exactly under every prefix of every context, in the
     /// full pass and through the cache, while other states are mapped to nonzero outputs.

@@ -119,7 +119,31 @@ impl LyapunovModel {
         self.config.warp()
     }
 
-    /// The squashed `c tanh(Vraw)` of raw outputs `[batch, queries, 1 + r n]`, `[batch, queries]`.
+    /// How many of the head's `1 + r n` outputs `V` reads at a state other than the origin:
+    /// all where each state has its own `L` (`quadratic_per_state`), else `Vraw` alone (`L`
+    /// is the origin query's), so the head's other columns are not computed there.
+    fn outputs_at_states(&self) -> usize {
+        if self.config.quadratic_per_state {
+            self.net.config().output_dim
+        } else {
+            1
+        }
+    }
+
+    /// The head's outputs `V` reads at `states` from their features.
+    ///
+    /// # Shapes
+    ///
+    /// - features: `[batch, queries, d_model]`
+    /// - states: `[batch, queries, state_dim]`
+    /// - output: `[batch, queries, outputs_at_states]`
+    fn raw_at_states(&self, features: Tensor<3>, states: Tensor<3>) -> Tensor<3> {
+        self.net
+            .head_outputs(features, states, self.outputs_at_states())
+    }
+
+    /// The squashed `c tanh(Vraw)` of raw outputs `[batch, queries, 1 + r n]` (or their first
+    /// column alone), `[batch, queries]`.
     fn squashed(&self, raw: Tensor<3>) -> Tensor<2> {
         self.warp().squash(raw.narrow(2, 0, 1).squeeze_dim(2))
     }
@@ -202,7 +226,10 @@ impl LyapunovModel {
         prefix: usize,
     ) -> Result<Tensor<2>, ModelError> {
         let [batch, queries, n] = states.dims();
-        let raw = self.net.query(&context.cache, states.clone(), prefix)?; // [b, q, 1 + rn]
+        let features = self
+            .net
+            .query_features(&context.cache, states.clone(), prefix)?; // [b, q, d]
+        let raw = self.raw_at_states(features, states.clone()); // [b, q, 1 or 1 + rn]
         let origin = context.origin.clone().narrow(1, prefix, 1); // [b, 1]
         let at_origin = context.quadratic.clone().map(|l| {
             let rank = l.dims()[2];
@@ -226,9 +253,10 @@ impl LyapunovModel {
         states: Tensor<3>,
         prefixes: &[usize],
     ) -> Result<Tensor<2>, ModelError> {
-        let raw = self
-            .net
-            .query_prefixes(&context.cache, states.clone(), prefixes)?; // [b, q, 1 + rn]
+        let features =
+            self.net
+                .query_prefixes_features(&context.cache, states.clone(), prefixes)?; // [b, q, d]
+        let raw = self.raw_at_states(features, states.clone()); // [b, q, 1 or 1 + rn]
         let index = prefix_index(prefixes, &states.device());
         let origin = context.origin.clone().select(1, index.clone()); // [b, q]
         let at_origin = context.quadratic.clone().map(|l| l.select(1, index)); // [b, q, r, n]
@@ -252,7 +280,8 @@ impl LyapunovModel {
         let pairs = context_x.dims()[1];
         // The prompt's own tokens give Vraw(x_j | C_j); the origin is one
         // query per prefix against the same encoding.
-        let (raw_state, cache) = self.net.forward_with_cache(context_x.clone(), context_y)?; // [b, p, 1 + rn]
+        let (features, cache) = self.net.features_with_cache(context_x.clone(), context_y)?; // [b, p, d]
+        let raw_state = self.raw_at_states(features, context_x.clone()); // [b, p, 1 or 1 + rn]
         let prefixes: Vec<usize> = (0..pairs).collect();
         let raw_origin = self
             .net
@@ -321,9 +350,10 @@ impl LyapunovModel {
         }
         let [batch, pairs, _] = context_x.dims();
         // The prompt's own tokens give Vraw(x_j | C_j).
-        let (raw_state, cache) = self
+        let (features, cache) = self
             .net
-            .forward_with_cache(context_x.clone(), context_y.clone())?; // [b, p, 1 + rn]
+            .features_with_cache(context_x.clone(), context_y.clone())?; // [b, p, d]
+        let raw_state = self.raw_at_states(features, context_x.clone()); // [b, p, 1 or 1 + rn]
         // The next states (the true ones too, when asked) and the origin as queries at every
         // prefix. V(y_j | C_j) conditions on pairs 0..j, which do not hold y_j.
         let origins = next.zeros_like();
@@ -339,18 +369,27 @@ impl LyapunovModel {
         // pass off them. Where V trains every group is tracked, and one pass over all of them
         // is fewer operations. Each query attends to the cache and to itself alone, so the
         // grouping changes no value.
-        let raw_queries = if raw_state.is_tracked() {
-            self.query_groups(&cache, queries, pairs)?
+        let features = if raw_state.is_tracked() {
+            self.group_features(&cache, queries.clone(), pairs)?
         } else {
-            let constants = queries.split_off(1);
-            let mut raw = self.query_groups(&cache, queries, pairs)?;
-            raw.extend(self.query_groups(&cache, constants, pairs)?);
-            raw
+            let constants = queries[1..].to_vec();
+            let mut features = self.group_features(&cache, vec![queries[0].clone()], pairs)?;
+            features.extend(self.group_features(&cache, constants, pairs)?);
+            features
+        }; // [b, p, d] each
+        // The origin's raw outputs hold L; the other groups need only theirs that V reads.
+        let group = |g: usize| -> Tensor<3> {
+            let (features, states) = (features[g].clone(), queries[g].clone());
+            if g == groups - 1 {
+                let outputs = self.net.config().output_dim;
+                self.net.head_outputs(features, states, outputs) // [b, p, 1 + rn]
+            } else {
+                self.raw_at_states(features, states) // [b, p, 1 or 1 + rn]
+            }
         };
-        let group = |g: usize| raw_queries[g].clone(); // [b, p, 1 + rn]
         let raw_origin = group(groups - 1);
         let origin = self.squashed(raw_origin.clone()); // [b, p]
-        let matrices = self.matrices(raw_origin); // [b, p, r, n]
+        let matrices = self.matrices(raw_origin.clone()); // [b, p, r, n]
         let value_at = |raw: Tensor<3>, states: Tensor<3>| {
             let matrices = self.matrices_for(&raw, matrices.clone());
             self.parts(self.squashed(raw), origin.clone(), matrices, states)
@@ -359,7 +398,7 @@ impl LyapunovModel {
         let state = value_at(raw_state, context_x);
         let at_next = value_at(group(0), next).total();
         let at_truth = with_truth.then(|| value_at(group(1), context_y).total());
-        let at_origin = value_at(group(groups - 1), origins).total();
+        let at_origin = value_at(raw_origin, origins).total();
         debug_assert_eq!(at_next.dims(), [batch, pairs]);
         Ok(LyapunovValues {
             at_state: state.total(),
@@ -374,14 +413,14 @@ impl LyapunovModel {
         })
     }
 
-    /// `Vraw` at each group of `[batch, pairs, state_dim]` states, state `j` of every group
-    /// conditioned on the first `j` pairs, in one pass of queries.
+    /// The transformer's features at each group of `[batch, pairs, state_dim]` states, state
+    /// `j` of every group conditioned on the first `j` pairs, in one pass of queries.
     ///
     /// # Shapes
     ///
     /// - groups: each `[batch, pairs, state_dim]`
-    /// - output: one `[batch, pairs, 1 + rank * state_dim]` per group
-    fn query_groups(
+    /// - output: one `[batch, pairs, d_model]` per group
+    fn group_features(
         &self,
         cache: &ContextCache,
         groups: Vec<Tensor<3>>,
@@ -389,11 +428,11 @@ impl LyapunovModel {
     ) -> Result<Vec<Tensor<3>>, ModelError> {
         let count = groups.len();
         let prefixes: Vec<usize> = (0..count).flat_map(|_| 0..pairs).collect();
-        let raw = self
-            .net
-            .query_prefixes(cache, Tensor::cat(groups, 1), &prefixes)?; // [b, count p, 1 + rn]
+        let features =
+            self.net
+                .query_prefixes_features(cache, Tensor::cat(groups, 1), &prefixes)?; // [b, count p, d]
         Ok((0..count)
-            .map(|g| raw.clone().narrow(1, g * pairs, pairs))
+            .map(|g| features.clone().narrow(1, g * pairs, pairs))
             .collect())
     }
 
