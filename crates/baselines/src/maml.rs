@@ -47,6 +47,7 @@ use lilad_dataset::{
 use lilad_systems::rng::{Purpose, stream};
 use lilad_tensor::{Device, ParamInit, Tensor, tensor_from_f32};
 use rand::seq::index;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::BaselineError;
@@ -345,15 +346,25 @@ pub fn train_maml_on(
         let theta = mlp.params();
         let mut sum = theta.zeros_like();
         let (mut support_loss, mut query_loss) = (0.0, 0.0);
-        for i in index::sample(&mut rng, tasks.len(), b).iter() {
-            let (x, y) = tasks.sample_pairs(i, p + q, &scale, &mut rng);
-            let split = TaskSplit {
-                support_x: tensor_from_f32(&x[..p * d], [p, d], &plain),
-                support_y: tensor_from_f32(&y[..p * d], [p, d], &plain),
-                query_x: tensor_from_f32(&x[p * d..], [q, d], &plain),
-                query_y: tensor_from_f32(&y[p * d..], [q, d], &plain),
-            };
-            let (ls, lq, g) = task_meta_gradient(&mlp, &theta, &split, config);
+        // The tasks are drawn in order, then their meta-gradients computed in parallel and
+        // summed in task order: the numbers of a run on one thread, on any number of threads.
+        let splits: Vec<TaskSplit> = index::sample(&mut rng, tasks.len(), b)
+            .iter()
+            .map(|i| {
+                let (x, y) = tasks.sample_pairs(i, p + q, &scale, &mut rng);
+                TaskSplit {
+                    support_x: tensor_from_f32(&x[..p * d], [p, d], &plain),
+                    support_y: tensor_from_f32(&y[..p * d], [p, d], &plain),
+                    query_x: tensor_from_f32(&x[p * d..], [q, d], &plain),
+                    query_y: tensor_from_f32(&y[p * d..], [q, d], &plain),
+                }
+            })
+            .collect();
+        let per_task: Vec<_> = splits
+            .par_iter()
+            .map(|split| task_meta_gradient(&mlp, &theta, split, config))
+            .collect();
+        for (ls, lq, g) in per_task {
             support_loss += ls / b as f32;
             query_loss += lq / b as f32;
             sum = sum.add_scaled(1.0, &g);
