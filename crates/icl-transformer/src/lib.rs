@@ -9,6 +9,9 @@
 //! - [`InContextTransformer::encode_context`] encodes contexts once into a
 //!   [`ContextCache`]; [`InContextTransformer::query`] evaluates any batch of
 //!   queries against any prefix of it with the same numbers as the full pass.
+//! - [`InContextTransformer::features_with_cache`], [`InContextTransformer::query_features`]
+//!   and [`InContextTransformer::query_prefixes_features`] give the features `ln_f(h_L)` the
+//!   head reads, [`InContextTransformer::head_outputs`] the head's first outputs alone.
 //! - [`InContextTransformer::save`] / [`InContextTransformer::load`] keep a
 //!   model as a directory holding `config.json` and the weights.
 //!
