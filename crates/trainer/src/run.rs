@@ -95,6 +95,9 @@ pub struct RunOptions {
 ///   uninterrupted run gets; without it, a directory holding another run is an error.
 /// - A NaN or infinite loss stops the run with [`TrainError::NonFinite`], naming the step and
 ///   the last checkpoint, which stays intact.
+///
+/// The loop runs on a thread of rayon's global pool while the calling thread waits (from a
+/// thread of that pool, on it), so `observer` is called from there and must be `Send`.
 pub fn run(
     config: &TrainConfig,
     pool: &TaskPool,
