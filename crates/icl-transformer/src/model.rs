@@ -264,22 +264,33 @@ impl InContextTransformer {
             "head_outputs: {outputs} outputs asked of a head of {m}"
         );
         if !self.config.fixed_origin {
-            if outputs == m {
-                return self.head.forward(features);
-            }
-            let weight = self.head.weight.val().narrow(1, 0, outputs); // [d, outputs]
-            let bias = self
-                .head
-                .bias
-                .as_ref()
-                .map(|b| b.val().narrow(0, 0, outputs));
-            return linear(features, weight, bias);
+            return self.head_columns(features, outputs);
         }
         if m > self.config.d_model {
             self.matrices_applied_by_outer_product(features, queries, outputs)
         } else {
             self.matrices_formed_and_applied(features, queries, outputs)
         }
+    }
+
+    /// The head's first `columns` columns at `features`: the whole layer where that is all of
+    /// it, else its weight and bias narrowed to them.
+    ///
+    /// # Shapes
+    ///
+    /// - features: `[batch, tokens, d_model]`
+    /// - output: `[batch, tokens, columns]`
+    fn head_columns(&self, features: Tensor<3>, columns: usize) -> Tensor<3> {
+        if columns == self.config.head_width() {
+            return self.head.forward(features);
+        }
+        let weight = self.head.weight.val().narrow(1, 0, columns); // [d, columns]
+        let bias = self
+            .head
+            .bias
+            .as_ref()
+            .map(|b| b.val().narrow(0, 0, columns));
+        linear(features, weight, bias)
     }
 
     /// `M x` with the first `m` rows of `M = head(z)` formed as an `[m, state_dim]` matrix per
@@ -297,14 +308,9 @@ impl InContextTransformer {
         m: usize,
     ) -> Tensor<3> {
         let [batch, tokens, n] = queries.dims();
-        let matrices = if m == self.config.output_dim {
-            self.head.forward(features)
-        } else {
-            let weight = self.head.weight.val().narrow(1, 0, m * n); // [d, m n]
-            let bias = self.head.bias.as_ref().map(|b| b.val().narrow(0, 0, m * n));
-            linear(features, weight, bias)
-        };
-        let matrices = matrices.reshape([batch, tokens, m, n]); // [b, t, m, n]
+        let matrices = self
+            .head_columns(features, m * n)
+            .reshape([batch, tokens, m, n]); // [b, t, m, n]
         (matrices * queries.unsqueeze_dim::<4>(2)) // [b, t, m, n]
             .sum_dim(3)
             .reshape([batch, tokens, m])
