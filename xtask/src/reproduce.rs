@@ -3,7 +3,7 @@
 //!
 //! For each system: the pool, every method trained (cached by configuration hash, resumable),
 //! the test protocol with one test-time context size for all methods, every method evaluated
-//! through [`lilad_dataset::evaluate`], then `table1.{md,csv,json}`, `manifest.json` and the
+//! through [`lilad_dataset::evaluate_protocols`], then `table1.{md,csv,json}`, `manifest.json` and the
 //! figures under `<out>/<profile>/`.
 
 use std::collections::BTreeMap;
@@ -12,7 +12,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use lilad_certify::{CertifyConfig, InContextMethod};
-use lilad_dataset::{DynamicsMethod, Evaluation, TaskPool, TestProtocol, evaluate};
+use lilad_dataset::{DynamicsMethod, Evaluation, TaskPool, TestProtocol, evaluate_protocols};
 use lilad_systems::SystemSpec;
 use lilad_tensor::BackendKind;
 use lilad_trainer::{Method, Profile, TrainConfig, TrainedModel, write_atomic};
@@ -635,14 +635,17 @@ impl<'r> Reproduction<'r> {
         let name = method.name().to_string();
         self.matrix.start(&spec.name, &format!("evaluate {name}"));
         let t = Instant::now();
-        for (protocol, into) in [
-            (&run.protocol, &mut evaluations.in_box),
-            (&run.out_of_box, &mut evaluations.out_of_box),
-        ] {
-            let evaluation = evaluate(method, protocol, spec.converged_radius)
-                .with_context(|| format!("evaluating {name} on {}", spec.name))?;
-            into.insert(name.clone(), evaluation);
-        }
+        // One adaptation per test task serves both protocols: they share tasks and contexts.
+        let [in_box, out_of_box]: [Evaluation; 2] = evaluate_protocols(
+            method,
+            &[&run.protocol, &run.out_of_box],
+            spec.converged_radius,
+        )
+        .with_context(|| format!("evaluating {name} on {}", spec.name))?
+        .try_into()
+        .expect("one evaluation per protocol");
+        evaluations.in_box.insert(name.clone(), in_box);
+        evaluations.out_of_box.insert(name.clone(), out_of_box);
         self.stage_done(&spec.name, &format!("evaluate {name}"), t);
         Ok(())
     }

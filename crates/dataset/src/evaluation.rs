@@ -19,9 +19,10 @@
 //! `converged_radius` of the origin, and *diverged* when it leaves the floating-point range or
 //! ends farther from the origin than it started.
 
+use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::protocol::TestProtocol;
+use crate::protocol::{TestProtocol, TestTask};
 
 /// A test-time context: `n` state/next-state pairs of one task.
 ///
@@ -74,7 +75,9 @@ pub trait AdaptedDynamics {
 }
 
 /// A fitted method that adapts to a test-time context.
-pub trait DynamicsMethod {
+///
+/// `Sync`: [`evaluate`] adapts to several tasks' contexts at once, from several threads.
+pub trait DynamicsMethod: Sync {
     /// The method's name in tables (`icl`, `maml`, `cvar`, `stable-linear`, `lilad`).
     fn name(&self) -> &str;
 
@@ -223,33 +226,120 @@ pub fn diverged(states: &[f64], dim: usize) -> bool {
 }
 
 /// Evaluates `method` on every task and initial state of `protocol`.
+///
+/// The same as [`evaluate_protocols`] with one protocol.
 pub fn evaluate(
     method: &dyn DynamicsMethod,
     protocol: &TestProtocol,
     converged_radius: f64,
 ) -> Result<Evaluation, EvaluationError> {
+    let mut evaluations = evaluate_protocols(method, &[protocol], converged_radius)?;
+    Ok(evaluations.pop().expect("one evaluation per protocol"))
+}
+
+/// Evaluates `method` on several protocols of one system, one [`Evaluation`] per protocol in
+/// their order.
+///
+/// Task `i` of every protocol whose context is that of the first protocol's task `i` (the
+/// out-of-box protocol shares the in-box one's tasks and contexts) is adapted to once and
+/// rolled out from each protocol's initial states; a task with another context is adapted to
+/// on its own. Tasks are evaluated in parallel: a task's rollouts depend on its context and
+/// initial states alone, so the scores are those of one task after the other, in task order
+/// (the first failing task's error, if any).
+pub fn evaluate_protocols(
+    method: &dyn DynamicsMethod,
+    protocols: &[&TestProtocol],
+    converged_radius: f64,
+) -> Result<Vec<Evaluation>, EvaluationError> {
+    let tasks = protocols.iter().map(|p| p.tasks.len()).max().unwrap_or(0);
+    // [task][protocol]: the task's scores under each protocol that has it.
+    // Collected in full before the errors are looked at: rayon's own `Result` collection
+    // keeps whichever error a thread met first, not the first task's.
+    let per_task: Vec<Vec<Vec<RolloutScore>>> = (0..tasks)
+        .into_par_iter()
+        .map(|task_index| score_task(method, protocols, task_index, converged_radius))
+        .collect::<Vec<_>>()
+        .into_iter()
+        .collect::<Result<_, _>>()?;
+    Ok(protocols
+        .iter()
+        .enumerate()
+        .map(|(p, protocol)| {
+            let rollouts = per_task
+                .iter()
+                .filter_map(|scores| scores.get(p))
+                .flatten()
+                .cloned()
+                .collect();
+            summarise(method.name(), &protocol.system, rollouts)
+        })
+        .collect())
+}
+
+/// Task `task_index`'s scores under each protocol, `[protocol][initial state]` (empty for a
+/// protocol with fewer tasks), adapting once per distinct context.
+fn score_task(
+    method: &dyn DynamicsMethod,
+    protocols: &[&TestProtocol],
+    task_index: usize,
+    converged_radius: f64,
+) -> Result<Vec<Vec<RolloutScore>>, EvaluationError> {
+    let mut adapted: Option<(&TestTask, Box<dyn AdaptedDynamics + '_>)> = None;
+    let mut scores = Vec::with_capacity(protocols.len());
+    for protocol in protocols {
+        let Some(task) = protocol.tasks.get(task_index) else {
+            scores.push(Vec::new());
+            continue;
+        };
+        let same_context = adapted.as_ref().is_some_and(|(first, _)| {
+            first.context_x == task.context_x && first.context_y == task.context_y
+        });
+        if !same_context {
+            let context = ContextPairs {
+                x: &task.context_x,
+                y: &task.context_y,
+                dim: protocol.dim,
+            };
+            adapted = Some((task, method.adapt(context)?));
+        }
+        let (_, dynamics) = adapted.as_ref().expect("adapted above");
+        scores.push(score_rollouts(
+            method,
+            dynamics.as_ref(),
+            protocol,
+            task_index,
+            converged_radius,
+        )?);
+    }
+    Ok(scores)
+}
+
+/// The rollouts of `dynamics` from every initial state of `protocol`, scored against task
+/// `task_index`'s ground truth.
+fn score_rollouts(
+    method: &dyn DynamicsMethod,
+    dynamics: &dyn AdaptedDynamics,
+    protocol: &TestProtocol,
+    task_index: usize,
+    converged_radius: f64,
+) -> Result<Vec<RolloutScore>, EvaluationError> {
     let d = protocol.dim;
     let expected = (protocol.horizon + 1) * d;
-    let mut rollouts = Vec::new();
-    for (task_index, task) in protocol.tasks.iter().enumerate() {
-        let context = ContextPairs {
-            x: &task.context_x,
-            y: &task.context_y,
-            dim: d,
-        };
-        let adapted = method.adapt(context)?;
-        let predicted = adapted.rollout(&protocol.initial_states, protocol.horizon)?;
-        if predicted.len() != protocol.initial_state_count() {
-            return Err(EvaluationError::method(
-                method.name(),
-                format!(
-                    "returned {} rollouts for {} initial states",
-                    predicted.len(),
-                    protocol.initial_state_count()
-                ),
-            ));
-        }
-        for (s, rollout) in predicted.into_iter().enumerate() {
+    let predicted = dynamics.rollout(&protocol.initial_states, protocol.horizon)?;
+    if predicted.len() != protocol.initial_state_count() {
+        return Err(EvaluationError::method(
+            method.name(),
+            format!(
+                "returned {} rollouts for {} initial states",
+                predicted.len(),
+                protocol.initial_state_count()
+            ),
+        ));
+    }
+    predicted
+        .into_iter()
+        .enumerate()
+        .map(|(s, rollout)| {
             if rollout.states.len() != expected {
                 return Err(EvaluationError::RolloutShape {
                     method: method.name().to_string(),
@@ -261,7 +351,7 @@ pub fn evaluate(
             let (mae, rmse) =
                 rollout_errors(&rollout.states, protocol.ground_truth(task_index, s), d);
             let final_norm = euclidean_norm(&rollout.states[expected - d..]);
-            rollouts.push(RolloutScore {
+            Ok(RolloutScore {
                 task: task_index,
                 initial_state: s,
                 mae,
@@ -270,20 +360,24 @@ pub fn evaluate(
                 converged: final_norm <= converged_radius,
                 diverged: diverged(&rollout.states, d),
                 details: rollout.details,
-            });
-        }
-    }
+            })
+        })
+        .collect()
+}
+
+/// The evaluation of `rollouts`: their scores and the summaries over them.
+fn summarise(method: &str, system: &str, rollouts: Vec<RolloutScore>) -> Evaluation {
     let maes: Vec<f64> = rollouts.iter().map(|r| r.mae).collect();
     let rmses: Vec<f64> = rollouts.iter().map(|r| r.rmse).collect();
     let converged = rollouts.iter().filter(|r| r.converged).count();
     let diverged = rollouts.iter().filter(|r| r.diverged).count();
-    Ok(Evaluation {
+    Evaluation {
         diverged,
-        method: method.name().to_string(),
-        system: protocol.system.clone(),
+        method: method.to_string(),
+        system: system.to_string(),
         converged_share: converged as f64 / rollouts.len().max(1) as f64,
         mae: Summary::of(&maes),
         rmse: Summary::of(&rmses),
         rollouts,
-    })
+    }
 }

@@ -57,7 +57,7 @@ pub use beta::{BetaSuggestion, TaskBeta, suggest_beta};
 pub use error::{PoolError, RecordedError};
 pub use evaluation::{
     AdaptedDynamics, ContextPairs, DynamicsMethod, Evaluation, EvaluationError, MethodRollout,
-    RolloutScore, Summary, evaluate,
+    RolloutScore, Summary, evaluate, evaluate_protocols,
 };
 pub use format::{HeldOutHeader, RecordedHeader};
 pub use pairs::task_pairs;
