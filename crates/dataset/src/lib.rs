@@ -9,7 +9,8 @@
 //!   tasks drawn with their own seed, fixed initial states, ground-truth rollouts and a test-time
 //!   context from each task's own data.
 //! - [`evaluation`]: the one path every method is scored through ([`DynamicsMethod`],
-//!   [`evaluate`]): adapt to each test context, roll out, MAE and RMSE against the truth.
+//!   [`evaluate`], [`evaluate_protocols`]): adapt to each test context, roll out, MAE and RMSE
+//!   against the truth.
 //! - [`beta`]: which decrease rate `beta` a pool's data allow (a linear fit near the origin
 //!   per task).
 //! - [`recorded`]: pools from a user's own recorded trajectories (one directory per task,
