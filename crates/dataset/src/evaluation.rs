@@ -240,12 +240,12 @@ pub fn evaluate(
 /// Evaluates `method` on several protocols of one system, one [`Evaluation`] per protocol in
 /// their order.
 ///
-/// Task `i` of every protocol whose context is that of the first protocol's task `i` (the
-/// out-of-box protocol shares the in-box one's tasks and contexts) is adapted to once and
-/// rolled out from each protocol's initial states; a task with another context is adapted to
-/// on its own. Tasks are evaluated in parallel: a task's rollouts depend on its context and
-/// initial states alone, so the scores are those of one task after the other, in task order
-/// (the first failing task's error, if any).
+/// Task `i` is adapted to once for protocols in a row whose task `i` has the same context (the
+/// out-of-box protocol shares the in-box one's tasks and contexts), and rolled out from each
+/// protocol's initial states; a task with another context than the protocol's before is
+/// adapted to anew. Tasks are evaluated in parallel: a task's rollouts depend on its context
+/// and initial states alone, so the scores are those of one task after the other, in task
+/// order (the first failing task's error, if any).
 pub fn evaluate_protocols(
     method: &dyn DynamicsMethod,
     protocols: &[&TestProtocol],
@@ -277,22 +277,26 @@ pub fn evaluate_protocols(
 }
 
 /// Task `task_index`'s scores under each protocol, `[protocol][initial state]` (empty for a
-/// protocol with fewer tasks), adapting once per distinct context.
+/// protocol with fewer tasks), adapting anew only where the context differs from the one
+/// adapted to last.
 fn score_task(
     method: &dyn DynamicsMethod,
     protocols: &[&TestProtocol],
     task_index: usize,
     converged_radius: f64,
 ) -> Result<Vec<Vec<RolloutScore>>, EvaluationError> {
-    let mut adapted: Option<(&TestTask, Box<dyn AdaptedDynamics + '_>)> = None;
+    // The context adapted to last (its task and state dimension) and the adapted model.
+    let mut adapted: Option<(&TestTask, usize, Box<dyn AdaptedDynamics + '_>)> = None;
     let mut scores = Vec::with_capacity(protocols.len());
     for protocol in protocols {
         let Some(task) = protocol.tasks.get(task_index) else {
             scores.push(Vec::new());
             continue;
         };
-        let same_context = adapted.as_ref().is_some_and(|(first, _)| {
-            first.context_x == task.context_x && first.context_y == task.context_y
+        let same_context = adapted.as_ref().is_some_and(|(last, dim, _)| {
+            *dim == protocol.dim
+                && last.context_x == task.context_x
+                && last.context_y == task.context_y
         });
         if !same_context {
             let context = ContextPairs {
@@ -300,9 +304,9 @@ fn score_task(
                 y: &task.context_y,
                 dim: protocol.dim,
             };
-            adapted = Some((task, method.adapt(context)?));
+            adapted = Some((task, protocol.dim, method.adapt(context)?));
         }
-        let (_, dynamics) = adapted.as_ref().expect("adapted above");
+        let (_, _, dynamics) = adapted.as_ref().expect("adapted above");
         scores.push(score_rollouts(
             method,
             dynamics.as_ref(),
