@@ -21,6 +21,7 @@ use lilad_dataset::evaluation::{diverged, rollout_errors};
 use lilad_dataset::{ContextPairs, DynamicsMethod, Summary, TaskPool, Trajectory};
 use lilad_tensor::BackendKind;
 use lilad_trainer::TrainedModel;
+use rayon::prelude::*;
 use serde::Serialize;
 
 /// Arguments of `cargo xtask evaluate`.
@@ -266,13 +267,17 @@ fn load_model(dir: &Path, device: &lilad_tensor::Device) -> Result<Loaded> {
     )
 }
 
-/// Every held-out trajectory of `pool` under `method`.
+/// Every held-out trajectory of `pool` under `method`, in the pool's order.
+///
+/// The trajectories are scored in parallel: each adapts to its own first pairs and rolls out
+/// on its own, so the scores are those of one after the other (the first failing
+/// trajectory's error, if any).
 pub fn score_method(
     method: &dyn DynamicsMethod,
     pool: &TaskPool,
     context_pairs: usize,
 ) -> Result<Vec<TrajectoryScore>> {
-    let mut scores = Vec::new();
+    let mut scored = Vec::new();
     for task in pool.held_out() {
         for trajectory in &task.trajectories {
             if trajectory.rows() < 3 {
@@ -285,18 +290,23 @@ pub fn score_method(
                 );
                 continue;
             }
-            let score = score_trajectory(method, &task.name, trajectory, context_pairs)
-                .with_context(|| {
-                    format!("{} on {}/{}", method.name(), task.name, trajectory.name)
-                })?;
-            scores.push(score);
+            scored.push((task.name.as_str(), trajectory));
         }
     }
     anyhow::ensure!(
-        !scores.is_empty(),
+        !scored.is_empty(),
         "no held-out trajectory has the 3 rows scoring needs"
     );
-    Ok(scores)
+    scored
+        .par_iter()
+        .map(|&(task, trajectory)| {
+            score_trajectory(method, task, trajectory, context_pairs)
+                .with_context(|| format!("{} on {}/{}", method.name(), task, trajectory.name))
+        })
+        // In full before the errors are looked at, so the first trajectory's error is the one.
+        .collect::<Vec<_>>()
+        .into_iter()
+        .collect()
 }
 
 /// One trajectory: adapt to its first pairs, then one step from each remaining state and an
