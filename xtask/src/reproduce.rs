@@ -3,8 +3,8 @@
 //!
 //! For each system: the pool, every method trained (cached by configuration hash, resumable),
 //! the test protocol with one test-time context size for all methods, every method evaluated
-//! through [`lilad_dataset::evaluate_protocols`], then `table1.{md,csv,json}`, `manifest.json` and the
-//! figures under `<out>/<profile>/`.
+//! through [`lilad_dataset::evaluate_protocols`], then `table1.{md,csv,json}`, `manifest.json`
+//! and the figures under `<out>/<profile>/`.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

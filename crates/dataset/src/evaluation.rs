@@ -22,7 +22,7 @@
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::protocol::{TestProtocol, TestTask};
+use crate::protocol::TestProtocol;
 
 /// A test-time context: `n` state/next-state pairs of one task.
 ///
@@ -261,18 +261,17 @@ pub fn evaluate_protocols(
         .collect::<Vec<_>>()
         .into_iter()
         .collect::<Result<_, _>>()?;
+    // Each protocol's scores, task-major, moved out of the per-task lists.
+    let mut rollouts: Vec<Vec<RolloutScore>> = protocols.iter().map(|_| Vec::new()).collect();
+    for task_scores in per_task {
+        for (into, scores) in rollouts.iter_mut().zip(task_scores) {
+            into.extend(scores);
+        }
+    }
     Ok(protocols
         .iter()
-        .enumerate()
-        .map(|(p, protocol)| {
-            let rollouts = per_task
-                .iter()
-                .filter_map(|scores| scores.get(p))
-                .flatten()
-                .cloned()
-                .collect();
-            summarise(method.name(), &protocol.system, rollouts)
-        })
+        .zip(rollouts)
+        .map(|(protocol, rollouts)| summarise(method.name(), &protocol.system, rollouts))
         .collect())
 }
 
@@ -285,28 +284,26 @@ fn score_task(
     task_index: usize,
     converged_radius: f64,
 ) -> Result<Vec<Vec<RolloutScore>>, EvaluationError> {
-    // The context adapted to last (its task and state dimension) and the adapted model.
-    let mut adapted: Option<(&TestTask, usize, Box<dyn AdaptedDynamics + '_>)> = None;
+    // The context adapted to last and the adapted model.
+    let mut adapted: Option<(ContextPairs<'_>, Box<dyn AdaptedDynamics + '_>)> = None;
     let mut scores = Vec::with_capacity(protocols.len());
     for protocol in protocols {
         let Some(task) = protocol.tasks.get(task_index) else {
             scores.push(Vec::new());
             continue;
         };
-        let same_context = adapted.as_ref().is_some_and(|(last, dim, _)| {
-            *dim == protocol.dim
-                && last.context_x == task.context_x
-                && last.context_y == task.context_y
+        let context = ContextPairs {
+            x: &task.context_x,
+            y: &task.context_y,
+            dim: protocol.dim,
+        };
+        let same_context = adapted.as_ref().is_some_and(|(last, _)| {
+            last.dim == context.dim && last.x == context.x && last.y == context.y
         });
         if !same_context {
-            let context = ContextPairs {
-                x: &task.context_x,
-                y: &task.context_y,
-                dim: protocol.dim,
-            };
-            adapted = Some((task, protocol.dim, method.adapt(context)?));
+            adapted = Some((context, method.adapt(context)?));
         }
-        let (_, _, dynamics) = adapted.as_ref().expect("adapted above");
+        let (_, dynamics) = adapted.as_ref().expect("adapted above");
         scores.push(score_rollouts(
             method,
             dynamics.as_ref(),
