@@ -2,12 +2,15 @@
 //! (the shape of the gamma bisection and of certification), at the paper's
 //! size on each CPU backend, without autodiff.
 //!
+//! On the CPU backends unless `LILAD_BENCH_BACKENDS` names others:
+//!
 //! ```text
 //! cargo bench -p lilad-benches --bench cached_queries
+//! LILAD_BENCH_BACKENDS=wgpu cargo bench -p lilad-benches --features wgpu --bench cached_queries
 //! ```
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
-use lilad_benches::buffer;
+use lilad_benches::{bench_backends, buffer};
 use lilad_icl_transformer::InContextTransformerConfig;
 use lilad_tensor::{BackendKind, tensor_from_f32, tensor_to_vec};
 use std::time::Duration;
@@ -25,7 +28,7 @@ fn cached_queries(c: &mut Criterion) {
         .sample_size(10)
         .warm_up_time(Duration::from_secs(2))
         .measurement_time(Duration::from_secs(6));
-    for &backend in BackendKind::CPU {
+    for &backend in &bench_backends(BackendKind::CPU) {
         let device = backend.seeded_device(0, false);
         let model = InContextTransformerConfig::paper_small(STATE_DIM, 1).init(&device);
         let shape = [1, CONTEXT + 1, STATE_DIM];

@@ -8,58 +8,29 @@
 //! Sizes: the small CPU size (64, 2, 4) with context 64 and the paper's (128, 6, 4) with
 //! context 128; batches of 1, 64 and 4096 states (the straightforward path's rate does not
 //! depend on the batch: it is measured on a few states). Also a plain f32 matrix multiply on
-//! the same backend, the yardstick for the arithmetic rate.
+//! the same backend, the yardstick for the arithmetic rate. The models, context and states are
+//! [`lilad_benches::GammaBench`]'s, the ones `cargo xtask throughput` times.
+//!
+//! On flex unless `LILAD_BENCH_BACKENDS` names other backends:
 //!
 //! ```text
 //! cargo bench -p lilad-benches --bench gamma
+//! LILAD_BENCH_BACKENDS=wgpu cargo bench -p lilad-benches --features wgpu --bench gamma
 //! ```
 
 use std::time::Duration;
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
-use lilad_certify::{CertifiedModel, CertifyConfig};
-use lilad_icl_transformer::{InContextTransformer, InContextTransformerConfig};
-use lilad_lyapunov::{LyapunovConfig, LyapunovModel};
+use lilad_benches::{GAMMA_BETA, GammaBench, STEP_SIZES, bench_backends, buffer};
+use lilad_certify::CertifyConfig;
+use lilad_icl_transformer::InContextTransformer;
+use lilad_lyapunov::LyapunovModel;
 use lilad_tensor::{BackendKind, Tensor, tensor_from_f32, tensor_to_vec};
 
 // mimalloc, as in xtask (see the crate docs).
 lilad_benches::benchmark_allocator!();
 
-const STATE_DIM: usize = 2;
-const BETA: f64 = 0.9;
-/// `(name, d_model, n_layer, n_head, context)`.
-const SIZES: [(&str, usize, usize, usize, usize); 2] = [
-    ("small-64x2x4-ctx64", 64, 2, 4, 64),
-    ("paper-128x6x4-ctx128", 128, 6, 4, 128),
-];
-
-/// The shared deterministic buffer, scaled.
-fn buffer(seed: u32, len: usize, scale: f32) -> Vec<f32> {
-    lilad_benches::buffer(seed, len)
-        .into_iter()
-        .map(|v| v * scale)
-        .collect()
-}
-
-fn models(
-    d_model: usize,
-    n_layer: usize,
-    n_head: usize,
-    context: usize,
-) -> (InContextTransformer, LyapunovModel) {
-    let device = BackendKind::default().seeded_device(0, false);
-    let config = |out| {
-        InContextTransformerConfig::new(STATE_DIM, out)
-            .with_d_model(d_model)
-            .with_n_layer(n_layer)
-            .with_n_head(n_head)
-            .with_max_context(context)
-    };
-    (
-        config(STATE_DIM).init(&device),
-        LyapunovConfig::new(config(1)).init(&device),
-    )
-}
+const STATE_DIM: usize = lilad_benches::STATE_DIM;
 
 /// The straightforward port: one state, the whole prompt re-encoded for every evaluation.
 struct Straightforward<'a> {
@@ -100,7 +71,7 @@ impl Straightforward<'_> {
 
     fn gamma(&self, x: &[f32], config: &CertifyConfig) -> f64 {
         let prediction = self.g(x);
-        let target = BETA * (1.0 - config.margin) * self.v(x) as f64;
+        let target = GAMMA_BETA * (1.0 - config.margin) * self.v(x) as f64;
         let scaled = |g: f64| {
             prediction
                 .iter()
@@ -124,71 +95,82 @@ impl Straightforward<'_> {
 }
 
 fn gamma_throughput(c: &mut Criterion) {
+    let backends = bench_backends(&[BackendKind::default()]);
     let config = CertifyConfig::default();
     let mut group = c.benchmark_group("gamma");
     group
         .sample_size(10)
         .warm_up_time(Duration::from_secs(1))
         .measurement_time(Duration::from_secs(5));
-    for (name, d_model, n_layer, n_head, context) in SIZES {
-        let (g, v) = models(d_model, n_layer, n_head, context);
-        let model = CertifiedModel::new(&g, &v, BETA, config).unwrap();
-        let (cx, cy) = (
-            buffer(1, context * STATE_DIM, 1.0),
-            buffer(2, context * STATE_DIM, 0.9),
-        );
-        let encoded = model.encode(&cx, &cy).unwrap();
-        for batch in [1usize, 64, 4096] {
-            // Small states: there the untrained G's offset dominates, V grows along G and
-            // nearly every state needs bisection, which is what this benchmark measures.
-            let states = buffer(3 + batch as u32, batch * STATE_DIM, 0.02);
-            let attenuated = model
-                .gamma(&encoded, &states)
-                .unwrap()
-                .attenuated
-                .iter()
-                .filter(|&&a| a)
-                .count();
-            eprintln!("gamma/{name}/batched/{batch}: {attenuated} of {batch} states attenuated");
-            group.throughput(Throughput::Elements(batch as u64));
-            group.bench_function(BenchmarkId::new(format!("{name}/batched"), batch), |b| {
-                b.iter(|| model.gamma(&encoded, &states).unwrap())
-            });
-        }
-        let naive = Straightforward {
-            g: &g,
-            v: &v,
-            context_x: cx.clone(),
-            context_y: cy.clone(),
-            pairs: context,
+    for &backend in &backends {
+        // The backend in the name only where the run names backends: the default run keeps
+        // the names its earlier figures have.
+        let named = |name: &str| match backends.as_slice() {
+            [BackendKind::Flex] => name.to_owned(),
+            _ => format!("{name}/{backend}"),
         };
-        let states = buffer(99, 4 * STATE_DIM, 0.02);
-        group.throughput(Throughput::Elements(4));
-        group.bench_function(
-            BenchmarkId::new(format!("{name}/straightforward"), 4),
-            |b| {
-                b.iter(|| {
-                    states
-                        .chunks(STATE_DIM)
-                        .map(|x| naive.gamma(x, &config))
-                        .sum::<f64>()
-                })
-            },
-        );
+        for size in STEP_SIZES {
+            let bench = GammaBench::new(size, backend);
+            let model = bench.certified().unwrap();
+            let encoded = bench.encode(&model).unwrap();
+            for batch in [1usize, 64, 4096] {
+                let states = bench.states(batch);
+                let attenuated = model
+                    .gamma(&encoded, &states)
+                    .unwrap()
+                    .attenuated
+                    .iter()
+                    .filter(|&&a| a)
+                    .count();
+                let id = named(&format!("{}/batched", size.name));
+                eprintln!("gamma/{id}/{batch}: {attenuated} of {batch} states attenuated");
+                group.throughput(Throughput::Elements(batch as u64));
+                group.bench_function(BenchmarkId::new(id, batch), |b| {
+                    b.iter(|| model.gamma(&encoded, &states).unwrap())
+                });
+            }
+            let (context_x, context_y) = bench.context();
+            let naive = Straightforward {
+                g: bench.dynamics(),
+                v: bench.lyapunov(),
+                context_x: context_x.to_vec(),
+                context_y: context_y.to_vec(),
+                pairs: bench.pairs(),
+            };
+            let states = bench.states(4);
+            group.throughput(Throughput::Elements(4));
+            group.bench_function(
+                BenchmarkId::new(named(&format!("{}/straightforward", size.name)), 4),
+                |b| {
+                    b.iter(|| {
+                        states
+                            .chunks(STATE_DIM)
+                            .map(|x| naive.gamma(x, &config))
+                            .sum::<f64>()
+                    })
+                },
+            );
+        }
     }
     group.finish();
 
     // The yardstick: one f32 matrix multiply on the same backend, 2 n^3 flops.
     let mut group = c.benchmark_group("matmul");
     group.sample_size(10);
-    let device = BackendKind::default().device();
-    for n in [256usize, 1024] {
-        let a: Tensor<2> = tensor_from_f32(&buffer(5, n * n, 1.0), [n, n], &device);
-        let b: Tensor<2> = tensor_from_f32(&buffer(6, n * n, 1.0), [n, n], &device);
-        group.throughput(Throughput::Elements((2 * n * n * n) as u64));
-        group.bench_function(BenchmarkId::new("f32-flops", n), |bench| {
-            bench.iter(|| tensor_to_vec(a.clone().matmul(b.clone())))
-        });
+    for &backend in &backends {
+        let device = backend.device();
+        for n in [256usize, 1024] {
+            let a: Tensor<2> = tensor_from_f32(&buffer(5, n * n), [n, n], &device);
+            let b: Tensor<2> = tensor_from_f32(&buffer(6, n * n), [n, n], &device);
+            group.throughput(Throughput::Elements((2 * n * n * n) as u64));
+            let name = match backends.as_slice() {
+                [BackendKind::Flex] => "f32-flops".to_owned(),
+                _ => format!("f32-flops/{backend}"),
+            };
+            group.bench_function(BenchmarkId::new(name, n), |bench| {
+                bench.iter(|| tensor_to_vec(a.clone().matmul(b.clone())))
+            });
+        }
     }
     group.finish();
 }

@@ -7,12 +7,15 @@
 //! The step is [`lilad_benches::TrainStepBench`], the one `cargo xtask compare-pytorch` times
 //! against PyTorch.
 //!
+//! On the CPU backends unless `LILAD_BENCH_BACKENDS` names others:
+//!
 //! ```text
 //! cargo bench -p lilad-benches --bench train_step
+//! LILAD_BENCH_BACKENDS=wgpu cargo bench -p lilad-benches --features wgpu --bench train_step
 //! ```
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
-use lilad_benches::{SHARDS, STEP_SIZES, TrainStepBench};
+use lilad_benches::{SHARDS, STEP_SIZES, TrainStepBench, bench_backends};
 use lilad_tensor::BackendKind;
 use std::time::Duration;
 
@@ -26,7 +29,7 @@ fn train_step(c: &mut Criterion) {
         .warm_up_time(Duration::from_secs(2))
         .measurement_time(Duration::from_secs(8));
     for size in STEP_SIZES {
-        for &backend in BackendKind::CPU {
+        for &backend in &bench_backends(BackendKind::CPU) {
             for shards in SHARDS {
                 let mut bench = TrainStepBench::new(size, backend, shards);
                 let id = match shards {

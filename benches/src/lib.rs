@@ -1,5 +1,14 @@
-//! Shared helpers of the criterion benchmarks in `benches/`, and the training step of `G` that
-//! both the `train_step` benchmark and `cargo xtask compare-pytorch` time ([`TrainStepBench`]).
+//! Shared helpers of the criterion benchmarks in `benches/`, the training step of `G` that
+//! both the `train_step` benchmark and `cargo xtask compare-pytorch` time ([`TrainStepBench`]),
+//! and the certification that both the `gamma` benchmark and `cargo xtask throughput` time
+//! ([`GammaBench`]).
+//!
+//! The benchmarks run on the CPU backends unless `LILAD_BENCH_BACKENDS` names others
+//! ([`bench_backends`]); a GPU backend needs its feature built in:
+//!
+//! ```text
+//! LILAD_BENCH_BACKENDS=wgpu cargo bench -p lilad-benches --features wgpu --bench gamma
+//! ```
 //!
 //! With the default `mimalloc` feature every benchmark binary declares mimalloc, the allocator
 //! of the `xtask` binary, as its `#[global_allocator]` ([`benchmark_allocator!`]), so the
@@ -9,9 +18,50 @@
 
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use lilad_certify::{CertifiedModel, CertifyConfig, CertifyError, EncodedContext};
 use lilad_icl_transformer::{InContextTransformer, InContextTransformerConfig, ModelError};
+use lilad_lyapunov::{LyapunovConfig, LyapunovModel};
 use lilad_tensor::{BackendKind, Device, Tensor, tensor_from_f32, tensor_to_vec};
 use lilad_trainer::shard::{BatchShard, batch_shards, sum_gradients};
+
+/// The environment variable that names the backends a benchmark runs on.
+pub const BACKENDS_VAR: &str = "LILAD_BENCH_BACKENDS";
+
+/// The backends a benchmark runs on: those `LILAD_BENCH_BACKENDS` names (comma-separated,
+/// `wgpu` or `flex,wgpu`), else `default`. A name this build cannot run ends the benchmark
+/// with a message that says which feature builds it, not a panic.
+pub fn bench_backends(default: &[BackendKind]) -> Vec<BackendKind> {
+    let Ok(text) = std::env::var(BACKENDS_VAR) else {
+        return default.to_vec();
+    };
+    parse_backends(&text).unwrap_or_else(|message| {
+        eprintln!("error: {BACKENDS_VAR}={text}: {message}");
+        std::process::exit(2)
+    })
+}
+
+/// The backends of a comma-separated list, in its order, each once.
+pub fn parse_backends(text: &str) -> Result<Vec<BackendKind>, String> {
+    let mut backends = Vec::new();
+    for name in text
+        .split(',')
+        .map(str::trim)
+        .filter(|name| !name.is_empty())
+    {
+        let backend = name.parse::<BackendKind>().map_err(|err| err.to_string())?;
+        if !backends.contains(&backend) {
+            backends.push(backend);
+        }
+    }
+    if backends.is_empty() {
+        let names: Vec<&str> = BackendKind::ALL.iter().map(|kind| kind.name()).collect();
+        return Err(format!(
+            "names no backend; name one of {}",
+            names.join(", ")
+        ));
+    }
+    Ok(backends)
+}
 
 /// Declares the benchmarks' `#[global_allocator]`: mimalloc with the `mimalloc` feature, else
 /// none (the system allocator). Each benchmark binary invokes it once at its top level.
@@ -113,7 +163,12 @@ impl StepSize {
 
     /// The model's configuration at this size (the paper's linear output layer).
     pub fn config(&self) -> InContextTransformerConfig {
-        InContextTransformerConfig::new(STATE_DIM, STATE_DIM)
+        self.config_with_outputs(STATE_DIM)
+    }
+
+    /// [`config`](Self::config) with `outputs` outputs a token (1 for `V`'s transformer).
+    pub fn config_with_outputs(&self, outputs: usize) -> InContextTransformerConfig {
+        InContextTransformerConfig::new(STATE_DIM, outputs)
             .with_d_model(self.d_model)
             .with_n_layer(self.n_layer)
             .with_n_head(self.n_head)
@@ -193,6 +248,121 @@ impl TrainStepBench {
         let value = shard.weight * tensor_to_vec(loss.clone())[0] as f64;
         let grads = GradientsParams::from_grads(loss.mul_scalar(shard.weight).backward(), &fork);
         Ok((grads, value))
+    }
+}
+
+/// Decrease rate the certification of [`GammaBench`] certifies for.
+pub const GAMMA_BETA: f64 = 0.9;
+/// Scale of the states [`GammaBench`] certifies: near the origin an untrained `G`'s offset
+/// dominates, `V` grows along `G` and nearly every state needs bisection, which is what the
+/// benchmark measures.
+pub const GAMMA_STATE_SCALE: f32 = 0.02;
+
+/// gamma bisection under one encoded context: models, the context's pairs and the states.
+///
+/// The context holds `pairs` pairs of [`buffer`]s (seeds 1 and 2, the next states scaled by
+/// 0.9); a batch of `n` states is `buffer(3 + n)` times [`GAMMA_STATE_SCALE`]. The models are
+/// untrained, their weights drawn on the host from a seed ([`InContextTransformerConfig::
+/// init_seeded`]), so every backend certifies the same models.
+pub struct GammaBench {
+    dynamics: InContextTransformer,
+    lyapunov: LyapunovModel,
+    context_x: Vec<f32>,
+    context_y: Vec<f32>,
+}
+
+impl GammaBench {
+    /// The benchmark's models at `size` (the paper's linear head, `V` with the default warp),
+    /// weights from [`WEIGHT_SEED`], on `backend` without autodiff, under a context of
+    /// `size.context` pairs of [`STATE_DIM`]-dimensional states.
+    pub fn new(size: StepSize, backend: BackendKind) -> Self {
+        Self::with_state_dim(size, STATE_DIM, backend)
+    }
+
+    /// [`new`](Self::new) for states of `state_dim` dimensions.
+    pub fn with_state_dim(size: StepSize, state_dim: usize, backend: BackendKind) -> Self {
+        let device = backend.device();
+        let config = |outputs| {
+            InContextTransformerConfig::new(state_dim, outputs)
+                .with_d_model(size.d_model)
+                .with_n_layer(size.n_layer)
+                .with_n_head(size.n_head)
+                .with_max_context(size.context)
+        };
+        Self::with_models(
+            config(state_dim).init_seeded(WEIGHT_SEED, &device),
+            LyapunovConfig::new(config(1)).init_seeded(WEIGHT_SEED, &device),
+            size.context,
+        )
+    }
+
+    /// Given models (on a device without autodiff) under a context of `pairs` pairs.
+    pub fn with_models(
+        dynamics: InContextTransformer,
+        lyapunov: LyapunovModel,
+        pairs: usize,
+    ) -> Self {
+        let len = pairs * dynamics.config().state_dim;
+        let scaled = |values: Vec<f32>, scale: f32| values.into_iter().map(|v| v * scale).collect();
+        Self {
+            context_x: buffer(1, len),
+            context_y: scaled(buffer(2, len), 0.9),
+            dynamics,
+            lyapunov,
+        }
+    }
+
+    /// The certified model at [`GAMMA_BETA`] with the default settings.
+    pub fn certified(&self) -> Result<CertifiedModel<'_>, CertifyError> {
+        CertifiedModel::new(
+            &self.dynamics,
+            &self.lyapunov,
+            GAMMA_BETA,
+            CertifyConfig::default(),
+        )
+    }
+
+    /// The context, encoded once for both models.
+    pub fn encode(&self, model: &CertifiedModel<'_>) -> Result<EncodedContext, CertifyError> {
+        model.encode(&self.context_x, &self.context_y)
+    }
+
+    /// `G`.
+    pub fn dynamics(&self) -> &InContextTransformer {
+        &self.dynamics
+    }
+
+    /// `V`.
+    pub fn lyapunov(&self) -> &LyapunovModel {
+        &self.lyapunov
+    }
+
+    /// The context's states and next states, `[pairs, state_dim]` each.
+    pub fn context(&self) -> (&[f32], &[f32]) {
+        (&self.context_x, &self.context_y)
+    }
+
+    /// The context's pairs.
+    pub fn pairs(&self) -> usize {
+        self.context_x.len() / self.dynamics.config().state_dim
+    }
+
+    /// `batch` states, `[batch, state_dim]` row-major.
+    pub fn states(&self, batch: usize) -> Vec<f32> {
+        let len = batch * self.dynamics.config().state_dim;
+        buffer(3 + batch as u32, len)
+            .into_iter()
+            .map(|v| v * GAMMA_STATE_SCALE)
+            .collect()
+    }
+
+    /// About the floating-point operations of one query of `G` or `V` against the cached
+    /// context: `n_layer (24 d^2 + 4 (p + 1) d)` (`c_attn` `6 d^2`, `c_proj` `2 d^2`, the MLP
+    /// `16 d^2`, attention over the `p` pairs and the query itself).
+    pub fn flops_per_query(&self) -> f64 {
+        let config = self.dynamics.config();
+        let (d, p) = (config.d_model as f64, self.pairs() as f64);
+        config.n_layer as f64 * (24.0 * d * d + 4.0 * (p + 1.0) * d)
     }
 }
 
@@ -292,6 +462,59 @@ mod tests {
         assert_eq!(find("h.1.mlp.c_proj.weight").shape, [32, 8]);
         assert_eq!(find("ln_f.gamma").values, [1.0; 8]);
         assert_eq!(find("head.bias").shape, [STATE_DIM]);
+    }
+
+    #[test]
+    fn backend_lists_parse_in_order_once() {
+        assert_eq!(
+            parse_backends(" flex, ndarray,flex "),
+            Ok(vec![BackendKind::Flex, BackendKind::Ndarray])
+        );
+        let empty = parse_backends(" , ").unwrap_err();
+        assert!(
+            empty.contains("names no backend") && empty.contains("flex"),
+            "{empty}"
+        );
+        let unknown = parse_backends("flex,metal").unwrap_err();
+        assert!(unknown.contains("unknown backend `metal`"), "{unknown}");
+    }
+
+    #[test]
+    fn gamma_bench_certifies_its_states() {
+        let size = StepSize {
+            key: "tiny",
+            name: "tiny",
+            d_model: 8,
+            n_layer: 1,
+            n_head: 2,
+            context: 6,
+        };
+        let bench = GammaBench::new(size, BackendKind::Flex);
+        assert_eq!(bench.pairs(), 6);
+        // 1 layer at d = 8 over 6 pairs: 24 * 64 + 4 * 7 * 8.
+        assert_eq!(bench.flops_per_query(), 1760.0);
+        let model = bench.certified().unwrap();
+        let context = bench.encode(&model).unwrap();
+        let states = bench.states(5);
+        assert_eq!(states.len(), 5 * STATE_DIM);
+        assert!(states.iter().all(|v| v.abs() <= GAMMA_STATE_SCALE));
+        let batch = model.gamma(&context, &states).unwrap();
+        assert_eq!(batch.gamma.len(), 5);
+        // The certified decrease at every state, attenuated or not.
+        for i in 0..5 {
+            let scaled: Vec<f32> = batch.prediction[i * STATE_DIM..(i + 1) * STATE_DIM]
+                .iter()
+                .map(|&p| batch.gamma[i] as f32 * p)
+                .collect();
+            let at_next = model.lyapunov_values(&context, &scaled).unwrap()[0];
+            let at_state = model
+                .lyapunov_values(&context, &states[i * STATE_DIM..(i + 1) * STATE_DIM])
+                .unwrap()[0];
+            assert!(
+                (at_next as f64) < GAMMA_BETA * at_state as f64,
+                "state {i}: {at_next} >= beta {at_state}"
+            );
+        }
     }
 
     #[test]

@@ -23,7 +23,7 @@ use lilad_benches::{BATCH, SHARDS, STATE_DIM, StepSize, TrainStepBench, named_pa
 use lilad_tensor::BackendKind;
 use serde::{Deserialize, Serialize};
 
-use crate::util::workspace_root;
+use crate::util::{Machine, workspace_root, write_json_atomically};
 
 /// The PyTorch reference, relative to the workspace root.
 const SCRIPT: &str = "benches/pytorch/train_step.py";
@@ -100,7 +100,7 @@ pub fn run(args: Args) -> Result<()> {
     print!("{}", render(&report));
     warn_on_loss_mismatch(&report);
     if let Some(path) = &args.json {
-        write_json_atomically(path, &report)?;
+        write_json_atomically("--json", path, &report)?;
         eprintln!("wrote {}", path.display());
     }
     Ok(())
@@ -385,23 +385,6 @@ struct Report {
     sizes: Vec<SizeComparison>,
 }
 
-/// The machine both ran on.
-#[derive(Debug, Serialize)]
-struct Machine {
-    cpu: String,
-    cores: usize,
-}
-
-impl Machine {
-    fn this(cores: usize) -> Self {
-        let cpuinfo = fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-        Self {
-            cpu: crate::util::cpu_model(&cpuinfo).unwrap_or_else(|| "unknown CPU".to_owned()),
-            cores,
-        }
-    }
-}
-
 /// One size: PyTorch's step and ours at each shard count.
 #[derive(Debug, Serialize)]
 struct SizeComparison {
@@ -550,28 +533,6 @@ fn warn_on_loss_mismatch(report: &Report) {
             }
         }
     }
-}
-
-/// Writes `report` as JSON to a temporary file beside `path`, then renames it into place.
-fn write_json_atomically(path: &Path, report: &Report) -> Result<()> {
-    let name = path
-        .file_name()
-        .with_context(|| format!("--json {}: not a file name", path.display()))?;
-    let temporary = path.with_file_name(format!(".{}.tmp", name.to_string_lossy()));
-    let text = serde_json::to_string_pretty(report)?;
-    fs::write(&temporary, text + "\n").with_context(|| {
-        format!(
-            "--json: cannot write {} (does its folder exist?)",
-            temporary.display()
-        )
-    })?;
-    fs::rename(&temporary, path).with_context(|| {
-        format!(
-            "--json: cannot rename {} to {}",
-            temporary.display(),
-            path.display()
-        )
-    })
 }
 
 #[cfg(test)]
@@ -731,13 +692,16 @@ mod tests {
             attention: "math".into(),
             sizes: Vec::new(),
         };
-        write_json_atomically(&path, &report).unwrap();
+        write_json_atomically("--json", &path, &report).unwrap();
         let written: serde_json::Value =
             serde_json::from_str(&fs::read_to_string(&path).unwrap()).unwrap();
         assert_eq!(written["machine"]["cores"], 2);
         let names: Vec<_> = fs::read_dir(dir.path()).unwrap().collect();
         assert_eq!(names.len(), 1, "no temporary file is left behind");
-        let err = write_json_atomically(&dir.path().join("missing/x.json"), &report).unwrap_err();
-        assert!(err.to_string().contains("does its folder exist"), "{err}");
+        let err = write_json_atomically("--json", &dir.path().join("missing/x.json"), &report)
+            .unwrap_err();
+        let err = err.to_string();
+        assert!(err.contains("--json: cannot write"), "{err}");
+        assert!(err.contains("does its folder exist"), "{err}");
     }
 }

@@ -11,6 +11,7 @@
 //! - `cargo xtask evaluate`: trained models on a recorded pool's held-out trajectories.
 //! - `cargo xtask reproduce-table1`: the paper's Table 1 and figures, end to end.
 //! - `cargo xtask compare-pytorch`: the training step of `G` timed beside PyTorch's.
+//! - `cargo xtask throughput`: training steps/s and certified states/s on one backend.
 //!
 //! Progress goes to stderr (module `report`): bars on a terminal, plain lines in a log file.
 
@@ -28,6 +29,7 @@ mod simulate;
 mod stable_linear;
 mod systems;
 mod table;
+mod throughput;
 mod train;
 mod util;
 
@@ -78,6 +80,8 @@ enum Command {
     ReproduceTable1(reproduce::Args),
     /// Time our training step of G against a PyTorch reference of it on this machine (needs torch).
     ComparePytorch(compare_pytorch::Args),
+    /// Time LILAD's training step, gamma bisection and a matrix multiply on one backend.
+    Throughput(throughput::Args),
 }
 
 fn main() -> ExitCode {
@@ -94,6 +98,7 @@ fn main() -> ExitCode {
         Command::Evaluate(args) => evaluate::run(args),
         Command::ReproduceTable1(args) => reproduce::run(args),
         Command::ComparePytorch(args) => compare_pytorch::run(args),
+        Command::Throughput(args) => throughput::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -2,8 +2,9 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use lilad_systems::{BUILTIN_SYSTEMS, SystemSpec};
+use serde::Serialize;
 
 /// The workspace root (xtask lives one level below it).
 pub fn workspace_root() -> PathBuf {
@@ -136,4 +137,48 @@ pub fn cpu_model(cpuinfo: &str) -> Option<String> {
         .filter_map(|line| line.split_once(':'))
         .find(|(key, _)| key.trim() == "model name")
         .map(|(_, value)| value.trim().to_owned())
+}
+
+/// The machine a measurement ran on.
+#[derive(Debug, Serialize)]
+pub struct Machine {
+    /// The CPU's model name.
+    pub cpu: String,
+    /// The cores the program may use.
+    pub cores: usize,
+}
+
+impl Machine {
+    /// This machine, with `cores` cores.
+    pub fn this(cores: usize) -> Self {
+        let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+        Self {
+            cpu: cpu_model(&cpuinfo).unwrap_or_else(|| "unknown CPU".to_owned()),
+            cores,
+        }
+    }
+}
+
+/// Writes `value` as JSON to a temporary file beside `path`, then renames it into place, so
+/// an interrupted run leaves the old file or the new one, never half of one. `option` (the
+/// command-line option that named `path`) starts every error message.
+pub fn write_json_atomically<T: Serialize>(option: &str, path: &Path, value: &T) -> Result<()> {
+    let name = path
+        .file_name()
+        .with_context(|| format!("{option} {}: not a file name", path.display()))?;
+    let temporary = path.with_file_name(format!(".{}.tmp", name.to_string_lossy()));
+    let text = serde_json::to_string_pretty(value)?;
+    std::fs::write(&temporary, text + "\n").with_context(|| {
+        format!(
+            "{option}: cannot write {} (does its folder exist?)",
+            temporary.display()
+        )
+    })?;
+    std::fs::rename(&temporary, path).with_context(|| {
+        format!(
+            "{option}: cannot rename {} to {}",
+            temporary.display(),
+            path.display()
+        )
+    })
 }

@@ -18,7 +18,8 @@ pub enum BackendKind {
     /// burn-flex, burn's native pure-Rust CPU backend.
     #[default]
     Flex,
-    /// The wgpu GPU backend (cargo feature `wgpu`).
+    /// The wgpu GPU backend (cargo feature `wgpu`): Vulkan, Metal or DirectX 12, whichever the
+    /// machine's drivers offer.
     #[cfg(feature = "wgpu")]
     Wgpu,
 }
@@ -32,6 +33,11 @@ impl BackendKind {
         #[cfg(feature = "wgpu")]
         BackendKind::Wgpu,
     ];
+
+    /// The GPU backends and the cargo feature each needs, compiled in or not: a name from here
+    /// that is not in [`ALL`](Self::ALL) gets a hint to rebuild, not "unknown".
+    pub const GPU_FEATURES: &'static [(&'static str, &'static str)] =
+        &[("wgpu", "lilad-tensor/wgpu")];
 
     /// The CPU backends (always compiled in).
     pub const CPU: &'static [BackendKind] = &[BackendKind::Ndarray, BackendKind::Flex];
@@ -88,10 +94,25 @@ impl fmt::Display for BackendKind {
 
 /// A backend name that is not one of [`BackendKind::ALL`].
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("unknown backend `{given}`: expected one of {}", choices())]
+#[error("{}", describe(given))]
 pub struct ParseBackendError {
     /// The name that was given.
     pub given: String,
+}
+
+fn describe(given: &str) -> String {
+    let wanted = given.trim().to_ascii_lowercase();
+    match BackendKind::GPU_FEATURES
+        .iter()
+        .find(|(name, _)| *name == wanted)
+    {
+        Some((name, feature)) => format!(
+            "this build has no `{name}` backend (it has {}): build it with `--features \
+             {feature}` (e.g. `cargo build --release -p xtask --features {feature}`)",
+            choices()
+        ),
+        None => format!("unknown backend `{given}`: expected one of {}", choices()),
+    }
 }
 
 fn choices() -> String {
@@ -132,10 +153,30 @@ mod tests {
 
     #[test]
     fn unknown_name_lists_the_choices() {
-        let err = "cuda".parse::<BackendKind>().unwrap_err();
+        let err = "metal".parse::<BackendKind>().unwrap_err();
         let message = err.to_string();
-        assert!(message.contains("`cuda`"), "{message}");
+        assert!(message.contains("unknown backend `metal`"), "{message}");
         assert!(message.contains("ndarray, flex"), "{message}");
+    }
+
+    #[test]
+    fn gpu_backend_left_out_of_the_build_names_its_feature() {
+        for &(name, feature) in BackendKind::GPU_FEATURES {
+            match name.parse::<BackendKind>() {
+                Ok(kind) => assert_eq!(kind.name(), name),
+                Err(err) => {
+                    let message = err.to_string();
+                    assert!(
+                        message.contains(&format!("no `{name}` backend")),
+                        "{message}"
+                    );
+                    assert!(
+                        message.contains(&format!("--features {feature}")),
+                        "{message}"
+                    );
+                }
+            }
+        }
     }
 
     #[test]
