@@ -102,13 +102,13 @@ fn gamma_throughput(c: &mut Criterion) {
         .sample_size(10)
         .warm_up_time(Duration::from_secs(1))
         .measurement_time(Duration::from_secs(5));
+    // The backend in the name only where the run names backends: the default run keeps the
+    // names its earlier figures have.
+    let named = |name: &str, backend: BackendKind| match backends.as_slice() {
+        [BackendKind::Flex] => name.to_owned(),
+        _ => format!("{name}/{backend}"),
+    };
     for &backend in &backends {
-        // The backend in the name only where the run names backends: the default run keeps
-        // the names its earlier figures have.
-        let named = |name: &str| match backends.as_slice() {
-            [BackendKind::Flex] => name.to_owned(),
-            _ => format!("{name}/{backend}"),
-        };
         for size in STEP_SIZES {
             let bench = GammaBench::new(size, backend);
             let model = bench.certified().unwrap();
@@ -122,7 +122,7 @@ fn gamma_throughput(c: &mut Criterion) {
                     .iter()
                     .filter(|&&a| a)
                     .count();
-                let id = named(&format!("{}/batched", size.name));
+                let id = named(&format!("{}/batched", size.name), backend);
                 eprintln!("gamma/{id}/{batch}: {attenuated} of {batch} states attenuated");
                 group.throughput(Throughput::Elements(batch as u64));
                 group.bench_function(BenchmarkId::new(id, batch), |b| {
@@ -140,7 +140,7 @@ fn gamma_throughput(c: &mut Criterion) {
             let states = bench.states(4);
             group.throughput(Throughput::Elements(4));
             group.bench_function(
-                BenchmarkId::new(named(&format!("{}/straightforward", size.name)), 4),
+                BenchmarkId::new(named(&format!("{}/straightforward", size.name), backend), 4),
                 |b| {
                     b.iter(|| {
                         states
@@ -163,11 +163,8 @@ fn gamma_throughput(c: &mut Criterion) {
             let a: Tensor<2> = tensor_from_f32(&buffer(5, n * n), [n, n], &device);
             let b: Tensor<2> = tensor_from_f32(&buffer(6, n * n), [n, n], &device);
             group.throughput(Throughput::Elements((2 * n * n * n) as u64));
-            let name = match backends.as_slice() {
-                [BackendKind::Flex] => "f32-flops".to_owned(),
-                _ => format!("f32-flops/{backend}"),
-            };
-            group.bench_function(BenchmarkId::new(name, n), |bench| {
+            let id = BenchmarkId::new(named("f32-flops", backend), n);
+            group.bench_function(id, |bench| {
                 bench.iter(|| tensor_to_vec(a.clone().matmul(b.clone())))
             });
         }

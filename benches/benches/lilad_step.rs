@@ -9,7 +9,7 @@
 //! only the partner's own phase frees what those forks leave in the autodiff graph, so one
 //! phase repeated alone slows down step after step, as no run does.
 //!
-//! The pool is small (the steps' cost does not depend on its size). On flex unless
+//! The pool is small (`lilad_benches::timing_pool_size`). On flex unless
 //! `LILAD_BENCH_BACKENDS` names others:
 //!
 //! ```text
@@ -19,7 +19,7 @@
 use std::time::Duration;
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
-use lilad_benches::bench_backends;
+use lilad_benches::{bench_backends, timing_pool_size};
 use lilad_dataset::{PoolConfig, TaskPool};
 use lilad_systems::SystemSpec;
 use lilad_tensor::BackendKind;
@@ -43,9 +43,10 @@ fn lilad_step(c: &mut Criterion) {
             config.steps = 1_000_000;
             config.lyapunov_fit = None;
             let cycle = config.switch_every + config.lyapunov_switch_every.unwrap_or(0);
+            let (tasks, pairs_per_task) = timing_pool_size(&config);
             let pool_config = PoolConfig {
-                tasks: config.batch_tasks + config.validation_tasks,
-                pairs_per_task: 2 * (config.model.context + 1),
+                tasks,
+                pairs_per_task,
                 ..PoolConfig::from_spec(&spec)
             };
             let pool = TaskPool::generate(&spec, &pool_config, || {});

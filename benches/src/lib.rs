@@ -22,6 +22,7 @@ use lilad_certify::{CertifiedModel, CertifyConfig, CertifyError, EncodedContext}
 use lilad_icl_transformer::{InContextTransformer, InContextTransformerConfig, ModelError};
 use lilad_lyapunov::{LyapunovConfig, LyapunovModel};
 use lilad_tensor::{BackendKind, Device, Tensor, tensor_from_f32, tensor_to_vec};
+use lilad_trainer::TrainConfig;
 use lilad_trainer::shard::{BatchShard, batch_shards, sum_gradients};
 
 /// The environment variable that names the backends a benchmark runs on.
@@ -54,10 +55,9 @@ pub fn parse_backends(text: &str) -> Result<Vec<BackendKind>, String> {
         }
     }
     if backends.is_empty() {
-        let names: Vec<&str> = BackendKind::ALL.iter().map(|kind| kind.name()).collect();
         return Err(format!(
             "names no backend; name one of {}",
-            names.join(", ")
+            BackendKind::names()
         ));
     }
     Ok(backends)
@@ -163,12 +163,13 @@ impl StepSize {
 
     /// The model's configuration at this size (the paper's linear output layer).
     pub fn config(&self) -> InContextTransformerConfig {
-        self.config_with_outputs(STATE_DIM)
+        self.config_for(STATE_DIM, STATE_DIM)
     }
 
-    /// [`config`](Self::config) with `outputs` outputs a token (1 for `V`'s transformer).
-    pub fn config_with_outputs(&self, outputs: usize) -> InContextTransformerConfig {
-        InContextTransformerConfig::new(STATE_DIM, outputs)
+    /// The configuration at this size for `state_dim`-dimensional states and `outputs` outputs
+    /// a token (`state_dim` for `G`, 1 for `V`'s transformer).
+    pub fn config_for(&self, state_dim: usize, outputs: usize) -> InContextTransformerConfig {
+        InContextTransformerConfig::new(state_dim, outputs)
             .with_d_model(self.d_model)
             .with_n_layer(self.n_layer)
             .with_n_head(self.n_head)
@@ -251,6 +252,17 @@ impl TrainStepBench {
     }
 }
 
+/// The pool a timing of `config`'s training steps needs, `(tasks, pairs per task)`: the batch's
+/// tasks and the held-out ones, each with twice a prompt's pairs. A step's cost does not depend
+/// on the pool's size, so neither the benchmark nor `cargo xtask throughput` generates the
+/// profile's.
+pub fn timing_pool_size(config: &TrainConfig) -> (usize, usize) {
+    (
+        config.batch_tasks + config.validation_tasks,
+        2 * (config.model.context + 1),
+    )
+}
+
 /// Decrease rate the certification of [`GammaBench`] certifies for.
 pub const GAMMA_BETA: f64 = 0.9;
 /// Scale of the states [`GammaBench`] certifies: near the origin an untrained `G`'s offset
@@ -282,16 +294,10 @@ impl GammaBench {
     /// [`new`](Self::new) for states of `state_dim` dimensions.
     pub fn with_state_dim(size: StepSize, state_dim: usize, backend: BackendKind) -> Self {
         let device = backend.device();
-        let config = |outputs| {
-            InContextTransformerConfig::new(state_dim, outputs)
-                .with_d_model(size.d_model)
-                .with_n_layer(size.n_layer)
-                .with_n_head(size.n_head)
-                .with_max_context(size.context)
-        };
         Self::with_models(
-            config(state_dim).init_seeded(WEIGHT_SEED, &device),
-            LyapunovConfig::new(config(1)).init_seeded(WEIGHT_SEED, &device),
+            size.config_for(state_dim, state_dim)
+                .init_seeded(WEIGHT_SEED, &device),
+            LyapunovConfig::new(size.config_for(state_dim, 1)).init_seeded(WEIGHT_SEED, &device),
             size.context,
         )
     }

@@ -22,7 +22,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, Result, ensure};
-use lilad_benches::{GammaBench, StepSize, buffer};
+use lilad_benches::{GammaBench, StepSize, buffer, timing_pool_size};
 use lilad_tensor::{BackendKind, Device, Tensor, tensor_from_f32, tensor_to_vec};
 use lilad_trainer::{Method, Phase, Profile, TrainConfig, Trainer};
 use serde::Serialize;
@@ -232,9 +232,7 @@ fn time_training(
     config.lyapunov_fit = None;
     config.validate_every = total;
     config.checkpoint_every = total;
-    // The steps' cost does not depend on how many tasks or pairs the pool holds.
-    config.pool_tasks = config.batch_tasks + config.validation_tasks;
-    config.pairs_per_task = 2 * (config.model.context + 1);
+    (config.pool_tasks, config.pairs_per_task) = timing_pool_size(&config);
     let cache = args.pools.clone().unwrap_or_else(pools_dir);
     let pool = pool_of_size(
         spec,

@@ -159,25 +159,14 @@ impl Machine {
     }
 }
 
-/// Writes `value` as JSON to a temporary file beside `path`, then renames it into place, so
-/// an interrupted run leaves the old file or the new one, never half of one. `option` (the
-/// command-line option that named `path`) starts every error message.
+/// Writes `value` as JSON to `path` atomically ([`lilad_trainer::write_atomic`]: a temporary
+/// file beside it, then a rename), so an interrupted run leaves the old file or the new one,
+/// never half of one. `option` (the command-line option that named `path`) starts the error.
 pub fn write_json_atomically<T: Serialize>(option: &str, path: &Path, value: &T) -> Result<()> {
-    let name = path
-        .file_name()
-        .with_context(|| format!("{option} {}: not a file name", path.display()))?;
-    let temporary = path.with_file_name(format!(".{}.tmp", name.to_string_lossy()));
-    let text = serde_json::to_string_pretty(value)?;
-    std::fs::write(&temporary, text + "\n").with_context(|| {
+    let text = serde_json::to_string_pretty(value)? + "\n";
+    lilad_trainer::write_atomic(path, text.as_bytes()).with_context(|| {
         format!(
             "{option}: cannot write {} (does its folder exist?)",
-            temporary.display()
-        )
-    })?;
-    std::fs::rename(&temporary, path).with_context(|| {
-        format!(
-            "{option}: cannot rename {} to {}",
-            temporary.display(),
             path.display()
         )
     })

@@ -42,6 +42,16 @@ impl BackendKind {
     /// The CPU backends (always compiled in).
     pub const CPU: &'static [BackendKind] = &[BackendKind::Ndarray, BackendKind::Flex];
 
+    /// The names of every backend compiled into this build, comma-separated, in the order of
+    /// [`ALL`](Self::ALL): what an error offers instead of a name it cannot take.
+    pub fn names() -> String {
+        BackendKind::ALL
+            .iter()
+            .map(|kind| kind.name())
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
+
     /// The name used on the command line.
     pub fn name(self) -> &'static str {
         match self {
@@ -109,18 +119,13 @@ fn describe(given: &str) -> String {
         Some((name, feature)) => format!(
             "this build has no `{name}` backend (it has {}): build it with `--features \
              {feature}` (e.g. `cargo build --release -p xtask --features {feature}`)",
-            choices()
+            BackendKind::names()
         ),
-        None => format!("unknown backend `{given}`: expected one of {}", choices()),
+        None => format!(
+            "unknown backend `{given}`: expected one of {}",
+            BackendKind::names()
+        ),
     }
-}
-
-fn choices() -> String {
-    BackendKind::ALL
-        .iter()
-        .map(|kind| kind.name())
-        .collect::<Vec<_>>()
-        .join(", ")
 }
 
 impl FromStr for BackendKind {
