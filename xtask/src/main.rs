@@ -32,6 +32,7 @@ mod table;
 mod throughput;
 mod train;
 mod util;
+mod workers;
 
 use std::process::ExitCode;
 

@@ -13,8 +13,8 @@
 //! Warnings (`warning: ...`) print in every mode, `--quiet` included; so do errors and the
 //! results a command writes to stdout.
 
-use std::cell::Cell;
 use std::io::IsTerminal;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
@@ -165,7 +165,7 @@ impl Reporter {
             label: label.to_string(),
             unit: unit.to_string(),
             count,
-            done: Cell::new(0),
+            done: AtomicU64::new(0),
             started: Instant::now(),
         }
     }
@@ -325,7 +325,7 @@ pub struct Stages<'r> {
     label: String,
     unit: String,
     count: u64,
-    done: Cell<u64>,
+    done: AtomicU64,
     started: Instant,
 }
 
@@ -348,11 +348,11 @@ impl Stages<'_> {
         if let Some(bar) = &self.bar {
             bar.inc(n);
         }
-        self.done.set(self.done.get() + n);
+        let done = self.done.fetch_add(n, Ordering::Relaxed) + n;
         self.reporter.line(format!(
             "{}: {}/{} {} ({} so far)",
             self.label,
-            self.done.get(),
+            done,
             self.count,
             self.unit,
             short_duration(self.started.elapsed().as_secs_f64())

@@ -1,10 +1,11 @@
 //! `cargo xtask reproduce-table1`: the whole experiment matrix, the table, the figures and the
 //! manifest.
 //!
-//! For each system: the pool, every method trained (cached by configuration hash, resumable),
-//! the test protocol with one test-time context size for all methods, every method evaluated
-//! through [`lilad_dataset::evaluate_protocols`], then `table1.{md,csv,json}`, `manifest.json`
-//! and the figures under `<out>/<profile>/`.
+//! Every system's pool, then every method trained (cached by configuration hash, resumable),
+//! the trainings side by side on the cores ([`Workers`]); then for each system in turn the
+//! test protocol with one test-time context size for all methods, every method evaluated
+//! through [`lilad_dataset::evaluate_protocols`], `table1.{md,csv,json}` and the figures under
+//! `<out>/<profile>/`; at the end `manifest.json`.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -22,6 +23,7 @@ use crate::report::{ReportArgs, Reporter, Stages};
 use crate::table::{self, METHODS, PaperTable, SystemResults};
 use crate::train::{pool_of_size, train_in_context};
 use crate::util::{load_system, workspace_root};
+use crate::workers::Workers;
 
 /// Arguments of `cargo xtask reproduce-table1`.
 #[derive(clap::Args)]
@@ -59,6 +61,12 @@ pub struct Args {
     /// Train ICL with this configuration instead of the profile's (as `--lilad-config`).
     #[arg(long, value_name = "FILE.toml")]
     icl_config: Option<PathBuf>,
+    /// How many models train at once, the cores shared out among them (default: one per core
+    /// on a CPU backend at the smoke and quick profiles, one otherwise). With 1 the systems run
+    /// one after the other, each pool held only while its system trains; the numbers are the
+    /// same with any N.
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
+    jobs: Option<u64>,
     #[command(flatten)]
     report: ReportArgs,
 }
@@ -78,17 +86,91 @@ fn method_config_file(path: &Path, method: Method, flag: &str) -> Result<TrainCo
     Ok(config)
 }
 
-/// A baseline about to train (or load) in [`Reproduction::train_baselines`]: what it is, where
+/// One model to train (or load from the cache) in [`Reproduction::train_models`]: which, where
 /// it goes, and what the manifest records of it.
-struct PendingBaseline<'a> {
+struct TrainingJob<'a> {
+    /// Index of its system in the round's [`SystemRun`]s.
+    system: usize,
     name: &'static str,
-    baseline: crate::baselines::BaselineConfig,
+    what: JobKind<'a>,
     /// The configuration as the manifest records it.
     config: serde_json::Value,
     hash: String,
-    run: crate::baselines::BaselineRun<'a>,
-    /// Whether the cache held it finished.
-    reused: bool,
+    dir: PathBuf,
+}
+
+/// What a [`TrainingJob`] trains.
+enum JobKind<'a> {
+    /// ICL or LILAD, through [`train_in_context`].
+    InContext(&'a TrainConfig),
+    /// MAML or CVaR; `reused` is whether the cache held it finished.
+    Baseline {
+        baseline: crate::baselines::BaselineConfig,
+        run: crate::baselines::BaselineRun<'a>,
+        reused: bool,
+    },
+}
+
+impl TrainingJob<'_> {
+    /// The order the jobs start in, the longest first so that the last to start are short
+    /// and the workers end close together: by method, LILAD (several times ICL's cost), ICL,
+    /// MAML (about twice CVaR's), CVaR; within a method, systems of more state dimensions
+    /// (longer steps) first.
+    fn start_order(&self, runs: &[SystemRun]) -> (usize, std::cmp::Reverse<usize>) {
+        let method = ["lilad", "icl", "maml", "cvar"]
+            .iter()
+            .position(|&m| m == self.name)
+            .unwrap_or(usize::MAX);
+        (method, std::cmp::Reverse(runs[self.system].spec.dim()))
+    }
+}
+
+/// A trained model, as a [`TrainingJob`] returns it.
+enum Trained {
+    // Boxed: a run's outcome holds two models, the baseline a pointer.
+    InContext(Box<lilad_trainer::RunOutcome>),
+    Baseline {
+        method: Box<dyn DynamicsMethod + Send>,
+        /// Whether the cache held it finished.
+        reused: bool,
+    },
+}
+
+impl Trained {
+    /// Whether the model was found finished in the cache and loaded.
+    fn reused(&self) -> bool {
+        match self {
+            Trained::InContext(outcome) => outcome.already_done,
+            Trained::Baseline { reused, .. } => *reused,
+        }
+    }
+}
+
+/// A finished [`TrainingJob`]: the model, the job's wall time, and the training time the
+/// manifest reports (the model's own when it was reused).
+struct Done {
+    trained: Trained,
+    seconds: f64,
+    training_seconds: Option<f64>,
+}
+
+/// One system's trained models, by method.
+#[derive(Default)]
+struct SystemModels {
+    in_context: BTreeMap<&'static str, TrainedModel>,
+    baselines: BTreeMap<&'static str, Box<dyn DynamicsMethod + Send>>,
+}
+
+/// How many models train at once unless `--jobs` says: one per core on a CPU backend at the
+/// smoke and quick profiles; one on a GPU (its kernels take a whole step at once) and at the
+/// paper profile (whose pools, all held at once, would take gigabytes).
+fn default_jobs(profile: Profile, backend: BackendKind) -> usize {
+    let cpu = BackendKind::CPU.contains(&backend);
+    if cpu && profile != Profile::Paper {
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    } else {
+        1
+    }
 }
 
 /// Wall time of one stage.
@@ -239,9 +321,10 @@ fn load_systems(names: &[String]) -> Result<Vec<SystemSpec>> {
         .collect()
 }
 
-/// `cargo xtask reproduce-table1`: checks the arguments, then runs every system's stages in
-/// turn (see [`Reproduction::system`]), writing `table1.{md,csv,json}` after each, and ends
-/// with `manifest.json` and the table on stdout.
+/// `cargo xtask reproduce-table1`: checks the arguments, then the systems' pools, their models
+/// trained side by side ([`Reproduction::round`]), then each system evaluated in turn,
+/// writing `table1.{md,csv,json}` after each; ends with `manifest.json` and the table on
+/// stdout.
 pub fn run(args: Args) -> Result<()> {
     let started = Instant::now();
     let methods = selected_methods(&args.methods)?;
@@ -254,11 +337,20 @@ pub fn run(args: Args) -> Result<()> {
     // Bars on a terminal; off one (a log file, CI), a line per stage started and done.
     let progress = Reporter::new(&args.report);
     let mut reproduction = Reproduction::new(&args, root, methods, specs.len(), &progress)?;
+    let jobs =
+        (args.jobs.map(|n| n as usize)).unwrap_or_else(|| default_jobs(args.profile, args.backend));
+    // One job at a time: a round per system, so that only its pool is held. More: one round,
+    // every system's trainings on the workers together.
+    let per_round = if jobs == 1 { 1 } else { specs.len().max(1) };
     let mut results = Vec::new();
-    for spec in &specs {
-        results.push(reproduction.system(spec, &paper)?);
-        // The table so far, after every system: an interrupted run keeps what it finished.
-        write_tables(&reproduction.root, &results, &paper, &columns)?;
+    for round in specs.chunks(per_round) {
+        let (runs, models) = reproduction.round(round, jobs)?;
+        for (run, models) in runs.iter().zip(models) {
+            results.push(reproduction.evaluate_system(run, models, &paper)?);
+            // The table so far, after every system: an interrupted run keeps what it finished
+            // (and the model cache every model it trained).
+            write_tables(&reproduction.root, &results, &paper, &columns)?;
+        }
     }
     reproduction.finish(started, &results, &paper, &columns)
 }
@@ -396,6 +488,11 @@ impl<'r> Reproduction<'r> {
     /// Ends stage `name` of `system` after `seconds`: reports it and records its wall time.
     fn stage_took(&mut self, system: &str, name: &str, seconds: f64) {
         self.matrix.done(system, name, seconds);
+        self.record_stage(system, name, seconds);
+    }
+
+    /// Records the wall time of stage `name` of `system` for the manifest.
+    fn record_stage(&mut self, system: &str, name: &str, seconds: f64) {
         self.stages.push(Stage {
             system: system.to_string(),
             stage: name.to_string(),
@@ -410,15 +507,32 @@ impl<'r> Reproduction<'r> {
             .join(format!("{}-{method}-{hash}", spec.name))
     }
 
-    /// Every stage of one system, in order: the pool, the in-context models, each method
-    /// trained where it is a baseline and evaluated, then the figures. Returns the system's
+    /// A round of systems: their pools (in order), then every selected model of every one
+    /// trained (or loaded), `jobs` at a time. Returns the systems and their models, in order.
+    fn round<'s>(
+        &mut self,
+        specs: &'s [SystemSpec],
+        jobs: usize,
+    ) -> Result<(Vec<SystemRun<'s>>, Vec<SystemModels>)> {
+        let runs = specs
+            .iter()
+            .map(|spec| self.pool_stage(spec))
+            .collect::<Result<Vec<_>>>()?;
+        let models = self.train_models(&runs, jobs)?;
+        Ok((runs, models))
+    }
+
+    /// One system's evaluations (each method in the table's order), its figures and its
     /// results for the tables.
-    fn system(&mut self, spec: &SystemSpec, paper: &PaperTable) -> Result<SystemResults> {
-        let run = self.pool_stage(spec)?;
-        let trained = self.train_in_context_models(&run)?;
-        let evaluations = self.evaluate_methods(&run, &trained)?;
-        let results = system_results(&run, paper, &self.methods, evaluations);
-        self.figures(&run, &trained)?;
+    fn evaluate_system(
+        &mut self,
+        run: &SystemRun,
+        models: SystemModels,
+        paper: &PaperTable,
+    ) -> Result<SystemResults> {
+        let evaluations = self.evaluate_methods(run, &models.in_context, models.baselines)?;
+        let results = system_results(run, paper, &self.methods, evaluations);
+        self.figures(run, &models.in_context)?;
         Ok(results)
     }
 
@@ -452,135 +566,152 @@ impl<'r> Reproduction<'r> {
         })
     }
 
-    /// Trains ICL and LILAD, those selected, on the pool (a stage each), or loads them when
-    /// finished in `<root>/models/<system>-<method>-<hash>/`; records each in the manifest.
-    fn train_in_context_models(
-        &mut self,
-        run: &SystemRun,
-    ) -> Result<BTreeMap<&'static str, TrainedModel>> {
-        let spec = run.spec;
-        let mut trained = BTreeMap::new();
-        for (name, config) in [("icl", &run.icl_config), ("lilad", &run.lilad_config)] {
-            if !self.methods.contains(&name) {
-                continue;
-            }
-            self.matrix.start(&spec.name, &format!("train {name}"));
-            let toml = config.to_toml();
-            let hash = config_hash(&[&toml, &run.spec_json, self.args.backend.name()]);
-            let dir = self.model_dir(spec, name, &hash);
-            forget_if_forced(&dir, self.args.force)?;
-            let t = Instant::now();
-            let backend = self.args.backend;
-            let outcome =
-                train_in_context(spec, config, &run.pool, backend, &dir, true, self.progress)?;
-            self.stage_done(&spec.name, &format!("train {name}"), t);
-            let reused = outcome.already_done;
-            let training_seconds = training_seconds(&dir, reused, t.elapsed().as_secs_f64())?;
-            self.models.push(ModelEntry {
-                system: spec.name.clone(),
-                method: name.to_string(),
-                dir: dir.clone(),
-                config_hash: hash,
-                config: serde_json::to_value(config)?,
-                reused,
-                training_seconds,
-            });
-            trained.insert(name, outcome.model);
-        }
-        Ok(trained)
-    }
-
-    /// Trains the selected baselines of MAML and CVaR on the pool's training tasks (a stage
-    /// each), or loads those finished in `<root>/models/<system>-<name>-<hash>/`; records each
-    /// in the manifest. The hash covers LILAD's configuration, whose pool and context the
-    /// baselines share.
+    /// Trains every selected model of every system of `runs` (a stage each), or loads it when
+    /// finished in `<root>/models/<system>-<method>-<hash>/`, `jobs` at a time on the cores
+    /// ([`Workers`]); records each in the manifest, in the systems' order. A baseline's hash
+    /// covers LILAD's configuration too, whose pool and context the baselines share.
     ///
-    /// The two train side by side, on a thread each: each trains an MLP on one thread (its
-    /// products are too small for the matrix-multiply pool), so one after the other they left
-    /// the second core idle. Neither draws from a generator the other touches, so each gives
-    /// the numbers it gives alone.
-    fn train_baselines(
-        &mut self,
-        run: &SystemRun,
-        train_tasks: &[usize],
-    ) -> Result<BTreeMap<&'static str, Box<dyn DynamicsMethod + Send>>> {
-        let spec = run.spec;
-        let mut prepared = Vec::new();
-        for name in self.methods.clone() {
-            let Some(baseline) = crate::baselines::BaselineConfig::of(
-                name,
-                self.args.profile,
-                self.args.seed,
-                train_tasks.len(),
-            ) else {
-                continue;
-            };
-            let config = serde_json::to_value(&baseline)?;
-            let hash = config_hash(&[
-                &config.to_string(),
-                &run.spec_json,
-                self.args.backend.name(),
-                &run.lilad_config.to_toml(),
-            ]);
-            let dir = self.model_dir(spec, name, &hash);
-            forget_if_forced(&dir, self.args.force)?;
-            let baseline_run = crate::baselines::BaselineRun {
-                system: &spec.name,
-                pool: &run.pool,
-                train_tasks,
-                dir,
-                backend: self.args.backend,
-                progress: self.progress,
-            };
-            let reused = baseline_run.is_finished();
-            self.matrix.start(&spec.name, &format!("train {name}"));
-            prepared.push(PendingBaseline {
-                name,
-                baseline,
-                config,
-                hash,
-                run: baseline_run,
-                reused,
-            });
+    /// Each training gives the numbers it gives alone: none draws from a generator another
+    /// touches, and none depends on how many threads it gets (docs/performance.md).
+    fn train_models(&mut self, runs: &[SystemRun], jobs: usize) -> Result<Vec<SystemModels>> {
+        let splits: Vec<Vec<usize>> = runs
+            .iter()
+            .map(|run| {
+                let (train, _) = run
+                    .pool
+                    .train_validation_split(run.lilad_config.validation_tasks);
+                train
+            })
+            .collect();
+        let mut planned = Vec::new();
+        for (system, run) in runs.iter().enumerate() {
+            let spec = run.spec;
+            for (name, config) in [("icl", &run.icl_config), ("lilad", &run.lilad_config)] {
+                if !self.methods.contains(&name) {
+                    continue;
+                }
+                let hash =
+                    config_hash(&[&config.to_toml(), &run.spec_json, self.args.backend.name()]);
+                let dir = self.model_dir(spec, name, &hash);
+                forget_if_forced(&dir, self.args.force)?;
+                planned.push(TrainingJob {
+                    system,
+                    name,
+                    what: JobKind::InContext(config),
+                    config: serde_json::to_value(config)?,
+                    hash,
+                    dir,
+                });
+            }
+            for name in self.methods.clone() {
+                let Some(baseline) = crate::baselines::BaselineConfig::of(
+                    name,
+                    self.args.profile,
+                    self.args.seed,
+                    splits[system].len(),
+                ) else {
+                    continue;
+                };
+                let config = serde_json::to_value(&baseline)?;
+                let hash = config_hash(&[
+                    &config.to_string(),
+                    &run.spec_json,
+                    self.args.backend.name(),
+                    &run.lilad_config.to_toml(),
+                ]);
+                let dir = self.model_dir(spec, name, &hash);
+                forget_if_forced(&dir, self.args.force)?;
+                let baseline_run = crate::baselines::BaselineRun {
+                    system: &spec.name,
+                    pool: &run.pool,
+                    train_tasks: &splits[system],
+                    dir: dir.clone(),
+                    backend: self.args.backend,
+                    progress: self.progress,
+                };
+                let reused = baseline_run.is_finished();
+                planned.push(TrainingJob {
+                    system,
+                    name,
+                    what: JobKind::Baseline {
+                        baseline,
+                        run: baseline_run,
+                        reused,
+                    },
+                    config,
+                    hash,
+                    dir,
+                });
+            }
         }
-        let outcomes: Vec<_> = std::thread::scope(|scope| {
-            let threads: Vec<_> = prepared
-                .iter()
-                .map(|pending| {
-                    scope.spawn(move || {
-                        let t = Instant::now();
-                        let method = pending.baseline.train(&pending.run);
-                        (method, t.elapsed().as_secs_f64())
-                    })
-                })
-                .collect();
-            threads
-                .into_iter()
-                .map(|thread| {
-                    thread
-                        .join()
-                        .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
-                })
-                .collect()
-        });
-        let mut trained = BTreeMap::new();
-        for (pending, (method, seconds)) in prepared.into_iter().zip(outcomes) {
-            let method = method?;
-            let name = pending.name;
-            self.stage_took(&spec.name, &format!("train {name}"), seconds);
-            let training_seconds = training_seconds(&pending.run.dir, pending.reused, seconds)?;
+        // The jobs in the order they start; `planned` keeps the systems' order for the manifest.
+        let mut order: Vec<usize> = (0..planned.len()).collect();
+        order.sort_by_key(|&j| planned[j].start_order(runs));
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let workers = Workers::new(jobs, planned.len(), cores);
+        let (matrix, backend, progress) = (&self.matrix, self.args.backend, self.progress);
+        let started = workers.run(order.len(), |i| {
+            let job = &planned[order[i]];
+            let run = &runs[job.system];
+            let stage = format!("train {}", job.name);
+            matrix.start(&run.spec.name, &stage);
+            let t = Instant::now();
+            let trained = match &job.what {
+                JobKind::InContext(config) => Trained::InContext(Box::new(train_in_context(
+                    run.spec, config, &run.pool, backend, &job.dir, true, progress,
+                )?)),
+                JobKind::Baseline {
+                    baseline,
+                    run,
+                    reused,
+                } => Trained::Baseline {
+                    method: baseline.train(run)?,
+                    reused: *reused,
+                },
+            };
+            let seconds = t.elapsed().as_secs_f64();
+            matrix.done(&run.spec.name, &stage, seconds);
+            // Kept beside the model as soon as it is done, for a rerun that reuses it.
+            let kept = training_seconds(&job.dir, trained.reused(), seconds)?;
+            Ok((
+                order[i],
+                Done {
+                    trained,
+                    seconds,
+                    training_seconds: kept,
+                },
+            ))
+        })?;
+        // Back in the systems' order.
+        let mut outcomes: Vec<Option<Done>> = planned.iter().map(|_| None).collect();
+        for (j, done) in started {
+            outcomes[j] = Some(done);
+        }
+        let mut models: Vec<SystemModels> = runs.iter().map(|_| SystemModels::default()).collect();
+        for (job, outcome) in planned.into_iter().zip(outcomes.iter_mut()) {
+            let done = outcome.take().expect("every job ran");
+            let system = &runs[job.system].spec.name;
+            self.record_stage(system, &format!("train {}", job.name), done.seconds);
             self.models.push(ModelEntry {
-                system: spec.name.clone(),
-                method: name.to_string(),
-                dir: pending.run.dir,
-                config_hash: pending.hash,
-                config: pending.config,
-                reused: pending.reused,
-                training_seconds,
+                system: system.clone(),
+                method: job.name.to_string(),
+                dir: job.dir,
+                config_hash: job.hash,
+                config: job.config,
+                reused: done.trained.reused(),
+                training_seconds: done.training_seconds,
             });
-            trained.insert(name, method);
+            let entry = &mut models[job.system];
+            match done.trained {
+                Trained::InContext(outcome) => {
+                    entry.in_context.insert(job.name, outcome.model);
+                }
+                Trained::Baseline { method, .. } => {
+                    entry.baselines.insert(job.name, method);
+                }
+            }
         }
-        Ok(trained)
+        Ok(models)
     }
 
     /// Every selected method in the table's order: the in-context models as trained (LILAD
@@ -590,11 +721,8 @@ impl<'r> Reproduction<'r> {
         &mut self,
         run: &SystemRun,
         trained: &BTreeMap<&str, TrainedModel>,
+        mut baselines: BTreeMap<&'static str, Box<dyn DynamicsMethod + Send>>,
     ) -> Result<Evaluations> {
-        let (train_tasks, _) = run
-            .pool
-            .train_validation_split(run.lilad_config.validation_tasks);
-        let mut baselines = self.train_baselines(run, &train_tasks)?;
         let mut evaluations = Evaluations::default();
         for name in self.methods.clone() {
             let method: Box<dyn DynamicsMethod + '_> = match name {

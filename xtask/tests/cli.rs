@@ -388,6 +388,69 @@ fn a_rerun_reuses_the_cached_models_gives_the_same_table_and_keeps_training_time
     );
 }
 
+#[test]
+fn the_table_is_the_same_whatever_number_of_models_train_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |jobs: &str| {
+        let out_dir = dir.path().join(format!("jobs-{jobs}"));
+        let out = xtask(&[
+            "reproduce-table1",
+            "--profile",
+            "smoke",
+            "--systems",
+            "sp,dp",
+            "--jobs",
+            jobs,
+            "--out",
+            out_dir.to_str().unwrap(),
+            "--quiet",
+        ]);
+        assert!(out.status.success(), "--jobs {jobs}: {}", stderr(&out));
+        let root = out_dir.join("smoke");
+        let manifest: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(root.join("manifest.json")).unwrap())
+                .unwrap();
+        let models: Vec<String> = manifest["models"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|m| {
+                format!(
+                    "{}-{}",
+                    m["system"].as_str().unwrap(),
+                    m["method"].as_str().unwrap()
+                )
+            })
+            .collect();
+        (std::fs::read(root.join("table1.json")).unwrap(), models)
+    };
+    // One model at a time, the systems one after the other; then three at once, on threads
+    // of their own, the two systems' trainings mixed.
+    let (one_at_a_time, models) = run("1");
+    let (side_by_side, models_side_by_side) = run("3");
+    assert!(
+        one_at_a_time == side_by_side,
+        "the trainings side by side changed table1.json"
+    );
+    // The manifest lists the models in the systems' order whichever finished first.
+    let expected: Vec<String> = ["sp", "dp"]
+        .iter()
+        .flat_map(|s| ["icl", "lilad", "maml", "cvar"].map(|m| format!("{s}-{m}")))
+        .collect();
+    assert_eq!(models, expected);
+    assert_eq!(models_side_by_side, expected);
+
+    let out = xtask(&[
+        "reproduce-table1",
+        "--jobs",
+        "0",
+        "--out",
+        dir.path().to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("--jobs"), "{}", stderr(&out));
+}
+
 /// Runs xtask with stderr going to the file `log`, as `cargo xtask ... 2> log` does; returns
 /// whether it succeeded, its stdout and the log.
 fn xtask_logged(args: &[&str], log: &Path) -> (bool, String, String) {
