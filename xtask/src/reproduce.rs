@@ -89,6 +89,8 @@ fn method_config_file(path: &Path, method: Method, flag: &str) -> Result<TrainCo
 /// One model to train (or load from the cache) in [`Reproduction::train_models`]: which, where
 /// it goes, and what the manifest records of it.
 struct TrainingJob<'a> {
+    /// Its place in the order planned: system by system, each system's methods in order.
+    planned: usize,
     /// Index of its system in the round's [`SystemRun`]s.
     system: usize,
     name: &'static str,
@@ -568,8 +570,8 @@ impl<'r> Reproduction<'r> {
 
     /// Trains every selected model of every system of `runs` (a stage each), or loads it when
     /// finished in `<root>/models/<system>-<method>-<hash>/`, `jobs` at a time on the cores
-    /// ([`Workers`]); records each in the manifest, in the systems' order. A baseline's hash
-    /// covers LILAD's configuration too, whose pool and context the baselines share.
+    /// ([`Workers`]), the longest first ([`TrainingJob::start_order`]); records each in the
+    /// manifest, in the systems' order.
     ///
     /// Each training gives the numbers it gives alone: none draws from a generator another
     /// touches, and none depends on how many threads it gets (docs/performance.md).
@@ -583,6 +585,81 @@ impl<'r> Reproduction<'r> {
                 train
             })
             .collect();
+        let mut planned = self.plan_training(runs, &splits)?;
+        planned.sort_by_key(|job| job.start_order(runs));
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let workers = Workers::new(jobs, planned.len(), cores);
+        let (matrix, backend, progress) = (&self.matrix, self.args.backend, self.progress);
+        let done = workers.run(planned.len(), |i| {
+            let job = &planned[i];
+            let run = &runs[job.system];
+            let stage = format!("train {}", job.name);
+            matrix.start(&run.spec.name, &stage);
+            let t = Instant::now();
+            let trained = match &job.what {
+                JobKind::InContext(config) => Trained::InContext(Box::new(train_in_context(
+                    run.spec, config, &run.pool, backend, &job.dir, true, progress,
+                )?)),
+                JobKind::Baseline {
+                    baseline,
+                    run,
+                    reused,
+                } => Trained::Baseline {
+                    method: baseline.train(run)?,
+                    reused: *reused,
+                },
+            };
+            let seconds = t.elapsed().as_secs_f64();
+            matrix.done(&run.spec.name, &stage, seconds);
+            // Kept beside the model as soon as it is done, for a rerun that reuses it.
+            let training_seconds = training_seconds(&job.dir, trained.reused(), seconds)?;
+            Ok(Done {
+                trained,
+                seconds,
+                training_seconds,
+            })
+        })?;
+        // Back in the systems' order (the order planned) for the manifest.
+        let mut finished: Vec<(TrainingJob, Done)> = planned.into_iter().zip(done).collect();
+        finished.sort_by_key(|(job, _)| job.planned);
+        let mut models: Vec<SystemModels> = runs.iter().map(|_| SystemModels::default()).collect();
+        for (job, done) in finished {
+            let system = &runs[job.system].spec.name;
+            self.record_stage(system, &format!("train {}", job.name), done.seconds);
+            self.models.push(ModelEntry {
+                system: system.clone(),
+                method: job.name.to_string(),
+                dir: job.dir,
+                config_hash: job.hash,
+                config: job.config,
+                reused: done.trained.reused(),
+                training_seconds: done.training_seconds,
+            });
+            let entry = &mut models[job.system];
+            match done.trained {
+                Trained::InContext(outcome) => {
+                    entry.in_context.insert(job.name, outcome.model);
+                }
+                Trained::Baseline { method, .. } => {
+                    entry.baselines.insert(job.name, method);
+                }
+            }
+        }
+        Ok(models)
+    }
+
+    /// The models to train, system by system: ICL and LILAD, then MAML and CVaR on the
+    /// system's training tasks (`splits`), those selected; with `--force` their cached
+    /// directories are removed first. A baseline's hash covers LILAD's configuration too,
+    /// whose pool and context the baselines share.
+    fn plan_training<'a>(
+        &self,
+        runs: &'a [SystemRun],
+        splits: &'a [Vec<usize>],
+    ) -> Result<Vec<TrainingJob<'a>>>
+    where
+        'r: 'a,
+    {
         let mut planned = Vec::new();
         for (system, run) in runs.iter().enumerate() {
             let spec = run.spec;
@@ -595,6 +672,7 @@ impl<'r> Reproduction<'r> {
                 let dir = self.model_dir(spec, name, &hash);
                 forget_if_forced(&dir, self.args.force)?;
                 planned.push(TrainingJob {
+                    planned: planned.len(),
                     system,
                     name,
                     what: JobKind::InContext(config),
@@ -603,7 +681,7 @@ impl<'r> Reproduction<'r> {
                     dir,
                 });
             }
-            for name in self.methods.clone() {
+            for &name in &self.methods {
                 let Some(baseline) = crate::baselines::BaselineConfig::of(
                     name,
                     self.args.profile,
@@ -631,6 +709,7 @@ impl<'r> Reproduction<'r> {
                 };
                 let reused = baseline_run.is_finished();
                 planned.push(TrainingJob {
+                    planned: planned.len(),
                     system,
                     name,
                     what: JobKind::Baseline {
@@ -644,74 +723,7 @@ impl<'r> Reproduction<'r> {
                 });
             }
         }
-        // The jobs in the order they start; `planned` keeps the systems' order for the manifest.
-        let mut order: Vec<usize> = (0..planned.len()).collect();
-        order.sort_by_key(|&j| planned[j].start_order(runs));
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        let workers = Workers::new(jobs, planned.len(), cores);
-        let (matrix, backend, progress) = (&self.matrix, self.args.backend, self.progress);
-        let started = workers.run(order.len(), |i| {
-            let job = &planned[order[i]];
-            let run = &runs[job.system];
-            let stage = format!("train {}", job.name);
-            matrix.start(&run.spec.name, &stage);
-            let t = Instant::now();
-            let trained = match &job.what {
-                JobKind::InContext(config) => Trained::InContext(Box::new(train_in_context(
-                    run.spec, config, &run.pool, backend, &job.dir, true, progress,
-                )?)),
-                JobKind::Baseline {
-                    baseline,
-                    run,
-                    reused,
-                } => Trained::Baseline {
-                    method: baseline.train(run)?,
-                    reused: *reused,
-                },
-            };
-            let seconds = t.elapsed().as_secs_f64();
-            matrix.done(&run.spec.name, &stage, seconds);
-            // Kept beside the model as soon as it is done, for a rerun that reuses it.
-            let kept = training_seconds(&job.dir, trained.reused(), seconds)?;
-            Ok((
-                order[i],
-                Done {
-                    trained,
-                    seconds,
-                    training_seconds: kept,
-                },
-            ))
-        })?;
-        // Back in the systems' order.
-        let mut outcomes: Vec<Option<Done>> = planned.iter().map(|_| None).collect();
-        for (j, done) in started {
-            outcomes[j] = Some(done);
-        }
-        let mut models: Vec<SystemModels> = runs.iter().map(|_| SystemModels::default()).collect();
-        for (job, outcome) in planned.into_iter().zip(outcomes.iter_mut()) {
-            let done = outcome.take().expect("every job ran");
-            let system = &runs[job.system].spec.name;
-            self.record_stage(system, &format!("train {}", job.name), done.seconds);
-            self.models.push(ModelEntry {
-                system: system.clone(),
-                method: job.name.to_string(),
-                dir: job.dir,
-                config_hash: job.hash,
-                config: job.config,
-                reused: done.trained.reused(),
-                training_seconds: done.training_seconds,
-            });
-            let entry = &mut models[job.system];
-            match done.trained {
-                Trained::InContext(outcome) => {
-                    entry.in_context.insert(job.name, outcome.model);
-                }
-                Trained::Baseline { method, .. } => {
-                    entry.baselines.insert(job.name, method);
-                }
-            }
-        }
-        Ok(models)
+        Ok(planned)
     }
 
     /// Every selected method in the table's order: the in-context models as trained (LILAD
