@@ -102,41 +102,21 @@ mod tests {
 
     #[test]
     fn workers_split_the_cores_and_never_outnumber_the_jobs() {
-        assert_eq!(
-            Workers::new(2, 20, 2),
-            Workers {
-                workers: 2,
-                threads: 1
-            }
-        );
-        assert_eq!(
-            Workers::new(1, 20, 2),
-            Workers {
-                workers: 1,
-                threads: 2
-            }
-        );
-        assert_eq!(
-            Workers::new(4, 2, 16),
-            Workers {
-                workers: 2,
-                threads: 8
-            }
-        );
-        assert_eq!(
-            Workers::new(3, 20, 2),
-            Workers {
-                workers: 3,
-                threads: 1
-            }
-        );
-        assert_eq!(
-            Workers::new(0, 0, 2),
-            Workers {
-                workers: 1,
-                threads: 2
-            }
-        );
+        // (asked for, jobs, cores) -> (workers, threads each)
+        for ((asked, jobs, cores), expected) in [
+            ((2, 20, 2), (2, 1)),
+            ((1, 20, 2), (1, 2)),
+            ((4, 2, 16), (2, 8)),
+            ((3, 20, 2), (3, 1)),
+            ((0, 0, 2), (1, 2)),
+        ] {
+            let got = Workers::new(asked, jobs, cores);
+            assert_eq!(
+                (got.workers, got.threads),
+                expected,
+                "{asked}, {jobs}, {cores}"
+            );
+        }
     }
 
     #[test]
