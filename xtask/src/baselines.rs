@@ -97,26 +97,24 @@ impl BaselineConfig {
         }
     }
 
-    /// Trains the baseline, or loads it when `run.dir` holds a finished model
-    /// ([`BaselineRun::is_finished`]).
-    pub fn train(&self, run: &BaselineRun<'_>) -> Result<Box<dyn DynamicsMethod + Send>> {
+    /// Trains the baseline, or loads it when `run.dir` holds a finished model that loads (one
+    /// that does not is named, removed and trained again). Returns the model and whether it
+    /// was loaded from the cache.
+    pub fn train(&self, run: &BaselineRun<'_>) -> Result<(Box<dyn DynamicsMethod + Send>, bool)> {
         Ok(match self {
-            Self::Maml(config) => Box::new(maml(run, config)?),
-            Self::Cvar(config) => Box::new(cvar(run, config)?),
+            Self::Maml(config) => {
+                let (model, reused) = maml(run, config)?;
+                (Box::new(model), reused)
+            }
+            Self::Cvar(config) => {
+                let (model, reused) = cvar(run, config)?;
+                (Box::new(model), reused)
+            }
         })
     }
 }
 
 impl BaselineRun<'_> {
-    /// Whether `dir` holds a finished model that loads, which is then loaded instead of
-    /// trained.
-    pub fn is_finished(&self) -> bool {
-        let device = self.backend.device();
-        self.dir.join(lilad_baselines::CONFIG_FILE).is_file()
-            && (MamlModel::load(&self.dir, &device).is_ok()
-                || CvarModel::load(&self.dir, &device).is_ok())
-    }
-
     /// `<system>-<method>`, the label of the bar and the lines.
     fn label(&self, method: &str) -> String {
         format!("{}-{method}", self.system)
@@ -155,10 +153,10 @@ impl BaselineRun<'_> {
     }
 }
 
-/// Trains MAML (or loads it when `run.dir` holds a finished model).
-fn maml(run: &BaselineRun<'_>, config: &MamlConfig) -> Result<MamlModel> {
+/// Trains MAML (or loads it when `run.dir` holds a finished model); whether it was loaded.
+fn maml(run: &BaselineRun<'_>, config: &MamlConfig) -> Result<(MamlModel, bool)> {
     if let Some(model) = run.cached("maml", |dir| MamlModel::load(dir, &run.backend.device()))? {
-        return Ok(model);
+        return Ok((model, true));
     }
     let device = run.backend.autodiff_device();
     let mut bar = run
@@ -172,13 +170,13 @@ fn maml(run: &BaselineRun<'_>, config: &MamlConfig) -> Result<MamlModel> {
     .with_context(|| format!("training MAML on {}", run.system))?;
     bar.finish();
     save_atomically(&run.dir, |dir| Ok(model.save(dir)?))?;
-    Ok(MamlModel::load(&run.dir, &run.backend.device())?)
+    Ok((MamlModel::load(&run.dir, &run.backend.device())?, false))
 }
 
-/// Trains CVaR (or loads it when `run.dir` holds a finished model).
-fn cvar(run: &BaselineRun<'_>, config: &CvarConfig) -> Result<CvarModel> {
+/// Trains CVaR (or loads it when `run.dir` holds a finished model); whether it was loaded.
+fn cvar(run: &BaselineRun<'_>, config: &CvarConfig) -> Result<(CvarModel, bool)> {
     if let Some(model) = run.cached("cvar", |dir| CvarModel::load(dir, &run.backend.device()))? {
-        return Ok(model);
+        return Ok((model, true));
     }
     let device = run.backend.autodiff_device();
     let mut bar = run
@@ -195,7 +193,7 @@ fn cvar(run: &BaselineRun<'_>, config: &CvarConfig) -> Result<CvarModel> {
     .with_context(|| format!("training CVaR on {}", run.system))?;
     bar.finish();
     save_atomically(&run.dir, |dir| Ok(model.save(dir)?))?;
-    Ok(CvarModel::load(&run.dir, &run.backend.device())?)
+    Ok((CvarModel::load(&run.dir, &run.backend.device())?, false))
 }
 
 /// The stable-linear baseline: nothing to train, fitted on each test-time context.

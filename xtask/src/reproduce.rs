@@ -105,11 +105,10 @@ struct TrainingJob<'a> {
 enum JobKind<'a> {
     /// ICL or LILAD, through [`train_in_context`].
     InContext(&'a TrainConfig),
-    /// MAML or CVaR; `reused` is whether the cache held it finished.
+    /// MAML or CVaR.
     Baseline {
         baseline: crate::baselines::BaselineConfig,
         run: crate::baselines::BaselineRun<'a>,
-        reused: bool,
     },
 }
 
@@ -484,11 +483,7 @@ impl<'r> Reproduction<'r> {
 
     /// Ends stage `name` of `system`, begun at `since`: reports it and records its wall time.
     fn stage_done(&mut self, system: &str, name: &str, since: Instant) {
-        self.stage_took(system, name, since.elapsed().as_secs_f64());
-    }
-
-    /// Ends stage `name` of `system` after `seconds`: reports it and records its wall time.
-    fn stage_took(&mut self, system: &str, name: &str, seconds: f64) {
+        let seconds = since.elapsed().as_secs_f64();
         self.matrix.done(system, name, seconds);
         self.record_stage(system, name, seconds);
     }
@@ -600,14 +595,10 @@ impl<'r> Reproduction<'r> {
                 JobKind::InContext(config) => Trained::InContext(Box::new(train_in_context(
                     run.spec, config, &run.pool, backend, &job.dir, true, progress,
                 )?)),
-                JobKind::Baseline {
-                    baseline,
-                    run,
-                    reused,
-                } => Trained::Baseline {
-                    method: baseline.train(run)?,
-                    reused: *reused,
-                },
+                JobKind::Baseline { baseline, run } => {
+                    let (method, reused) = baseline.train(run)?;
+                    Trained::Baseline { method, reused }
+                }
             };
             let seconds = t.elapsed().as_secs_f64();
             matrix.done(&run.spec.name, &stage, seconds);
@@ -707,7 +698,6 @@ impl<'r> Reproduction<'r> {
                     backend: self.args.backend,
                     progress: self.progress,
                 };
-                let reused = baseline_run.is_finished();
                 planned.push(TrainingJob {
                     planned: planned.len(),
                     system,
@@ -715,7 +705,6 @@ impl<'r> Reproduction<'r> {
                     what: JobKind::Baseline {
                         baseline,
                         run: baseline_run,
-                        reused,
                     },
                     config,
                     hash,

@@ -353,7 +353,7 @@ fn a_rerun_reuses_the_cached_models_gives_the_same_table_and_keeps_training_time
         "--systems",
         "sp",
         "--methods",
-        "icl,stable-linear",
+        "icl,maml,stable-linear",
         "--out",
         dir.path().to_str().unwrap(),
     ];
@@ -368,6 +368,8 @@ fn a_rerun_reuses_the_cached_models_gives_the_same_table_and_keeps_training_time
     let model = &trained["models"][0];
     assert_eq!(model["method"], "icl");
     assert_eq!(model["reused"], false);
+    assert_eq!(trained["models"][1]["method"], "maml");
+    assert_eq!(trained["models"][1]["reused"], false);
     let seconds = model["training_seconds"].as_f64().unwrap();
     assert!(seconds > 0.0, "{model}");
 
@@ -376,6 +378,10 @@ fn a_rerun_reuses_the_cached_models_gives_the_same_table_and_keeps_training_time
     let rerun = manifest();
     let model = &rerun["models"][0];
     assert_eq!(model["reused"], true);
+    assert_eq!(
+        rerun["models"][1]["reused"], true,
+        "the cached MAML is loaded"
+    );
     // Written with millisecond precision beside the model, read back as written.
     assert!(
         (model["training_seconds"].as_f64().unwrap() - seconds).abs() < 1e-3,
