@@ -254,32 +254,46 @@ pub(crate) fn forward(
                         hd,
                         scale: (hd as f32).sqrt().recip(),
                     };
-                    Arch::new().dispatch(
-                        #[inline(always)]
-                        || {
-                            let mut weights = vec![0.0f32; count * visible];
-                            let mut own = vec![0.0f32; count];
-                            for h in 0..shape.n_head {
-                                rows.weights(h, prefixes, &mut weights, &mut own);
-                                if visible > 0 {
-                                    matmul(
-                                        view_mut(&mut out[h * hd..], count, hd, d),
-                                        Accum::Replace,
-                                        view(&weights, count, visible, visible),
-                                        rows.context_of(2, h),
-                                        1.0,
-                                        Par::Seq,
-                                    );
-                                }
-                                for (i, &w) in own.iter().enumerate() {
-                                    axpy(w, rows.query(i, 2, h), &mut out[i * d + h * hd..][..hd]);
-                                }
-                            }
-                        },
-                    );
+                    Arch::new().dispatch(ForwardBlock {
+                        rows: &rows,
+                        prefixes,
+                        n_head: shape.n_head,
+                        out,
+                    });
                 });
         });
     out
+}
+
+simd_kernel! {
+    /// One block of queries of one batch element: their output, `[queries, d]`.
+    struct ForwardBlock<'a> {
+        rows: &'a Rows<'a>,
+        prefixes: &'a [usize],
+        n_head: usize,
+        out: &'a mut [f32],
+    }
+    {
+        let (count, visible, d, hd) = (rows.queries, rows.visible, rows.d, rows.hd);
+        let mut weights = vec![0.0f32; count * visible];
+        let mut own = vec![0.0f32; count];
+        for h in 0..n_head {
+            rows.weights(h, prefixes, &mut weights, &mut own);
+            if visible > 0 {
+                matmul(
+                    view_mut(&mut out[h * hd..], count, hd, d),
+                    Accum::Replace,
+                    view(&weights, count, visible, visible),
+                    rows.context_of(2, h),
+                    1.0,
+                    Par::Seq,
+                );
+            }
+            for (i, &w) in own.iter().enumerate() {
+                axpy(w, rows.query(i, 2, h), &mut out[i * d + h * hd..][..hd]);
+            }
+        }
+    }
 }
 
 /// The gradients at the query and the context projections, `[batch, queries, 3 d]` and
@@ -333,88 +347,15 @@ pub(crate) fn backward(
                 scale: (hd as f32).sqrt().recip(),
             };
             let grad = &grad[b * queries * d..][..queries * d];
-            Arch::new().dispatch(
-                #[inline(always)]
-                || {
-                    let mut weights = vec![0.0f32; queries * visible];
-                    let mut d_scores = vec![0.0f32; queries * visible];
-                    let (mut own, mut d_own) = (vec![0.0f32; queries], vec![0.0f32; queries]);
-                    for h in 0..shape.n_head {
-                        let col = h * hd;
-                        rows.weights(h, prefixes, &mut weights, &mut own);
-                        let grad_h = view(&grad[col..], queries, hd, d);
-                        // g . v for every visible key, then g . out = sum_k w_k g . v_k.
-                        if visible > 0 {
-                            matmul(
-                                view_mut(&mut d_scores, queries, visible, visible),
-                                Accum::Replace,
-                                grad_h,
-                                rows.context_of(2, h).transpose(),
-                                1.0,
-                                Par::Seq,
-                            );
-                        }
-                        for i in 0..queries {
-                            let g = &grad[i * d + col..][..hd];
-                            let w = &weights[i * visible..][..visible];
-                            let ds = &mut d_scores[i * visible..][..visible];
-                            let own_g = dot(g, rows.query(i, 2, h));
-                            let g_out = dot(w, ds) + own[i] * own_g;
-                            // Past the prefix the weight is zero, and so is the score's gradient.
-                            for (s, &w) in ds.iter_mut().zip(w) {
-                                *s = rows.scale * w * (*s - g_out);
-                            }
-                            d_own[i] = rows.scale * own[i] * (own_g - g_out);
-                        }
-                        if visible > 0 {
-                            let d_scores = view(&d_scores, queries, visible, visible);
-                            let weights = view(&weights, queries, visible, visible);
-                            // dq = dS K, the keys' and values' gradients dS^T q and W^T g.
-                            matmul(
-                                view_mut(&mut d_query[col..], queries, hd, row),
-                                Accum::Replace,
-                                d_scores,
-                                rows.context_of(1, h),
-                                1.0,
-                                Par::Seq,
-                            );
-                            matmul(
-                                view_mut(&mut d_context[d + col..], visible, hd, row),
-                                Accum::Replace,
-                                d_scores.transpose(),
-                                rows.queries_of(0, h),
-                                1.0,
-                                Par::Seq,
-                            );
-                            matmul(
-                                view_mut(&mut d_context[2 * d + col..], visible, hd, row),
-                                Accum::Replace,
-                                weights.transpose(),
-                                grad_h,
-                                1.0,
-                                Par::Seq,
-                            );
-                        }
-                        for i in 0..queries {
-                            let g = &grad[i * d + col..][..hd];
-                            let q = rows.query(i, 0, h);
-                            axpy(
-                                d_own[i],
-                                rows.query(i, 1, h),
-                                &mut d_query[i * row + col..][..hd],
-                            );
-                            // The query's own key and value.
-                            axpy(d_own[i], q, &mut d_query[i * row + d + col..][..hd]);
-                            axpy(own[i], g, &mut d_query[i * row + 2 * d + col..][..hd]);
-                        }
-                    }
-                    if causal {
-                        for (q, c) in d_query.iter_mut().zip(d_context.iter()) {
-                            *q += c;
-                        }
-                    }
-                },
-            );
+            Arch::new().dispatch(BackwardElement {
+                rows: &rows,
+                prefixes,
+                n_head: shape.n_head,
+                grad,
+                causal,
+                d_query,
+                d_context,
+            });
         });
     if causal {
         d_context.clear();
@@ -422,6 +363,102 @@ pub(crate) fn backward(
         d_context.truncate(context_len);
     }
     (d_query, d_context)
+}
+
+simd_kernel! {
+    /// One batch element's backward pass: the gradients at its query projections and at its
+    /// context's (or, causal, both summed into the first).
+    struct BackwardElement<'a> {
+        rows: &'a Rows<'a>,
+        prefixes: &'a [usize],
+        n_head: usize,
+        /// The gradient at the element's output, `[queries, d]`.
+        grad: &'a [f32],
+        causal: bool,
+        d_query: &'a mut [f32],
+        d_context: &'a mut [f32],
+    }
+    {
+        let (queries, visible, d, hd) = (rows.queries, rows.visible, rows.d, rows.hd);
+        let row = rows.row();
+        let mut weights = vec![0.0f32; queries * visible];
+        let mut d_scores = vec![0.0f32; queries * visible];
+        let (mut own, mut d_own) = (vec![0.0f32; queries], vec![0.0f32; queries]);
+        for h in 0..n_head {
+            let col = h * hd;
+            rows.weights(h, prefixes, &mut weights, &mut own);
+            let grad_h = view(&grad[col..], queries, hd, d);
+            // g . v for every visible key, then g . out = sum_k w_k g . v_k.
+            if visible > 0 {
+                matmul(
+                    view_mut(&mut d_scores, queries, visible, visible),
+                    Accum::Replace,
+                    grad_h,
+                    rows.context_of(2, h).transpose(),
+                    1.0,
+                    Par::Seq,
+                );
+            }
+            for i in 0..queries {
+                let g = &grad[i * d + col..][..hd];
+                let w = &weights[i * visible..][..visible];
+                let ds = &mut d_scores[i * visible..][..visible];
+                let own_g = dot(g, rows.query(i, 2, h));
+                let g_out = dot(w, ds) + own[i] * own_g;
+                // Past the prefix the weight is zero, and so is the score's gradient.
+                for (s, &w) in ds.iter_mut().zip(w) {
+                    *s = rows.scale * w * (*s - g_out);
+                }
+                d_own[i] = rows.scale * own[i] * (own_g - g_out);
+            }
+            if visible > 0 {
+                let d_scores = view(&d_scores, queries, visible, visible);
+                let weights = view(&weights, queries, visible, visible);
+                // dq = dS K, the keys' and values' gradients dS^T q and W^T g.
+                matmul(
+                    view_mut(&mut d_query[col..], queries, hd, row),
+                    Accum::Replace,
+                    d_scores,
+                    rows.context_of(1, h),
+                    1.0,
+                    Par::Seq,
+                );
+                matmul(
+                    view_mut(&mut d_context[d + col..], visible, hd, row),
+                    Accum::Replace,
+                    d_scores.transpose(),
+                    rows.queries_of(0, h),
+                    1.0,
+                    Par::Seq,
+                );
+                matmul(
+                    view_mut(&mut d_context[2 * d + col..], visible, hd, row),
+                    Accum::Replace,
+                    weights.transpose(),
+                    grad_h,
+                    1.0,
+                    Par::Seq,
+                );
+            }
+            for i in 0..queries {
+                let g = &grad[i * d + col..][..hd];
+                let q = rows.query(i, 0, h);
+                axpy(
+                    d_own[i],
+                    rows.query(i, 1, h),
+                    &mut d_query[i * row + col..][..hd],
+                );
+                // The query's own key and value.
+                axpy(d_own[i], q, &mut d_query[i * row + d + col..][..hd]);
+                axpy(own[i], g, &mut d_query[i * row + 2 * d + col..][..hd]);
+            }
+        }
+        if causal {
+            for (q, c) in d_query.iter_mut().zip(d_context.iter()) {
+                *q += c;
+            }
+        }
+    }
 }
 
 #[cfg(test)]

@@ -23,6 +23,36 @@
 //! LayerNorm run along the last dimension, LayerNorm's `gamma` and `beta` are
 //! `[last dimension]`. The attention: see [`causal_attention`] and [`prefix_attention`].
 
+/// A fused kernel's loop as the body of a [`pulp::WithSimd`] implementation on a struct of its
+/// inputs, so that `Arch::new().dispatch(Name { .. })` runs it compiled for the widest vector
+/// extensions the CPU has (AVX2 and FMA on x86-64): `dispatch` inlines `with_simd` into a
+/// function compiled with them. A closure handed to `dispatch` reaches it through its
+/// `FnOnce::call_once` shim instead, which LLVM may compile out of line for the baseline
+/// x86-64: the exact GELU's backward pass, LayerNorm's and the attention's ran as 4-lane SSE
+/// code that way (docs/performance.md, "Vector code").
+macro_rules! simd_kernel {
+    (
+        $(#[$meta:meta])*
+        struct $name:ident<'a> { $($(#[$field_meta:meta])* $field:ident: $ty:ty),* $(,)? }
+        $body:block
+    ) => {
+        $(#[$meta])*
+        struct $name<'a> {
+            $($(#[$field_meta])* $field: $ty),*
+        }
+
+        impl pulp::WithSimd for $name<'_> {
+            type Output = ();
+
+            #[inline(always)]
+            fn with_simd<S: pulp::Simd>(self, _: S) {
+                let Self { $($field),* } = self;
+                $body
+            }
+        }
+    };
+}
+
 mod attention;
 mod extension;
 mod simd;

@@ -6,12 +6,14 @@
 //! gelu(x)  = x Phi(x),                Phi(x) = (1 + erf(x / sqrt 2)) / 2
 //! gelu'(x) = Phi(x) + x phi(x),       phi(x) = exp(-x^2 / 2) / sqrt(2 pi)
 //! softmax'(y, g)_i = y_i (g_i - sum_k g_k y_k)        along a row
-//! LayerNorm's backward pass along a row (see [`layer_norm_backward`])
+//! LayerNorm's backward pass along a row, eight rows side by side (see [`layer_norm_backward`])
 //! Adam after its first step (see [`adam_step`])
 //! ```
 //!
 //! Branch-free, so that the loops vectorise: [`pulp::Arch::dispatch`] runs each one compiled for
-//! the widest extensions the CPU has (AVX2 and FMA on x86-64), chosen at run time. burn's own
+//! the widest extensions the CPU has (AVX2 and FMA on x86-64), chosen at run time. Each loop is
+//! the body of a [`pulp::WithSimd`] implementation (`simd_kernel!`), which `dispatch` inlines
+//! into a function compiled with those extensions. burn's own
 //! `f32` GELU calls a scalar `erf` and `exp` per element, forward and backward; on the quick
 //! profile's LILAD step they were a fifth of the time (docs/performance.md).
 //!
@@ -97,14 +99,19 @@ fn normal_cdf(x: f32) -> f32 {
 #[track_caller]
 pub(crate) fn gelu(x: &[f32], out: &mut [f32]) {
     assert_eq!(x.len(), out.len(), "gelu: input and output lengths differ");
-    Arch::new().dispatch(
-        #[inline(always)]
-        || {
-            for (out, &x) in out.iter_mut().zip(x) {
-                *out = x * normal_cdf(x);
-            }
-        },
-    );
+    Arch::new().dispatch(Gelu { x, out });
+}
+
+simd_kernel! {
+    struct Gelu<'a> {
+        x: &'a [f32],
+        out: &'a mut [f32],
+    }
+    {
+        for (out, &x) in out.iter_mut().zip(x) {
+            *out = x * normal_cdf(x);
+        }
+    }
 }
 
 /// `out[i] = grad[i] gelu'(x[i])`.
@@ -120,15 +127,21 @@ pub(crate) fn gelu_backward(x: &[f32], grad: &[f32], out: &mut [f32]) {
         out.len(),
         "gelu backward: input and output lengths differ"
     );
-    Arch::new().dispatch(
-        #[inline(always)]
-        || {
-            for ((out, &x), &grad) in out.iter_mut().zip(x).zip(grad) {
-                let pdf = FRAC_1_SQRT_2PI * exp(-0.5 * x * x);
-                *out = grad * (normal_cdf(x) + x * pdf);
-            }
-        },
-    );
+    Arch::new().dispatch(GeluBackward { x, grad, out });
+}
+
+simd_kernel! {
+    struct GeluBackward<'a> {
+        x: &'a [f32],
+        grad: &'a [f32],
+        out: &'a mut [f32],
+    }
+    {
+        for ((out, &x), &grad) in out.iter_mut().zip(x).zip(grad) {
+            let pdf = FRAC_1_SQRT_2PI * exp(-0.5 * x * x);
+            *out = grad * (normal_cdf(x) + x * pdf);
+        }
+    }
 }
 
 /// The softmax's backward pass along rows of `row_len`: `out = y (g - sum(g y))` per row, from
@@ -146,21 +159,33 @@ pub(crate) fn softmax_backward(output: &[f32], grad: &[f32], out: &mut [f32], ro
         "softmax backward: {} elements are not rows of {row_len}",
         output.len()
     );
-    Arch::new().dispatch(
-        #[inline(always)]
-        || {
-            let rows = output
-                .chunks_exact(row_len)
-                .zip(grad.chunks_exact(row_len))
-                .zip(out.chunks_exact_mut(row_len));
-            for ((y, g), out) in rows {
-                let weighted: f32 = y.iter().zip(g).map(|(y, g)| y * g).sum();
-                for ((out, &y), &g) in out.iter_mut().zip(y).zip(g) {
-                    *out = y * (g - weighted);
-                }
+    Arch::new().dispatch(SoftmaxBackward {
+        output,
+        grad,
+        out,
+        row_len,
+    });
+}
+
+simd_kernel! {
+    struct SoftmaxBackward<'a> {
+        output: &'a [f32],
+        grad: &'a [f32],
+        out: &'a mut [f32],
+        row_len: usize,
+    }
+    {
+        let rows = output
+            .chunks_exact(row_len)
+            .zip(grad.chunks_exact(row_len))
+            .zip(out.chunks_exact_mut(row_len));
+        for ((y, g), out) in rows {
+            let weighted: f32 = y.iter().zip(g).map(|(y, g)| y * g).sum();
+            for ((out, &y), &g) in out.iter_mut().zip(y).zip(g) {
+                *out = y * (g - weighted);
             }
-        },
-    );
+        }
+    }
 }
 
 /// LayerNorm's backward pass over rows of `gamma.len()` features: from the input `x`, the
@@ -201,35 +226,129 @@ pub(crate) fn layer_norm_backward(
         dgamma.len() == n && dbeta.len() == n,
         "layer norm backward: parameter gradients of {n}"
     );
-    let inv_n = 1.0 / n as f32;
-    Arch::new().dispatch(
-        #[inline(always)]
-        || {
-            let rows = x
-                .chunks_exact(n)
-                .zip(grad.chunks_exact(n))
-                .zip(dx.chunks_exact_mut(n));
-            for ((x, g), dx) in rows {
-                let mean = x.iter().sum::<f32>() * inv_n;
-                let var = x.iter().map(|x| (x - mean) * (x - mean)).sum::<f32>() * inv_n;
-                let r = 1.0 / (var + epsilon).sqrt();
-                let (mut sum_dxhat, mut sum_dxhat_xhat) = (0.0f32, 0.0f32);
+    Arch::new().dispatch(LayerNormBackward {
+        x,
+        gamma,
+        grad,
+        epsilon,
+        dx,
+        dgamma,
+        dbeta,
+    });
+}
+
+simd_kernel! {
+    struct LayerNormBackward<'a> {
+        x: &'a [f32],
+        gamma: &'a [f32],
+        grad: &'a [f32],
+        epsilon: f32,
+        dx: &'a mut [f32],
+        dgamma: &'a mut [f32],
+        dbeta: &'a mut [f32],
+    }
+    {
+        let n = gamma.len();
+        let inv_n = 1.0 / n as f32;
+        // Each row's sums add its features in order, as a loop over that row alone would
+        // (the same bits), but ROWS rows at a time, one per vector lane (the block transposed
+        // into `[feature, row]`): a row's additions depend on each other, and one row at a
+        // time they ran one after the other, on one lane.
+        let rows = x.len() / n;
+        let mut x_t = vec![0.0f32; n * ROWS];
+        let mut dxhat_t = vec![0.0f32; n * ROWS];
+        for first in (0..rows).step_by(ROWS) {
+            let count = ROWS.min(rows - first);
+            if count < ROWS {
+                // Lanes past the last row hold zeros, and are not written back.
+                x_t.fill(0.0);
+                dxhat_t.fill(0.0);
+            }
+            for l in 0..count {
+                let at = (first + l) * n;
                 for i in 0..n {
-                    let xhat = (x[i] - mean) * r;
-                    let dxhat = g[i] * gamma[i];
-                    sum_dxhat += dxhat;
-                    sum_dxhat_xhat += dxhat * xhat;
-                    dgamma[i] += g[i] * xhat;
-                    dbeta[i] += g[i];
-                }
-                let (mean_dxhat, mean_dxhat_xhat) = (sum_dxhat * inv_n, sum_dxhat_xhat * inv_n);
-                for i in 0..n {
-                    let xhat = (x[i] - mean) * r;
-                    dx[i] = r * (g[i] * gamma[i] - mean_dxhat - xhat * mean_dxhat_xhat);
+                    x_t[i * ROWS + l] = x[at + i];
+                    dxhat_t[i * ROWS + l] = grad[at + i] * gamma[i];
                 }
             }
-        },
-    );
+            let stats = block_statistics(&x_t, &dxhat_t, n, inv_n, epsilon);
+            for (l, stats) in stats.iter().enumerate().take(count) {
+                let at = (first + l) * n;
+                let (x, g, dx) = (&x[at..at + n], &grad[at..at + n], &mut dx[at..at + n]);
+                for i in 0..n {
+                    let xhat = (x[i] - stats.mean) * stats.r;
+                    dgamma[i] += g[i] * xhat;
+                    dbeta[i] += g[i];
+                    dx[i] = stats.r
+                        * (g[i] * gamma[i] - stats.mean_dxhat - xhat * stats.mean_dxhat_xhat);
+                }
+            }
+        }
+    }
+}
+
+/// Rows of a LayerNorm backward pass side by side, one per lane.
+const ROWS: usize = 8;
+
+/// What LayerNorm's backward pass needs of one row: its mean, `r = 1 / sqrt(var + eps)`, and
+/// the means of `dxhat = g gamma` and of `dxhat x^` over its features.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct RowStatistics {
+    mean: f32,
+    r: f32,
+    mean_dxhat: f32,
+    mean_dxhat_xhat: f32,
+}
+
+/// [`RowStatistics`] of `ROWS` rows from their values and `dxhat` transposed (`[n, ROWS]`).
+/// Each lane adds its row's terms in the order of the features, from the start values of
+/// `Iterator::sum` (`-0.0`) and of the explicit sums (`0.0`), so every row gets the bits a
+/// loop over that row alone gives.
+#[inline(always)]
+fn block_statistics(
+    x_t: &[f32],
+    dxhat_t: &[f32],
+    n: usize,
+    inv_n: f32,
+    epsilon: f32,
+) -> [RowStatistics; ROWS] {
+    let lanes = |i: usize, of: &[f32]| -> [f32; ROWS] {
+        of[i * ROWS..(i + 1) * ROWS]
+            .try_into()
+            .expect("ROWS values")
+    };
+    let mut sum = [-0.0f32; ROWS];
+    for i in 0..n {
+        let x = lanes(i, x_t);
+        for l in 0..ROWS {
+            sum[l] += x[l];
+        }
+    }
+    let mean = sum.map(|s| s * inv_n);
+    let mut squares = [-0.0f32; ROWS];
+    for i in 0..n {
+        let x = lanes(i, x_t);
+        for l in 0..ROWS {
+            let centred = x[l] - mean[l];
+            squares[l] += centred * centred;
+        }
+    }
+    let r = squares.map(|s| 1.0 / (s * inv_n + epsilon).sqrt());
+    let (mut sum_dxhat, mut sum_dxhat_xhat) = ([0.0f32; ROWS], [0.0f32; ROWS]);
+    for i in 0..n {
+        let (x, dxhat) = (lanes(i, x_t), lanes(i, dxhat_t));
+        for l in 0..ROWS {
+            let xhat = (x[l] - mean[l]) * r[l];
+            sum_dxhat[l] += dxhat[l];
+            sum_dxhat_xhat[l] += dxhat[l] * xhat;
+        }
+    }
+    std::array::from_fn(|l| RowStatistics {
+        mean: mean[l],
+        r: r[l],
+        mean_dxhat: sum_dxhat[l] * inv_n,
+        mean_dxhat_xhat: sum_dxhat_xhat[l] * inv_n,
+    })
 }
 
 /// The coefficients of one Adam step (burn's `Adam`, the formula of `crate::adam`).
@@ -268,23 +387,37 @@ pub(crate) fn adam_step(
         grad.len() == n && moment_1.len() == n && moment_2.len() == n,
         "adam step: the parameter, its gradient and its moments differ in length"
     );
-    let (decay_1, decay_2) = (1.0 - c.beta_1, 1.0 - c.beta_2);
-    let learning_rate = c.learning_rate as f32;
-    Arch::new().dispatch(
-        #[inline(always)]
-        || {
-            let all = param
-                .iter_mut()
-                .zip(grad)
-                .zip(moment_1.iter_mut().zip(moment_2.iter_mut()));
-            for ((p, &g), (m, v)) in all {
-                *m = *m * c.beta_1 + g * decay_1;
-                *v = *v * c.beta_2 + (g * g) * decay_2;
-                let update = (*m * c.correction) / (v.sqrt() + c.epsilon);
-                *p -= update * learning_rate;
-            }
-        },
-    );
+    Arch::new().dispatch(AdamStep {
+        param,
+        grad,
+        moment_1,
+        moment_2,
+        c,
+    });
+}
+
+simd_kernel! {
+    struct AdamStep<'a> {
+        param: &'a mut [f32],
+        grad: &'a [f32],
+        moment_1: &'a mut [f32],
+        moment_2: &'a mut [f32],
+        c: AdamCoefficients,
+    }
+    {
+        let (decay_1, decay_2) = (1.0 - c.beta_1, 1.0 - c.beta_2);
+        let learning_rate = c.learning_rate as f32;
+        let all = param
+            .iter_mut()
+            .zip(grad)
+            .zip(moment_1.iter_mut().zip(moment_2.iter_mut()));
+        for ((p, &g), (m, v)) in all {
+            *m = *m * c.beta_1 + g * decay_1;
+            *v = *v * c.beta_2 + (g * g) * decay_2;
+            let update = (*m * c.correction) / (v.sqrt() + c.epsilon);
+            *p -= update * learning_rate;
+        }
+    }
 }
 
 #[cfg(test)]
@@ -417,6 +550,76 @@ mod tests {
                     got[at]
                 );
             }
+        }
+    }
+
+    /// LayerNorm's backward pass one row at a time, each sum a loop over the row: the bits
+    /// the blocked kernel must reproduce.
+    fn layer_norm_backward_row_by_row(
+        x: &[f32],
+        gamma: &[f32],
+        grad: &[f32],
+        epsilon: f32,
+    ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let n = gamma.len();
+        let inv_n = 1.0 / n as f32;
+        let (mut dx, mut dgamma, mut dbeta) = (vec![0.0; x.len()], vec![0.0; n], vec![0.0; n]);
+        for ((x, g), dx) in x.chunks(n).zip(grad.chunks(n)).zip(dx.chunks_mut(n)) {
+            let mean = x.iter().sum::<f32>() * inv_n;
+            let var = x.iter().map(|x| (x - mean) * (x - mean)).sum::<f32>() * inv_n;
+            let r = 1.0 / (var + epsilon).sqrt();
+            let (mut sum_dxhat, mut sum_dxhat_xhat) = (0.0f32, 0.0f32);
+            for i in 0..n {
+                let xhat = (x[i] - mean) * r;
+                let dxhat = g[i] * gamma[i];
+                sum_dxhat += dxhat;
+                sum_dxhat_xhat += dxhat * xhat;
+                dgamma[i] += g[i] * xhat;
+                dbeta[i] += g[i];
+            }
+            let (mean_dxhat, mean_dxhat_xhat) = (sum_dxhat * inv_n, sum_dxhat_xhat * inv_n);
+            for i in 0..n {
+                let xhat = (x[i] - mean) * r;
+                dx[i] = r * (g[i] * gamma[i] - mean_dxhat - xhat * mean_dxhat_xhat);
+            }
+        }
+        (dx, dgamma, dbeta)
+    }
+
+    #[test]
+    fn the_blocked_layer_norm_backward_gives_the_bits_of_the_row_by_row_loop() {
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut next = |scale: f32| {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * scale
+        };
+        // Row counts below, at and past a block of eight (lanes left empty), widths odd and
+        // even, a row of zeros and one of negative zeros.
+        for (rows, n) in [
+            (1, 5),
+            (7, 32),
+            (8, 32),
+            (9, 3),
+            (17, 32),
+            (33, 64),
+            (16, 1),
+        ] {
+            let mut x: Vec<f32> = (0..rows * n).map(|_| next(6.0)).collect();
+            x[..n].fill(0.0);
+            if rows > 1 {
+                x[n..2 * n].fill(-0.0);
+            }
+            let gamma: Vec<f32> = (0..n).map(|_| 1.0 + next(1.0)).collect();
+            let grad: Vec<f32> = (0..rows * n).map(|_| next(2.0)).collect();
+            let (mut dx, mut dgamma, mut dbeta) = (vec![0.0; rows * n], vec![0.0; n], vec![0.0; n]);
+            layer_norm_backward(&x, &gamma, &grad, 1e-5, &mut dx, &mut dgamma, &mut dbeta);
+            let want = layer_norm_backward_row_by_row(&x, &gamma, &grad, 1e-5);
+            let bits = |v: &[f32]| v.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&dx), bits(&want.0), "dx, {rows} rows of {n}");
+            assert_eq!(bits(&dgamma), bits(&want.1), "dgamma, {rows} rows of {n}");
+            assert_eq!(bits(&dbeta), bits(&want.2), "dbeta, {rows} rows of {n}");
         }
     }
 
