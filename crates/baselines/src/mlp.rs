@@ -26,6 +26,9 @@ use burn::nn::Linear;
 use burn::tensor::activation::{gelu, relu, silu, tanh};
 use burn::tensor::{Device, Tensor};
 use lilad_tensor::ParamInit;
+// burn's `linear` (and `x W + b` as `matmul` and `add` compute it), the products written
+// straight into their outputs on flex.
+use lilad_tensor::ops::{linear, linear_layer};
 use serde::{Deserialize, Serialize};
 
 use crate::error::BaselineError;
@@ -406,7 +409,7 @@ impl Mlp {
         let mut h = x.clone();
         let last = self.layers.len() - 1;
         for (k, layer) in self.layers.iter().enumerate() {
-            h = layer.forward(h);
+            h = linear_layer(layer, h);
             if k < last {
                 h = self.activation.apply(h);
             }
@@ -424,7 +427,7 @@ impl Mlp {
         let mut h = x.clone();
         let last = params.weights.len() - 1;
         for (k, (w, b)) in params.weights.iter().zip(&params.biases).enumerate() {
-            h = h.matmul(w.clone()) + b.clone().unsqueeze::<2>();
+            h = linear(h, w.clone(), Some(b.clone()));
             if k < last {
                 h = self.activation.apply(h);
             }

@@ -37,7 +37,7 @@ use lilad_tensor::ParamInit;
 // One fused operation each: burn would record the head split, two products, the mask and the
 // softmax as a dozen nodes and keep the `[batch, heads, tokens, tokens]` scores for the backward
 // pass.
-use lilad_tensor::ops::{causal_attention, prefix_attention};
+use lilad_tensor::ops::{causal_attention, linear_layer, prefix_attention};
 
 use crate::init;
 
@@ -96,9 +96,9 @@ impl SelfAttention {
     /// - input: `[batch, tokens, d_model]`
     /// - output: `[batch, tokens, d_model]` and the tokens' projections
     pub fn forward_context(&self, input: Tensor<3>) -> (Tensor<3>, KeyValue) {
-        let qkv = self.c_attn.forward(input); // [b, t, 3 d]
+        let qkv = linear_layer(&self.c_attn, input); // [b, t, 3 d]
         let attended = causal_attention(qkv.clone(), self.n_head); // [b, t, d]
-        (self.c_proj.forward(attended), KeyValue { qkv })
+        (linear_layer(&self.c_proj, attended), KeyValue { qkv })
     }
 
     /// Query tokens against cached context projections.
@@ -118,8 +118,8 @@ impl SelfAttention {
         context: &KeyValue,
         prefixes: &[usize],
     ) -> Tensor<3> {
-        let qkv = self.c_attn.forward(input); // [b, q, 3 d]
+        let qkv = linear_layer(&self.c_attn, input); // [b, q, 3 d]
         let attended = prefix_attention(qkv, context.qkv.clone(), prefixes, self.n_head); // [b, q, d]
-        self.c_proj.forward(attended)
+        linear_layer(&self.c_proj, attended)
     }
 }

@@ -19,9 +19,10 @@
 
 use burn::module::{Module, Param};
 use burn::nn::Linear;
-use burn::tensor::module::linear;
 use burn::tensor::{Device, Int, Tensor};
 use lilad_tensor::ParamInit;
+// burn's `linear`, the products written straight into their outputs on flex.
+use lilad_tensor::ops::linear;
 
 use crate::init;
 

@@ -13,6 +13,8 @@ use lilad_tensor::ParamInit;
 // The exact GELU, one fused operation forward and backward (burn's calls a scalar erf per
 // element).
 use lilad_tensor::ops::gelu;
+// burn's `linear`, the products written straight into their outputs on flex.
+use lilad_tensor::ops::linear_layer;
 
 use crate::init;
 
@@ -52,7 +54,7 @@ impl Mlp {
     /// - input: `[batch, tokens, d_model]`
     /// - output: `[batch, tokens, d_model]`
     pub fn forward(&self, input: Tensor<3>) -> Tensor<3> {
-        let hidden = gelu(self.c_fc.forward(input)); // [batch, tokens, 4 d]
-        self.c_proj.forward(hidden) // [batch, tokens, d]
+        let hidden = gelu(linear_layer(&self.c_fc, input)); // [batch, tokens, 4 d]
+        linear_layer(&self.c_proj, hidden) // [batch, tokens, d]
     }
 }

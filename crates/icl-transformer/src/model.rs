@@ -27,7 +27,6 @@
 
 use burn::module::Module;
 use burn::nn::{LayerNorm, Linear};
-use burn::tensor::module::linear;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use crate::block::Block;
@@ -38,6 +37,8 @@ use crate::error::ModelError;
 use crate::init;
 use crate::norm::layer_norm;
 use lilad_tensor::ParamInit;
+// burn's `linear`, the products written straight into their outputs on flex.
+use lilad_tensor::ops::{linear, linear_layer};
 
 /// The in-context transformer.
 #[derive(Module, Debug)]
@@ -284,7 +285,7 @@ impl InContextTransformer {
     /// - output: `[batch, tokens, columns]`
     fn head_columns(&self, features: Tensor<3>, columns: usize) -> Tensor<3> {
         if columns == self.config.head_width() {
-            return self.head.forward(features);
+            return linear_layer(&self.head, features);
         }
         let weight = self.head.weight.val().narrow(1, 0, columns); // [d, columns]
         let bias = self
@@ -322,9 +323,7 @@ impl InContextTransformer {
             MatrixLayout::Columns => {
                 // The first m rows of M are not the head's first outputs here: the whole head.
                 let rows_of_m = self.config.output_dim;
-                let transposed = self
-                    .head
-                    .forward(features)
+                let transposed = linear_layer(&self.head, features)
                     .reshape([batch, tokens, n, rows_of_m])
                     .narrow(3, 0, m); // [b, t, n, m]: M^T
                 (transposed * queries.unsqueeze_dim::<4>(3)) // [b, t, n, m]

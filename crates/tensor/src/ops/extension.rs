@@ -5,10 +5,14 @@
 //! (and the default otherwise). On an autodiff device each operation is one node whose backward
 //! pass calls the fused backward of the inner backend, instead of one node per elementary
 //! operation (burn records its softmax as five and its LayerNorm as a dozen, and recomputes
-//! `exp` in the backward pass of its `exp`).
+//! `exp` in the backward pass of its `exp`). The linear layer is the exception: burn's
+//! arithmetic exactly, recorded as burn records it on every backend but flex, and on flex as
+//! one node whose products are `super::linear`'s (the same values).
 
 // ndarray is kept on purpose (see `BackendKind::Ndarray`), and the extension names it.
 #![allow(deprecated)]
+
+use std::any::TypeId;
 
 use burn::backend::NdArray;
 use burn::backend::autodiff::NodeId;
@@ -17,12 +21,14 @@ use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind, unary};
 use burn::backend::flex::FlexTensor;
-use burn::backend::ops::{ActivationOps, FloatTensorOps};
+use burn::backend::ops::{ActivationOps, FloatTensorOps, ModuleOps};
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, AutodiffBackend, Backend, Flex, TensorMetadata, backend_extension};
 use burn::tensor::{DType, Shape, Slice, TensorData};
+use burn_std::{MatmulTransformAction, MatmulTransformAnalysis, MatmulTransformPolicy};
 
-use super::{attention, simd};
+use super::linear::{Layout, Matrix};
+use super::{attention, linear, simd};
 use simd::AdamCoefficients;
 
 /// The fused operations (see the module's documentation).
@@ -131,6 +137,48 @@ pub trait FusedOps: Backend {
         )
     }
 
+    /// The linear layer `x W + b`: burn's `linear`, as it records it (`composed_linear`); on
+    /// an autodiff device over flex one node whose products write straight into their
+    /// outputs (`super::linear`), the same values.
+    ///
+    /// # Shapes
+    /// - x: `[.., d_in]`, weight: `[d_in, d_out]`, bias: `[d_out]`
+    /// - output: `[.., d_out]`
+    fn fused_linear_bias(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
+        composed_linear::<Self>(x, weight, Some(bias))
+    }
+
+    /// The linear layer without a bias, `x W`.
+    fn fused_linear(x: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self> {
+        composed_linear::<Self>(x, weight, None)
+    }
+
+    /// The linear layer's gradient at its input, `g W^T` (the fused node's, which runs on
+    /// flex only; elsewhere burn's formula).
+    fn fused_linear_x_backward(
+        weight: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
+        <Self as ModuleOps<Self>>::linear_x_backward(weight, grad)
+    }
+
+    /// The linear layer's gradient at its weight, `x^T g` summed over every row.
+    fn fused_linear_weight_backward(
+        x: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
+        <Self as ModuleOps<Self>>::linear_weight_backward(x, grad)
+    }
+
+    /// The linear layer's gradient at its bias, `g` summed over every row.
+    fn fused_linear_bias_backward(grad: FloatTensor<Self>) -> FloatTensor<Self> {
+        <Self as ModuleOps<Self>>::linear_bias_backward(grad)
+    }
+
     /// One Adam step after the first, from the parameter, its gradient and the two moments:
     /// the new parameter and moments (the formula is `simd::adam_step`'s, in the same
     /// operations as burn's `Adam`).
@@ -149,6 +197,47 @@ impl FusedOps for NdArray {}
 
 #[cfg(feature = "wgpu")]
 impl FusedOps for burn::backend::Cube {}
+
+/// burn's `linear` from `B`'s own operations, as burn 0.22 runs it on every backend (its
+/// default `ModuleOps::linear`, which the dispatch backend records as these operations): one
+/// product over every row where burn's `MatmulTransformPolicy` folds the batches into the
+/// rows, else the weight broadcast over the batch; the bias added after.
+fn composed_linear<B: Backend>(
+    x: FloatTensor<B>,
+    weight: FloatTensor<B>,
+    bias: Option<FloatTensor<B>>,
+) -> FloatTensor<B> {
+    let shape = x.shape();
+    let dims = shape.num_dims();
+    let d_out = weight.shape()[1];
+    // `[1.., n]` of `dims` dimensions.
+    let leading = |tensor: FloatTensor<B>| {
+        let inner = tensor.shape();
+        let ones = dims.saturating_sub(inner.num_dims());
+        let new: Vec<usize> = std::iter::repeat_n(1, ones)
+            .chain(inner.iter().copied())
+            .collect();
+        B::float_reshape(tensor, Shape::from(new))
+    };
+    let analysis = MatmulTransformAnalysis::from_shapes(&shape, &weight.shape());
+    match MatmulTransformPolicy::default().action(&analysis) {
+        MatmulTransformAction::MergeBatches { rows } => {
+            let x = B::float_reshape(x, Shape::new([rows, shape[dims - 1]]));
+            let mut output = B::float_matmul(x, weight);
+            if let Some(bias) = bias {
+                output = B::float_add(output, B::float_reshape(bias, Shape::new([1, d_out])));
+            }
+            B::float_reshape(output, with_last(&shape, d_out))
+        }
+        MatmulTransformAction::Keep => {
+            let output = B::float_matmul(x, leading(weight));
+            match bias {
+                Some(bias) => B::float_add(output, leading(bias)),
+                None => output,
+            }
+        }
+    }
+}
 
 /// One Adam step from `B`'s own operations, those of burn's `Adam` in its order.
 fn composed_adam_step<B: Backend>(
@@ -375,6 +464,18 @@ fn values(tensor: &FlexTensor) -> &[f32] {
         .expect("contiguous_f32 returns contiguous f32 tensors")
 }
 
+/// The contiguous values of an `f32` tensor (checked by the caller).
+fn f32_contiguous(tensor: FlexTensor) -> FlexTensor {
+    contiguous_f32(tensor).unwrap_or_else(|_| unreachable!("the caller checked the dtype"))
+}
+
+/// `shape` with its last dimension `last`.
+fn with_last(shape: &Shape, last: usize) -> Shape {
+    let mut shape = shape.clone();
+    *shape.last_mut().expect("a shape with dimensions") = last;
+    shape
+}
+
 /// A flex tensor of `shape` holding `values`.
 fn flex_tensor(values: Vec<f32>, shape: Shape) -> FlexTensor {
     FlexTensor::from_data(TensorData::new(values, shape))
@@ -418,6 +519,73 @@ fn values_mut(tensor: &mut FlexTensor) -> &mut [f32] {
     &mut tensor.storage_mut::<f32>()[..n]
 }
 
+/// A 2-D `f32` flex tensor as a [`Matrix`] of its storage, strides as they are (burn hands
+/// `gemm` a strided view as it is), or `None` where its strides are negative.
+fn matrix(tensor: &FlexTensor) -> Option<Matrix<'_>> {
+    let shape = tensor.shape();
+    let strides = tensor.layout().strides();
+    let (row_stride, col_stride) = (
+        usize::try_from(strides[0]).ok()?,
+        usize::try_from(strides[1]).ok()?,
+    );
+    let values = &tensor.storage::<f32>()[tensor.layout().start_offset()..];
+    Some(Matrix {
+        values,
+        rows: shape[0],
+        cols: shape[1],
+        row_stride,
+        col_stride,
+    })
+}
+
+/// Whether flex runs the fused linear layer on these operands: `f32`, an input of rows, a
+/// `[d_in, d_out]` weight with non-negative strides, a `[d_out]` bias.
+fn linear_fits(x: &FlexTensor, weight: &FlexTensor, bias: Option<&FlexTensor>) -> bool {
+    let (shape, weight_shape) = (x.shape(), weight.shape());
+    let dims = shape.num_dims();
+    dims >= 2
+        && weight_shape.num_dims() == 2
+        && weight_shape[0] == shape[dims - 1]
+        && bias.is_none_or(|b| b.shape() == Shape::new([weight_shape[1]]))
+        && [Some(x), Some(weight), bias]
+            .into_iter()
+            .flatten()
+            .all(|t| t.dtype() == DType::F32)
+        && weight.layout().strides().iter().all(|&s| s >= 0)
+}
+
+/// [`FusedOps::fused_linear_bias`] on flex, or without the bias [`FusedOps::fused_linear`].
+fn flex_linear(x: FlexTensor, weight: FlexTensor, bias: Option<FlexTensor>) -> FlexTensor {
+    if !linear_fits(&x, &weight, bias.as_ref()) {
+        return composed_linear::<Flex>(x, weight, bias);
+    }
+    let shape = x.shape();
+    let d_out = weight.shape()[1];
+    let x = f32_contiguous(x);
+    let weight = matrix(&weight).expect("linear_fits checked the strides");
+    let mut out = linear::forward(values(&x), Layout::of(&shape, d_out), weight);
+    if let Some(bias) = bias {
+        linear::add_bias(&mut out, values(&f32_contiguous(bias)));
+    }
+    flex_tensor(out, with_last(&shape, d_out))
+}
+
+/// The sum of `tensor` over its dimensions `0..dims - keep` of size other than 1, as burn
+/// sums the gradient of an operand broadcast over them (one `sum_dim`, or one `sum_dims`),
+/// then reshaped to `shape`.
+fn sum_broadcast(tensor: FlexTensor, keep: usize, shape: Shape) -> FlexTensor {
+    let tensor_shape = tensor.shape();
+    let summed: Vec<usize> = (0..tensor_shape.num_dims() - keep)
+        .filter(|&i| tensor_shape[i] != 1)
+        .collect();
+    let tensor = match summed.as_slice() {
+        [] => tensor,
+        [dim] => Flex::float_sum_dim(tensor, *dim),
+        dims => Flex::float_sum_dims(tensor, dims),
+    };
+    Flex::float_reshape(tensor, shape)
+}
+
 impl FusedOps for Flex {
     fn fused_adam_step(
         param: FloatTensor<Self>,
@@ -454,6 +622,69 @@ impl FusedOps for Flex {
                     coefficients,
                 )
             }
+        }
+    }
+
+    fn fused_linear_bias(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
+        flex_linear(x, weight, Some(bias))
+    }
+
+    fn fused_linear(x: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self> {
+        flex_linear(x, weight, None)
+    }
+
+    fn fused_linear_x_backward(
+        weight: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
+        let shape = grad.shape();
+        let [d_in, d_out] = [weight.shape()[0], weight.shape()[1]];
+        let x_shape = with_last(&shape, d_in);
+        let Some(matrix) = matrix(&weight) else {
+            return <Self as ModuleOps<Self>>::linear_x_backward(weight, grad);
+        };
+        let grad = f32_contiguous(grad);
+        let out = linear::input_gradient(values(&grad), Layout::of(&x_shape, d_out), matrix);
+        flex_tensor(out, x_shape)
+    }
+
+    fn fused_linear_weight_backward(
+        x: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
+        let (x_shape, grad_shape) = (x.shape(), grad.shape());
+        let dims = x_shape.num_dims();
+        let [d_in, d_out] = [x_shape[dims - 1], grad_shape[dims - 1]];
+        let layout = Layout::of(&x_shape, d_out);
+        let (x, grad) = (f32_contiguous(x), f32_contiguous(grad));
+        let out = linear::weight_gradients(values(&x), values(&grad), layout, [d_in, d_out]);
+        match layout {
+            Layout::Folded { .. } => flex_tensor(out, Shape::new([d_in, d_out])),
+            Layout::Batched { .. } => {
+                // `[batch dims.., d_in, d_out]`, summed over the batch as burn sums the gradient
+                // of the weight it broadcast.
+                let mut per_batch = with_last(&x_shape, d_out);
+                per_batch[dims - 2] = d_in;
+                sum_broadcast(flex_tensor(out, per_batch), 2, Shape::new([d_in, d_out]))
+            }
+        }
+    }
+
+    fn fused_linear_bias_backward(grad: FloatTensor<Self>) -> FloatTensor<Self> {
+        let shape = grad.shape();
+        let dims = shape.num_dims();
+        let d_out = shape[dims - 1];
+        // The layout needs the input's batch and rows only, which the gradient shares.
+        match Layout::of(&shape, d_out) {
+            Layout::Folded { rows } => {
+                let grad = Flex::float_reshape(grad, Shape::new([rows, d_out]));
+                sum_broadcast(grad, 1, Shape::new([d_out]))
+            }
+            Layout::Batched { .. } => sum_broadcast(grad, 1, Shape::new([d_out])),
         }
     }
 
@@ -648,6 +879,18 @@ impl FusedOps for Flex {
 }
 
 impl<B: Backend + FusedOps, C: CheckpointStrategy> FusedOps for Autodiff<B, C> {
+    fn fused_linear_bias(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
+        autodiff_linear::<B, C>(x, weight, Some(bias))
+    }
+
+    fn fused_linear(x: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self> {
+        autodiff_linear::<B, C>(x, weight, None)
+    }
+
     fn fused_gelu(x: FloatTensor<Self>) -> FloatTensor<Self> {
         #[derive(Debug)]
         struct FusedGelu;
@@ -870,5 +1113,140 @@ impl<B: Backend + FusedOps, C: CheckpointStrategy> FusedOps for Autodiff<B, C> {
                 n_head,
             )),
         }
+    }
+}
+
+/// The linear layer as one node of the autodiff graph (burn's `linear` nodes), its backward
+/// pass through the fused products; without a bias the node has two parents.
+fn autodiff_linear<B: Backend + FusedOps, C: CheckpointStrategy>(
+    x: FloatTensor<Autodiff<B, C>>,
+    weight: FloatTensor<Autodiff<B, C>>,
+    bias: Option<FloatTensor<Autodiff<B, C>>>,
+) -> FloatTensor<Autodiff<B, C>> {
+    // Elsewhere than on flex the products gain nothing: burn's operations, as burn records them.
+    let fits = TypeId::of::<B>() == TypeId::of::<Flex>() && {
+        let (shape, weight_shape) = (x.shape(), weight.shape());
+        let dims = shape.num_dims();
+        dims >= 2
+            && weight_shape.num_dims() == 2
+            && weight_shape[0] == shape[dims - 1]
+            && bias
+                .as_ref()
+                .is_none_or(|b| b.shape() == Shape::new([weight_shape[1]]))
+            && [Some(&x), Some(&weight), bias.as_ref()]
+                .into_iter()
+                .flatten()
+                .all(|t| t.dtype() == DType::F32)
+    };
+    if !fits {
+        return composed_linear::<Autodiff<B, C>>(x, weight, bias);
+    }
+    #[derive(Debug)]
+    struct FusedLinear;
+    #[derive(Debug)]
+    struct FusedLinearNoBias;
+
+    /// The input (kept where the weight is tracked) and the weight (where the input is).
+    type State = (Option<NodeId>, Option<NodeId>);
+
+    impl<B: Backend + FusedOps> Backward<B, 3> for FusedLinear {
+        type State = State;
+
+        fn backward(
+            self,
+            ops: Ops<Self::State, 3>,
+            grads: &mut Gradients,
+            checkpointer: &mut Checkpointer,
+        ) {
+            let [node_x, node_weight, node_bias] = ops.parents;
+            let grad = grads.consume::<B>(&ops.node);
+            if let Some(node) = node_bias {
+                grads.register::<B>(node.id, B::fused_linear_bias_backward(grad.clone()));
+            }
+            let parents = [node_x, node_weight].map(|node| node.map(|node| node.id));
+            linear_backward::<B>(ops.state, parents, grad, grads, checkpointer);
+        }
+    }
+
+    impl<B: Backend + FusedOps> Backward<B, 2> for FusedLinearNoBias {
+        type State = State;
+
+        fn backward(
+            self,
+            ops: Ops<Self::State, 2>,
+            grads: &mut Gradients,
+            checkpointer: &mut Checkpointer,
+        ) {
+            let grad = grads.consume::<B>(&ops.node);
+            let parents = ops.parents.map(|node| node.map(|node| node.id));
+            linear_backward::<B>(ops.state, parents, grad, grads, checkpointer);
+        }
+    }
+
+    /// The gradients at the input and the weight.
+    fn linear_backward<B: Backend + FusedOps>(
+        (x_state, weight_state): State,
+        [node_x, node_weight]: [Option<NodeId>; 2],
+        grad: FloatTensor<B>,
+        grads: &mut Gradients,
+        checkpointer: &mut Checkpointer,
+    ) {
+        let mut retrieve = |id: NodeId| checkpointer.retrieve_node_output::<FloatTensor<B>>(id);
+        let x = x_state.map(&mut retrieve);
+        let weight = weight_state.map(&mut retrieve);
+        if let (Some(node), Some(x)) = (node_weight, x) {
+            let d_weight = B::fused_linear_weight_backward(x, grad.clone());
+            grads.register::<B>(node, d_weight);
+        }
+        if let (Some(node), Some(weight)) = (node_x, weight) {
+            grads.register::<B>(node, B::fused_linear_x_backward(weight, grad));
+        }
+    }
+
+    let (x_tracked, weight_tracked) = (x.is_tracked(), weight.is_tracked());
+    // x is needed for the weight's gradient only, and the weight for x's.
+    macro_rules! states {
+        ($prep:ident) => {
+            (
+                weight_tracked.then(|| $prep.checkpoint(&x)),
+                x_tracked.then(|| $prep.checkpoint(&weight)),
+            )
+        };
+    }
+    match bias {
+        Some(bias) => match FusedLinear
+            .prepare::<C>([x.node(), weight.node(), bias.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(mut prep) => {
+                let state = states!(prep);
+                let output = B::fused_linear_bias(
+                    x.into_primitive(),
+                    weight.into_primitive(),
+                    bias.into_primitive(),
+                );
+                prep.finish(state, output)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::fused_linear_bias(
+                x.into_primitive(),
+                weight.into_primitive(),
+                bias.into_primitive(),
+            )),
+        },
+        None => match FusedLinearNoBias
+            .prepare::<C>([x.node(), weight.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(mut prep) => {
+                let state = states!(prep);
+                let output = B::fused_linear(x.into_primitive(), weight.into_primitive());
+                prep.finish(state, output)
+            }
+            OpsKind::UnTracked(prep) => {
+                prep.finish(B::fused_linear(x.into_primitive(), weight.into_primitive()))
+            }
+        },
     }
 }

@@ -1,6 +1,7 @@
 //! Fused operations the models use in place of burn's compositions: the exact GELU, the
 //! softmax, LayerNorm and multi-head attention, forward and backward, each one node of the
-//! autodiff graph.
+//! autodiff graph; and the linear layer, burn's own arithmetic with its products written
+//! straight into their outputs on flex (`linear`).
 //!
 //! ```text
 //! gelu(x)       = x Phi(x)                 d/dx = Phi(x) + x phi(x)
@@ -55,6 +56,7 @@ macro_rules! simd_kernel {
 
 mod attention;
 mod extension;
+mod linear;
 mod simd;
 
 use burn::backend::Dispatch;
@@ -62,6 +64,48 @@ use burn::tensor::Tensor;
 
 pub use extension::FusedOps;
 pub use simd::AdamCoefficients;
+
+/// The linear layer `x W + b`: burn's [`linear`](burn::tensor::module::linear), its values to
+/// the last bit, with the products written straight into their outputs on flex (see
+/// `linear`).
+///
+/// # Shapes
+/// - x: `[.., d_in]`
+/// - weight: `[d_in, d_out]`
+/// - bias: `[d_out]`
+/// - output: `[.., d_out]`
+pub fn linear<const D: usize>(
+    x: Tensor<D>,
+    weight: Tensor<2>,
+    bias: Option<Tensor<1>>,
+) -> Tensor<D> {
+    if D < 2 {
+        return burn::tensor::module::linear(x, weight, bias);
+    }
+    let (x, weight) = (x.into_dispatch(), weight.into_dispatch());
+    Tensor::from_dispatch(match bias {
+        Some(bias) => <Dispatch as FusedOps>::fused_linear_bias(x, weight, bias.into_dispatch()),
+        None => <Dispatch as FusedOps>::fused_linear(x, weight),
+    })
+}
+
+/// A [`Linear`](burn::nn::Linear) layer applied through [`linear`]: what its `forward` computes.
+///
+/// # Shapes
+/// - x: `[.., d_in]`
+/// - output: `[.., d_out]`
+#[track_caller]
+pub fn linear_layer<const D: usize>(layer: &burn::nn::Linear, x: Tensor<D>) -> Tensor<D> {
+    let weight = layer.weight.val();
+    let [d_in, _] = weight.dims();
+    assert_eq!(
+        x.dims()[D - 1],
+        d_in,
+        "a linear layer of {d_in} inputs applied to {:?}",
+        x.dims()
+    );
+    linear(x, weight, layer.bias.as_ref().map(|b| b.val()))
+}
 
 /// The exact GELU, `x Phi(x)` with `Phi` the standard normal distribution function.
 pub fn gelu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
