@@ -538,9 +538,9 @@ fn matrix(tensor: &FlexTensor) -> Option<Matrix<'_>> {
     })
 }
 
-/// Whether flex runs the fused linear layer on these operands: `f32`, an input of rows, a
-/// `[d_in, d_out]` weight with non-negative strides, a `[d_out]` bias.
-fn linear_fits(x: &FlexTensor, weight: &FlexTensor, bias: Option<&FlexTensor>) -> bool {
+/// Whether the fused linear layer takes these operands: `f32`, an input of rows, a
+/// `[d_in, d_out]` weight, a `[d_out]` bias.
+fn linear_operands_fit<T: TensorMetadata>(x: &T, weight: &T, bias: Option<&T>) -> bool {
     let (shape, weight_shape) = (x.shape(), weight.shape());
     let dims = shape.num_dims();
     dims >= 2
@@ -551,7 +551,12 @@ fn linear_fits(x: &FlexTensor, weight: &FlexTensor, bias: Option<&FlexTensor>) -
             .into_iter()
             .flatten()
             .all(|t| t.dtype() == DType::F32)
-        && weight.layout().strides().iter().all(|&s| s >= 0)
+}
+
+/// Whether flex runs the fused linear layer on these operands: they fit, and the weight's
+/// strides are non-negative.
+fn linear_fits(x: &FlexTensor, weight: &FlexTensor, bias: Option<&FlexTensor>) -> bool {
+    linear_operands_fit(x, weight, bias) && weight.layout().strides().iter().all(|&s| s >= 0)
 }
 
 /// [`FusedOps::fused_linear_bias`] on flex, or without the bias [`FusedOps::fused_linear`].
@@ -1124,21 +1129,8 @@ fn autodiff_linear<B: Backend + FusedOps, C: CheckpointStrategy>(
     bias: Option<FloatTensor<Autodiff<B, C>>>,
 ) -> FloatTensor<Autodiff<B, C>> {
     // Elsewhere than on flex the products gain nothing: burn's operations, as burn records them.
-    let fits = TypeId::of::<B>() == TypeId::of::<Flex>() && {
-        let (shape, weight_shape) = (x.shape(), weight.shape());
-        let dims = shape.num_dims();
-        dims >= 2
-            && weight_shape.num_dims() == 2
-            && weight_shape[0] == shape[dims - 1]
-            && bias
-                .as_ref()
-                .is_none_or(|b| b.shape() == Shape::new([weight_shape[1]]))
-            && [Some(&x), Some(&weight), bias.as_ref()]
-                .into_iter()
-                .flatten()
-                .all(|t| t.dtype() == DType::F32)
-    };
-    if !fits {
+    let on_flex = TypeId::of::<B>() == TypeId::of::<Flex>();
+    if !(on_flex && linear_operands_fit(&x, &weight, bias.as_ref())) {
         return composed_linear::<Autodiff<B, C>>(x, weight, bias);
     }
     #[derive(Debug)]
