@@ -25,7 +25,6 @@ use burn::backend::ops::{ActivationOps, FloatTensorOps, ModuleOps};
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, AutodiffBackend, Backend, Flex, TensorMetadata, backend_extension};
 use burn::tensor::{DType, Shape, Slice, TensorData};
-use burn_std::{MatmulTransformAction, MatmulTransformAnalysis, MatmulTransformPolicy};
 
 use super::linear::{Layout, Matrix};
 use super::{attention, linear, simd};
@@ -210,6 +209,14 @@ fn composed_linear<B: Backend>(
     let shape = x.shape();
     let dims = shape.num_dims();
     let d_out = weight.shape()[1];
+    // A reshape where the shape changes (burn's own reshapes are skipped where it would not).
+    let reshape = |tensor: FloatTensor<B>, to: Shape| {
+        if tensor.shape() == to {
+            tensor
+        } else {
+            B::float_reshape(tensor, to)
+        }
+    };
     // `[1.., n]` of `dims` dimensions.
     let leading = |tensor: FloatTensor<B>| {
         let inner = tensor.shape();
@@ -217,19 +224,18 @@ fn composed_linear<B: Backend>(
         let new: Vec<usize> = std::iter::repeat_n(1, ones)
             .chain(inner.iter().copied())
             .collect();
-        B::float_reshape(tensor, Shape::from(new))
+        reshape(tensor, Shape::from(new))
     };
-    let analysis = MatmulTransformAnalysis::from_shapes(&shape, &weight.shape());
-    match MatmulTransformPolicy::default().action(&analysis) {
-        MatmulTransformAction::MergeBatches { rows } => {
-            let x = B::float_reshape(x, Shape::new([rows, shape[dims - 1]]));
+    match Layout::of(&shape, d_out) {
+        Layout::Folded { rows } => {
+            let x = reshape(x, Shape::new([rows, shape[dims - 1]]));
             let mut output = B::float_matmul(x, weight);
             if let Some(bias) = bias {
                 output = B::float_add(output, B::float_reshape(bias, Shape::new([1, d_out])));
             }
-            B::float_reshape(output, with_last(&shape, d_out))
+            reshape(output, with_last(&shape, d_out))
         }
-        MatmulTransformAction::Keep => {
+        Layout::Batched { .. } => {
             let output = B::float_matmul(x, leading(weight));
             match bias {
                 Some(bias) => B::float_add(output, leading(bias)),
@@ -683,14 +689,13 @@ impl FusedOps for Flex {
         let shape = grad.shape();
         let dims = shape.num_dims();
         let d_out = shape[dims - 1];
-        // The layout needs the input's batch and rows only, which the gradient shares.
-        match Layout::of(&shape, d_out) {
-            Layout::Folded { rows } => {
-                let grad = Flex::float_reshape(grad, Shape::new([rows, d_out]));
-                sum_broadcast(grad, 1, Shape::new([d_out]))
-            }
-            Layout::Batched { .. } => sum_broadcast(grad, 1, Shape::new([d_out])),
-        }
+        // The layout needs the input's batch and rows only, which the gradient shares; burn
+        // sums the gradient of a folded product's bias as `[rows, d_out]`.
+        let grad = match Layout::of(&shape, d_out) {
+            Layout::Folded { rows } => Flex::float_reshape(grad, Shape::new([rows, d_out])),
+            Layout::Batched { .. } => grad,
+        };
+        sum_broadcast(grad, 1, Shape::new([d_out]))
     }
 
     fn fused_gelu(x: FloatTensor<Self>) -> FloatTensor<Self> {

@@ -244,6 +244,14 @@ pub(crate) enum Layout {
 }
 
 impl Layout {
+    /// The products of this layout: how many, of how many rows each, and how flex runs them.
+    fn products(self) -> (usize, usize, Run) {
+        match self {
+            Self::Folded { rows } => (1, rows, Run::Single),
+            Self::Batched { batches, rows } => (batches, rows, Run::Batched),
+        }
+    }
+
     /// burn's choice (`MatmulTransformPolicy`) for an input of `x_shape` and `d_out` outputs.
     #[track_caller]
     pub fn of(x_shape: &Shape, d_out: usize) -> Self {
@@ -270,34 +278,25 @@ impl Layout {
 #[track_caller]
 pub(crate) fn forward(x: &[f32], layout: Layout, weight: Matrix<'_>) -> Vec<f32> {
     let (d_in, d_out) = (weight.rows, weight.cols);
-    match layout {
-        Layout::Folded { rows } => {
-            assert_eq!(x.len(), rows * d_in, "the input's rows");
-            let x = Operand::rows(x, rows, d_in);
-            products(
-                1,
-                [rows, d_in, d_out],
-                x,
-                Operand::shared(weight),
-                Run::Single,
-            )
-        }
-        Layout::Batched { batches, rows } => {
-            assert_eq!(x.len(), batches * rows * d_in, "the input's rows");
-            // burn broadcasts the weight to `[1.., d_in, d_out]` first, a reshape, which
-            // lays a strided view out in rows.
-            let copied;
-            let weight = if weight.col_stride == 1 && weight.row_stride == d_out {
-                weight
-            } else {
-                copied = weight.to_row_major();
-                Matrix::row_major(&copied, d_in, d_out)
-            };
-            let x = Operand::rows(x, rows, d_in);
-            let shared = Operand::shared(weight);
-            products(batches, [rows, d_in, d_out], x, shared, Run::Batched)
-        }
-    }
+    let (batches, rows, run) = layout.products();
+    assert_eq!(x.len(), batches * rows * d_in, "the input's rows");
+    // For a product per batch element burn broadcasts the weight to `[1.., d_in, d_out]`
+    // first, a reshape, which lays a strided view out in rows.
+    let copied;
+    let weight = if run == Run::Single || weight.col_stride == 1 && weight.row_stride == d_out {
+        weight
+    } else {
+        copied = weight.to_row_major();
+        Matrix::row_major(&copied, d_in, d_out)
+    };
+    let x = Operand::rows(x, rows, d_in);
+    products(
+        batches,
+        [rows, d_in, d_out],
+        x,
+        Operand::shared(weight),
+        run,
+    )
 }
 
 /// `dx = g W^T` for the gradient `g` `[.., rows, d_out]` (contiguous values) at the output
@@ -309,10 +308,7 @@ pub(crate) fn forward(x: &[f32], layout: Layout, weight: Matrix<'_>) -> Vec<f32>
 pub(crate) fn input_gradient(grad: &[f32], layout: Layout, weight: Matrix<'_>) -> Vec<f32> {
     let (d_in, d_out) = (weight.rows, weight.cols);
     let transposed = Operand::shared(weight.t());
-    let (batches, rows, run) = match layout {
-        Layout::Folded { rows } => (1, rows, Run::Single),
-        Layout::Batched { batches, rows } => (batches, rows, Run::Batched),
-    };
+    let (batches, rows, run) = layout.products();
     assert_eq!(grad.len(), batches * rows * d_out, "the gradient's rows");
     let grad = Operand::rows(grad, rows, d_out);
     products(batches, [rows, d_out, d_in], grad, transposed, run)
@@ -331,10 +327,7 @@ pub(crate) fn weight_gradients(
     layout: Layout,
     [d_in, d_out]: [usize; 2],
 ) -> Vec<f32> {
-    let (batches, rows, run) = match layout {
-        Layout::Folded { rows } => (1, rows, Run::Single),
-        Layout::Batched { batches, rows } => (batches, rows, Run::Batched),
-    };
+    let (batches, rows, run) = layout.products();
     assert_eq!(x.len(), batches * rows * d_in, "x has rows of d_in");
     assert_eq!(
         grad.len(),
