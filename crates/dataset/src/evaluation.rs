@@ -186,6 +186,30 @@ pub struct Evaluation {
     pub diverged: usize,
 }
 
+impl Evaluation {
+    /// One evaluation of the rollouts of several (one per training seed, of the same method
+    /// and system), in their order: the summaries over all of them. Of one evaluation, that
+    /// evaluation itself.
+    ///
+    /// # Panics
+    ///
+    /// If `evaluations` is empty.
+    #[track_caller]
+    pub fn pooled(evaluations: &[Evaluation]) -> Evaluation {
+        match evaluations {
+            [] => panic!("pooling needs at least one evaluation"),
+            [one] => one.clone(),
+            [first, ..] => {
+                let rollouts = evaluations
+                    .iter()
+                    .flat_map(|e| e.rollouts.iter().cloned())
+                    .collect();
+                summarise(&first.method, &first.system, rollouts)
+            }
+        }
+    }
+}
+
 /// MAE and RMSE of a predicted rollout against the truth (both `[T + 1, d]`), step 0 left out.
 #[track_caller]
 pub fn rollout_errors(predicted: &[f64], truth: &[f64], dim: usize) -> (f64, f64) {

@@ -11,6 +11,10 @@
 //! - [`evaluation`]: the one path every method is scored through ([`DynamicsMethod`],
 //!   [`evaluate`], [`evaluate_protocols`]): adapt to each test context, roll out, MAE and RMSE
 //!   against the truth.
+//! - [`comparison`]: paired comparisons of two methods' MAE on the same tasks and seeds, with
+//!   bootstrap intervals and a verdict.
+//! - [`stress`]: the stress sweep, the test tasks again with the initial states scaled, the
+//!   contexts shortened or noisy, over a longer horizon.
 //! - [`beta`]: which decrease rate `beta` a pool's data allow (a linear fit near the origin
 //!   per task).
 //! - [`recorded`]: pools from a user's own recorded trajectories (one directory per task,
@@ -44,6 +48,7 @@
 //! trajectories of a damped Duffing oscillator in the layout [`TrajectorySet::read_dir`] reads.
 
 pub mod beta;
+pub mod comparison;
 mod error;
 pub mod evaluation;
 mod format;
@@ -53,8 +58,12 @@ mod prompts;
 mod protocol;
 pub mod recorded;
 mod scale;
+pub mod stress;
 
 pub use beta::{BetaSuggestion, TaskBeta, suggest_beta};
+pub use comparison::{
+    BootstrapConfig, Comparison, ComparisonError, PairedSample, Verdict, compare,
+};
 pub use error::{PoolError, RecordedError};
 pub use evaluation::{
     AdaptedDynamics, ContextPairs, DynamicsMethod, Evaluation, EvaluationError, MethodRollout,
@@ -67,3 +76,4 @@ pub use prompts::{PrefixLength, PromptBatch, PromptSampler};
 pub use protocol::{TestProtocol, TestTask};
 pub use recorded::{EquilibriumCheck, RecordedTask, Trajectory, TrajectorySet};
 pub use scale::StateScale;
+pub use stress::{StressAxis, StressCell, StressSweep};

@@ -80,7 +80,8 @@ impl TestProtocol {
         }
     }
 
-    fn from_initial_states(
+    /// The protocol of `spec`'s test tasks rolled out from `initial_states` (`[S, d]`).
+    pub(crate) fn from_initial_states(
         spec: &SystemSpec,
         context_pairs: usize,
         initial_states: Vec<f64>,

@@ -38,7 +38,7 @@ pub use linearise::{
 };
 pub use models::{ModelSpec, VectorField};
 pub use spec::{
-    Discretisation, InitialStateSampler, ParameterDistribution, PoolDefaults, Scheme, SystemSpec,
-    TestDefaults,
+    Discretisation, InitialStateSampler, ParameterDistribution, PoolDefaults, Scheme, StressAxes,
+    SystemSpec, TestDefaults,
 };
 pub use task::{Task, rollout_tasks};

@@ -45,6 +45,42 @@ pub struct SystemSpec {
     pub pool: PoolDefaults,
     /// The test-time protocol.
     pub test: TestDefaults,
+    /// The stress sweep's axes (a file without the table gets [`StressAxes::default`]).
+    #[serde(default)]
+    pub stress: StressAxes,
+}
+
+/// The axes of the stress sweep: the test protocol's tasks evaluated again with one setting
+/// moved at a time, every rollout `horizon_factor` times the protocol's horizon.
+///
+/// Each axis holds the values its cells take; the others stay at their base (scale 1, the
+/// model's own context, no noise).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct StressAxes {
+    /// Factors of the test initial states, applied as `test.ood_scale` is (only the
+    /// coordinates of `test.ood_scaled`; the SEIR model back on its manifold). Positive.
+    pub scales: Vec<f64>,
+    /// Context lengths in pairs, beside the model's own context. At least 1.
+    pub context_pairs: Vec<usize>,
+    /// Gaussian noise on the context's states and next states, its standard deviation a
+    /// fraction of each coordinate's root mean square over the task's context. At least 0.
+    pub noise: Vec<f64>,
+    /// Every stress rollout runs this many times the protocol's `horizon`. At least 1.
+    pub horizon_factor: usize,
+}
+
+impl Default for StressAxes {
+    /// Scales 1, 2, 3 and 5; contexts of 4, 8 and 16 pairs; noise 0, 1%, 5% and 10%; four
+    /// times the horizon.
+    fn default() -> Self {
+        Self {
+            scales: vec![1.0, 2.0, 3.0, 5.0],
+            context_pairs: vec![4, 8, 16],
+            noise: vec![0.0, 0.01, 0.05, 0.1],
+            horizon_factor: 4,
+        }
+    }
 }
 
 /// Independent Gaussian parameters `theta ~ N(mean, diag(variance))`.
@@ -194,6 +230,18 @@ impl SystemSpec {
     /// If `initial_states` is not a whole number of states.
     #[track_caller]
     pub fn out_of_box_initial_states(&self, initial_states: &[f64]) -> Vec<f64> {
+        self.scaled_initial_states(initial_states, self.test.ood_scale)
+    }
+
+    /// `initial_states` (`[S, d]`) with the coordinates of `test.ood_scaled` (all when empty)
+    /// multiplied by `factor`, as [`out_of_box_initial_states`](Self::out_of_box_initial_states)
+    /// does with `test.ood_scale`; the SEIR model's populations back on their manifold.
+    ///
+    /// # Panics
+    ///
+    /// If `initial_states` is not a whole number of states.
+    #[track_caller]
+    pub fn scaled_initial_states(&self, initial_states: &[f64], factor: f64) -> Vec<f64> {
         let d = self.dim();
         assert!(
             initial_states.len().is_multiple_of(d.max(1)),
@@ -210,7 +258,7 @@ impl SystemSpec {
         for state in out.chunks_mut(d) {
             for (value, &scale) in state.iter_mut().zip(&scaled) {
                 if scale {
-                    *value *= t.ood_scale;
+                    *value *= factor;
                 }
             }
             if matches!(self.model, ModelSpec::Seir(_)) {
@@ -472,8 +520,50 @@ impl SystemSpec {
                 ));
             }
         }
+        self.validate_stress(&bad)?;
         self.model
             .validate(dim)
             .map_err(|(field, message)| bad(&format!("model.{field}"), message))
+    }
+
+    /// The checks of the `[stress]` table: no empty axis, values in range.
+    fn validate_stress(&self, bad: &dyn Fn(&str, String) -> SpecError) -> Result<(), SpecError> {
+        let s = &self.stress;
+        let empty = |field: &str| bad(field, "must hold at least one value".into());
+        if s.scales.is_empty() {
+            return Err(empty("stress.scales"));
+        }
+        if s.context_pairs.is_empty() {
+            return Err(empty("stress.context_pairs"));
+        }
+        if s.noise.is_empty() {
+            return Err(empty("stress.noise"));
+        }
+        for (i, &v) in s.scales.iter().enumerate() {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(bad(
+                    &format!("stress.scales[{i}]"),
+                    format!("must be positive and finite, got {v}"),
+                ));
+            }
+        }
+        if let Some(i) = s.context_pairs.iter().position(|&n| n == 0) {
+            return Err(bad(
+                &format!("stress.context_pairs[{i}]"),
+                "must be at least 1".into(),
+            ));
+        }
+        for (i, &v) in s.noise.iter().enumerate() {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(bad(
+                    &format!("stress.noise[{i}]"),
+                    format!("must be a finite fraction at least 0 (0.05 is 5%), got {v}"),
+                ));
+            }
+        }
+        if s.horizon_factor == 0 {
+            return Err(bad("stress.horizon_factor", "must be at least 1".into()));
+        }
+        Ok(())
     }
 }

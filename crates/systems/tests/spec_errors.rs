@@ -167,3 +167,63 @@ fn user_input_errors_name_the_problem() {
         &["x0[1]", "finite"],
     );
 }
+
+#[test]
+fn the_stress_axes_default_when_the_table_is_missing_and_read_back_when_given() {
+    let start = SP
+        .find("\n# The stress sweep")
+        .expect("sp.toml has a [stress] table");
+    let without = &SP[..start];
+    let spec = SystemSpec::from_toml_str(without, "variants/my-sp.toml").unwrap();
+    assert_eq!(spec.stress, lilad_systems::StressAxes::default());
+    let text = SP.replace("scales = [1.0, 2.0, 3.0, 5.0]", "scales = [1.0, 4.0]");
+    let spec = SystemSpec::from_toml_str(&text, "variants/my-sp.toml").unwrap();
+    assert_eq!(spec.stress.scales, vec![1.0, 4.0]);
+}
+
+#[test]
+fn bad_stress_axes_name_the_field() {
+    for (from, to, parts) in [
+        (
+            "noise = [0.0, 0.01, 0.05, 0.1]",
+            "noise = [0.0, -0.05]",
+            &["stress.noise[1]", "at least 0", "-0.05"][..],
+        ),
+        (
+            "noise = [0.0, 0.01, 0.05, 0.1]",
+            "noise = []",
+            &["stress.noise", "at least one value"][..],
+        ),
+        (
+            "scales = [1.0, 2.0, 3.0, 5.0]",
+            "scales = []",
+            &["stress.scales", "at least one value"][..],
+        ),
+        (
+            "scales = [1.0, 2.0, 3.0, 5.0]",
+            "scales = [1.0, 0.0]",
+            &["stress.scales[1]", "positive"][..],
+        ),
+        (
+            "context_pairs = [4, 8, 16]",
+            "context_pairs = []",
+            &["stress.context_pairs", "at least one value"][..],
+        ),
+        (
+            "context_pairs = [4, 8, 16]",
+            "context_pairs = [4, 0]",
+            &["stress.context_pairs[1]", "at least 1"][..],
+        ),
+        (
+            "horizon_factor = 4",
+            "horizon_factor = 0",
+            &["stress.horizon_factor", "at least 1"][..],
+        ),
+    ] {
+        assert!(SP.contains(from), "sp.toml holds {from}");
+        let message = error_of(&SP.replace(from, to));
+        let mut expected = vec!["variants/my-sp.toml"];
+        expected.extend_from_slice(parts);
+        assert_mentions(&message, &expected);
+    }
+}
