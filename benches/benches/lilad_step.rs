@@ -38,7 +38,8 @@ fn lilad_step(c: &mut Criterion) {
         for system in ["sp", "pde"] {
             let spec = SystemSpec::builtin(system).unwrap();
             let mut config =
-                TrainConfig::profile(Profile::Quick, Method::Lilad, system, spec.dim());
+                // The alternation's steps cost the same from a warm start.
+                TrainConfig::from_scratch(Profile::Quick, Method::Lilad, system, spec.dim());
             // The alternation only, long enough that no sample reaches its end.
             config.steps = 1_000_000;
             config.lyapunov_fit = None;

@@ -97,6 +97,16 @@ impl BaselineConfig {
         }
     }
 
+    /// The same configuration with its seed advanced by `offset` (0: unchanged), for the
+    /// training seeds after the first (`reproduce-table1 --seeds`).
+    pub fn with_seed_offset(mut self, offset: u64) -> Self {
+        match &mut self {
+            Self::Maml(config) => config.seed += offset,
+            Self::Cvar(config) => config.seed += offset,
+        }
+        self
+    }
+
     /// Trains the baseline, or loads it when `run.dir` holds a finished model that loads (one
     /// that does not is named, removed and trained again). Returns the model and whether it
     /// was loaded from the cache.

@@ -10,6 +10,8 @@
 //! - `cargo xtask predict`: a trained model adapted to a user's pairs, rolled out.
 //! - `cargo xtask evaluate`: trained models on a recorded pool's held-out trajectories.
 //! - `cargo xtask reproduce-table1`: the paper's Table 1 and figures, end to end.
+//! - `cargo xtask stress`: the stress sweep alone (scaled initial states, short or noisy
+//!   contexts, a longer horizon).
 //! - `cargo xtask compare-pytorch`: the training step of `G` timed beside PyTorch's.
 //! - `cargo xtask throughput`: training steps/s and certified states/s on one backend.
 //!
@@ -27,6 +29,7 @@ mod report;
 mod reproduce;
 mod simulate;
 mod stable_linear;
+mod stress;
 mod systems;
 mod table;
 mod throughput;
@@ -79,6 +82,9 @@ enum Command {
     /// The paper's Table 1, Figure 1 and Figure 2: every system, every method, one command.
     #[command(name = "reproduce-table1")]
     ReproduceTable1(reproduce::Args),
+    /// The stress sweep alone: every method with the initial states scaled, the contexts cut
+    /// or noisy, over a longer horizon (the models of reproduce-table1, trained or cached).
+    Stress(reproduce::Args),
     /// Time our training step of G against a PyTorch reference of it on this machine (needs torch).
     ComparePytorch(compare_pytorch::Args),
     /// Time LILAD's training step, gamma bisection and a matrix multiply on one backend.
@@ -98,6 +104,7 @@ fn main() -> ExitCode {
         Command::Predict(args) => predict::run(args),
         Command::Evaluate(args) => evaluate::run(args),
         Command::ReproduceTable1(args) => reproduce::run(args),
+        Command::Stress(args) => reproduce::run_stress(args),
         Command::ComparePytorch(args) => compare_pytorch::run(args),
         Command::Throughput(args) => throughput::run(args),
     };

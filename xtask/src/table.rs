@@ -5,7 +5,7 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use lilad_dataset::{Evaluation, Summary};
+use lilad_dataset::{BootstrapConfig, Comparison, Evaluation, Summary, compare};
 use serde::{Deserialize, Serialize};
 
 /// The methods in the paper's column order.
@@ -118,6 +118,11 @@ impl Metric {
     }
 }
 
+/// Every method's evaluations on one protocol, keyed by method (table column): one per training
+/// seed, in seed order (a method without training, stable-linear, has the same evaluation under
+/// every seed).
+pub type SeedEvaluations = BTreeMap<String, Vec<Evaluation>>;
+
 /// One system's results: every method evaluated on its test protocol.
 #[derive(Clone, Debug, Serialize)]
 pub struct SystemResults {
@@ -127,14 +132,25 @@ pub struct SystemResults {
     pub dim: usize,
     /// Radius of the "converged" test.
     pub converged_radius: f64,
-    /// Evaluations, keyed by method.
-    pub evaluations: BTreeMap<String, Evaluation>,
+    /// Training seeds each method was evaluated under.
+    pub seeds: usize,
+    /// Evaluations, keyed by method, one per seed.
+    pub evaluations: SeedEvaluations,
+    /// The paired comparisons of the evaluations ([`comparisons`]).
+    pub comparisons: Vec<Comparison>,
     /// Methods the paper did not run on this system.
     pub beyond_paper: Vec<String>,
     /// Ground-truth rollouts of the test protocol that converge, of how many.
     pub truth_converged: (usize, usize),
     /// The same test tasks and contexts from initial states outside the training box.
     pub out_of_box: OutOfBox,
+}
+
+impl SystemResults {
+    /// The in-box evaluations, each method's seeds pooled.
+    pub fn pooled(&self) -> BTreeMap<String, Evaluation> {
+        pooled(&self.evaluations)
+    }
 }
 
 /// The out-of-box evaluation of one system.
@@ -146,8 +162,53 @@ pub struct OutOfBox {
     pub scaled: Vec<String>,
     /// Ground-truth rollouts from the scaled states that converge, of how many.
     pub truth_converged: (usize, usize),
-    /// Evaluations, keyed by method.
-    pub evaluations: BTreeMap<String, Evaluation>,
+    /// Evaluations, keyed by method, one per seed.
+    pub evaluations: SeedEvaluations,
+    /// The paired comparisons of the evaluations ([`comparisons`]).
+    pub comparisons: Vec<Comparison>,
+}
+
+/// Each method's evaluations with its seeds pooled ([`Evaluation::pooled`]).
+pub fn pooled(evaluations: &SeedEvaluations) -> BTreeMap<String, Evaluation> {
+    evaluations
+        .iter()
+        .map(|(method, seeds)| (method.clone(), Evaluation::pooled(seeds)))
+        .collect()
+}
+
+/// The pairs a table compares, `(A, B)` for "A against B", of those among `columns`: every
+/// method against ICL, LILAD against every other method, and two diagnostics: LILAD's `G`
+/// uncertified against ICL (what training did to `G`) and LILAD against it (what the
+/// certificate costs or gains).
+pub fn comparison_pairs(columns: &[&str]) -> Vec<(&'static str, &'static str)> {
+    let mut pairs: Vec<(&'static str, &'static str)> = Vec::new();
+    for &m in &METHODS {
+        if m != "icl" {
+            pairs.push((m, "icl"));
+        }
+    }
+    for &m in &METHODS {
+        if m != "icl" && m != "lilad" {
+            pairs.push(("lilad", m));
+        }
+    }
+    pairs.push((LILAD_UNCERTIFIED, "icl"));
+    pairs.push(("lilad", LILAD_UNCERTIFIED));
+    pairs.retain(|(a, b)| columns.contains(a) && columns.contains(b));
+    pairs
+}
+
+/// The paired comparisons of [`comparison_pairs`] among the methods evaluated.
+pub fn comparisons(
+    evaluations: &SeedEvaluations,
+    columns: &[&str],
+    bootstrap: &BootstrapConfig,
+) -> Result<Vec<Comparison>> {
+    comparison_pairs(columns)
+        .into_iter()
+        .filter_map(|(a, b)| Some((evaluations.get(a)?, evaluations.get(b)?)))
+        .map(|(a, b)| Ok(compare(a, b, bootstrap)?))
+        .collect()
 }
 
 /// What LILAD's certificates say over one evaluation's rollouts.
@@ -180,6 +241,19 @@ impl CertificateSummary {
             summary.resolved += count("steps") - count("unresolved_steps");
         }
         summary
+    }
+
+    /// The summary over several evaluations' rollouts (one per seed).
+    pub fn of_seeds(evaluations: &[Evaluation]) -> Self {
+        evaluations
+            .iter()
+            .map(Self::of)
+            .fold(Self::default(), |a, b| Self {
+                certified: a.certified + b.certified,
+                rollouts: a.rollouts + b.rollouts,
+                attenuated_resolved: a.attenuated_resolved + b.attenuated_resolved,
+                resolved: a.resolved + b.resolved,
+            })
     }
 
     /// Share of the resolved steps that were attenuated.
@@ -218,18 +292,23 @@ pub fn markdown(results: &[SystemResults], paper: &PaperTable, methods: &[&str])
     let _ = writeln!(out, "| Env | dim | Metric | {} |", header.join(" | "));
     let _ = writeln!(out, "|---|---|---|{}", "---|".repeat(methods.len()));
     for system in results {
+        let pooled = system.pooled();
         for metric in [Metric::Mae, Metric::Rmse] {
-            let best = best_mean(&system.evaluations, methods, metric);
+            let best = best_mean(&pooled, methods, metric);
             let cells: Vec<String> = methods
                 .iter()
                 .map(|m| {
-                    let Some(evaluation) = system.evaluations.get(*m) else {
+                    let Some(evaluation) = pooled.get(*m) else {
                         return "—".into();
                     };
                     let summary = metric.of(evaluation);
                     let mut cell = format_summary(summary);
                     if summary.mean == best && !is_diagnostic(m) {
                         cell = format!("**{cell}**");
+                    }
+                    if let Some(spread) = seed_spread(&system.evaluations[*m], metric) {
+                        cell.push(' ');
+                        cell.push_str(&spread);
                     }
                     match paper.value(&system.system, metric, m) {
                         Some([mean, std]) => {
@@ -260,14 +339,10 @@ pub fn markdown(results: &[SystemResults], paper: &PaperTable, methods: &[&str])
     let _ = writeln!(out, "| Env | radius | {} |", header.join(" | "));
     let _ = writeln!(out, "|---|---|{}", "---|".repeat(methods.len()));
     for system in results {
+        let pooled = system.pooled();
         let cells: Vec<String> = methods
             .iter()
-            .map(|m| {
-                system
-                    .evaluations
-                    .get(*m)
-                    .map_or("—".into(), converged_cell)
-            })
+            .map(|m| pooled.get(*m).map_or("—".into(), converged_cell))
             .collect();
         let _ = writeln!(
             out,
@@ -279,7 +354,140 @@ pub fn markdown(results: &[SystemResults], paper: &PaperTable, methods: &[&str])
     }
     certificates_markdown(&mut out, results);
     out_of_box_markdown(&mut out, results, methods);
+    comparisons_markdown(&mut out, results);
     out
+}
+
+/// The spread of a method's per-seed means of `metric`, `(seeds min–max)`; `None` for one seed.
+fn seed_spread(seeds: &[Evaluation], metric: Metric) -> Option<String> {
+    if seeds.len() < 2 {
+        return None;
+    }
+    let means = seeds.iter().map(|e| metric.of(e).mean);
+    let (lo, hi) = means.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), m| {
+        (lo.min(m), hi.max(m))
+    });
+    Some(format!("(seeds {}–{})", significant(lo), significant(hi)))
+}
+
+/// A relative difference as a signed percentage: two significant digits from 0.01% up to 10%,
+/// whole percents above, `+<0.01%` (or `-<0.01%`) for a difference too small to print, `0%` for
+/// none.
+pub fn percent(v: f64) -> String {
+    if !v.is_finite() {
+        return if v.is_nan() {
+            "n/a".into()
+        } else {
+            format!("{}∞", if v > 0.0 { "+" } else { "-" })
+        };
+    }
+    let p = 100.0 * v;
+    if p == 0.0 {
+        "0%".into()
+    } else if p.abs() < 0.01 {
+        // Not rounded to a zero that reads as no difference at all.
+        format!("{}<0.01%", if p > 0.0 { "+" } else { "-" })
+    } else if p.abs() < 1.0 {
+        format!("{p:+.2}%")
+    } else if p.abs() < 10.0 {
+        format!("{p:+.1}%")
+    } else {
+        format!("{p:+.0}%")
+    }
+}
+
+/// `+2.1% [-3.0%, +7.5%] no different`: a comparison's estimate, interval and verdict.
+pub fn comparison_cell(c: &Comparison) -> String {
+    format!(
+        "{} [{}, {}] {}",
+        percent(c.relative),
+        percent(c.low),
+        percent(c.high),
+        c.verdict.word()
+    )
+}
+
+/// `LILAD vs ICL`, a comparison's row title.
+fn comparison_title(c: &Comparison) -> String {
+    format!(
+        "{} vs {}",
+        method_title(&c.method),
+        method_title(&c.baseline)
+    )
+}
+
+/// The paired comparisons, one table per protocol: a row per comparison, a column per system.
+fn comparisons_markdown(out: &mut String, results: &[SystemResults]) {
+    let Some(first) = results.iter().find(|s| !s.comparisons.is_empty()) else {
+        return;
+    };
+    let (seeds, tasks) = (first.comparisons[0].seeds, first.comparisons[0].tasks);
+    let confidence = 100.0 * first.comparisons[0].bootstrap.confidence;
+    let over = if seeds > 1 {
+        format!("{tasks} test tasks and {seeds} training seeds")
+    } else {
+        format!("{tasks} test tasks")
+    };
+    let _ = writeln!(
+        out,
+        "\nPaired comparisons: A's mean MAE over B's, minus one, on the same tasks, contexts and \
+         initial states, with a {confidence:.0}% bootstrap interval that resamples the {over}; \
+         better or worse only where the interval excludes 0:"
+    );
+    if seeds < 3 || tasks < 20 {
+        // A percentile bootstrap over a handful of tasks covers less than its nominal level,
+        // and one seed leaves the training seed's own spread out of the interval.
+        let _ = writeln!(
+            out,
+            "\nWith {over} these intervals are rough: a bootstrap over few tasks covers less \
+             than its nominal level{}. `--seeds 3 --test-tasks 50` decides a comparison.",
+            if seeds == 1 {
+                ", and one training seed leaves out how much the seed alone moves a method"
+            } else {
+                ""
+            }
+        );
+    }
+    type Protocol = fn(&SystemResults) -> &Vec<Comparison>;
+    let protocols: [(&str, Protocol); 2] = [
+        ("in the box", |s| &s.comparisons),
+        ("out of the box", |s| &s.out_of_box.comparisons),
+    ];
+    let names: Vec<String> = results
+        .iter()
+        .map(|s| paper_system_name(&s.system))
+        .collect();
+    for (protocol, of) in protocols {
+        let rows: Vec<String> = {
+            let mut rows: Vec<String> = Vec::new();
+            for system in results {
+                for c in of(system) {
+                    let title = comparison_title(c);
+                    if !rows.contains(&title) {
+                        rows.push(title);
+                    }
+                }
+            }
+            rows
+        };
+        if rows.is_empty() {
+            continue;
+        }
+        let _ = writeln!(out, "\n| {protocol} | {} |", names.join(" | "));
+        let _ = writeln!(out, "|---|{}", "---|".repeat(names.len()));
+        for row in rows {
+            let cells: Vec<String> = results
+                .iter()
+                .map(|system| {
+                    of(system)
+                        .iter()
+                        .find(|c| comparison_title(c) == row)
+                        .map_or("—".into(), comparison_cell)
+                })
+                .collect();
+            let _ = writeln!(out, "| {row} | {} |", cells.join(" | "));
+        }
+    }
 }
 
 /// The smallest finite mean of `metric` among the methods (not the diagnostics) of
@@ -310,8 +518,10 @@ fn certificates_markdown(out: &mut String, results: &[SystemResults]) {
             Some((
                 paper_system_name(&system.system),
                 [
-                    CertificateSummary::of(in_box),
-                    out_of_box.map(CertificateSummary::of).unwrap_or_default(),
+                    CertificateSummary::of_seeds(in_box),
+                    out_of_box
+                        .map(|e| CertificateSummary::of_seeds(e))
+                        .unwrap_or_default(),
                 ],
             ))
         })
@@ -370,11 +580,12 @@ fn out_of_box_markdown(out: &mut String, results: &[SystemResults], methods: &[&
         if ood.evaluations.is_empty() {
             continue;
         }
-        let best = best_mean(&ood.evaluations, methods, Metric::Mae);
+        let pooled = pooled(&ood.evaluations);
+        let best = best_mean(&pooled, methods, Metric::Mae);
         let row = |cell: &dyn Fn(&str, &Evaluation) -> String| {
             let cells: Vec<String> = methods
                 .iter()
-                .map(|m| ood.evaluations.get(*m).map_or("—".into(), |e| cell(m, e)))
+                .map(|m| pooled.get(*m).map_or("—".into(), |e| cell(m, e)))
                 .collect();
             cells.join(" | ")
         };
@@ -388,12 +599,15 @@ fn out_of_box_markdown(out: &mut String, results: &[SystemResults], methods: &[&
             (
                 "MAE",
                 row(&|m, e| {
-                    let cell = format_summary(e.mae);
+                    let mut cell = format_summary(e.mae);
                     if e.mae.mean == best && !is_diagnostic(m) {
-                        format!("**{cell}**")
-                    } else {
-                        cell
+                        cell = format!("**{cell}**");
                     }
+                    if let Some(spread) = seed_spread(&ood.evaluations[m], Metric::Mae) {
+                        cell.push(' ');
+                        cell.push_str(&spread);
+                    }
+                    cell
                 }),
             ),
             ("converged", row(&|_, e| converged_cell(e))),
@@ -417,7 +631,9 @@ fn out_of_box_markdown(out: &mut String, results: &[SystemResults], methods: &[&
     }
 }
 
-/// The CSV table: one row per protocol (`in_box`, `out_of_box`), system, metric and method.
+/// The CSV table: one row per protocol (`in_box`, `out_of_box`), system, metric and method
+/// (the mean and std over every seed's rollouts, the smallest and largest per-seed mean), then
+/// one row per paired comparison (metric `MAE relative`: the method against `baseline`).
 pub fn csv(results: &[SystemResults], paper: &PaperTable, methods: &[&str]) -> Result<String> {
     let mut writer = csv::Writer::from_writer(Vec::new());
     writer.write_record([
@@ -432,16 +648,29 @@ pub fn csv(results: &[SystemResults], paper: &PaperTable, methods: &[&str]) -> R
         "paper_std",
         "converged_share",
         "diverged",
+        "seeds",
+        "seed_mean_min",
+        "seed_mean_max",
+        "baseline",
+        "relative",
+        "low",
+        "high",
+        "verdict",
     ])?;
     for system in results {
         let protocols = [
-            ("in_box", &system.evaluations),
-            ("out_of_box", &system.out_of_box.evaluations),
+            ("in_box", &system.evaluations, &system.comparisons),
+            (
+                "out_of_box",
+                &system.out_of_box.evaluations,
+                &system.out_of_box.comparisons,
+            ),
         ];
-        for (protocol, evaluations) in protocols {
+        for (protocol, evaluations, comparisons) in protocols {
+            let pooled = pooled(evaluations);
             for metric in [Metric::Mae, Metric::Rmse] {
                 for m in methods {
-                    let Some(evaluation) = evaluations.get(*m) else {
+                    let Some(evaluation) = pooled.get(*m) else {
                         continue;
                     };
                     let summary = metric.of(evaluation);
@@ -449,7 +678,12 @@ pub fn csv(results: &[SystemResults], paper: &PaperTable, methods: &[&str]) -> R
                     let paper_value = (protocol == "in_box")
                         .then(|| paper.value(&system.system, metric, m))
                         .flatten();
-                    writer.write_record([
+                    let seed_means: Vec<f64> =
+                        evaluations[*m].iter().map(|e| metric.of(e).mean).collect();
+                    let extreme = |f: fn(f64, f64) -> f64, start: f64| {
+                        seed_means.iter().copied().fold(start, f).to_string()
+                    };
+                    let mut record = vec![
                         protocol.to_string(),
                         system.system.clone(),
                         system.dim.to_string(),
@@ -461,8 +695,34 @@ pub fn csv(results: &[SystemResults], paper: &PaperTable, methods: &[&str]) -> R
                         paper_value.map_or(String::new(), |v| v[1].to_string()),
                         evaluation.converged_share.to_string(),
                         evaluation.diverged.to_string(),
-                    ])?;
+                        seed_means.len().to_string(),
+                        extreme(f64::min, f64::INFINITY),
+                        extreme(f64::max, f64::NEG_INFINITY),
+                    ];
+                    record.extend(std::iter::repeat_n(String::new(), 5));
+                    writer.write_record(&record)?;
                 }
+            }
+            for c in comparisons.iter() {
+                let mut record = vec![
+                    protocol.to_string(),
+                    system.system.clone(),
+                    system.dim.to_string(),
+                    "MAE relative".to_string(),
+                    c.method.clone(),
+                ];
+                record.extend(std::iter::repeat_n(String::new(), 6));
+                record.extend([
+                    c.seeds.to_string(),
+                    String::new(),
+                    String::new(),
+                    c.baseline.clone(),
+                    c.relative.to_string(),
+                    c.low.to_string(),
+                    c.high.to_string(),
+                    c.verdict.word().to_string(),
+                ]);
+                writer.write_record(&record)?;
             }
         }
     }
@@ -524,13 +784,18 @@ mod tests {
     #[test]
     fn the_best_mean_is_bold_and_the_paper_is_beside_ours() {
         let mut evaluations = BTreeMap::new();
-        evaluations.insert("icl".to_string(), evaluation("icl", &[0.1, 0.3]));
-        evaluations.insert("lilad".to_string(), evaluation("lilad", &[0.01, 0.03]));
+        evaluations.insert("icl".to_string(), vec![evaluation("icl", &[0.1, 0.3])]);
+        evaluations.insert(
+            "lilad".to_string(),
+            vec![evaluation("lilad", &[0.01, 0.03])],
+        );
         let results = vec![SystemResults {
             system: "sp".into(),
             dim: 2,
             converged_radius: 0.1,
+            seeds: 1,
             evaluations,
+            comparisons: vec![],
             beyond_paper: vec![],
             truth_converged: (2, 2),
             out_of_box: OutOfBox {
@@ -538,6 +803,7 @@ mod tests {
                 scaled: vec![],
                 truth_converged: (2, 2),
                 evaluations: BTreeMap::new(),
+                comparisons: vec![],
             },
         }];
         let md = markdown(&results, &paper(), &["icl", "lilad"]);
@@ -575,23 +841,25 @@ mod tests {
     #[test]
     fn the_certificates_and_the_out_of_box_table_are_reported() {
         let mut in_box = BTreeMap::new();
-        in_box.insert("icl".to_string(), evaluation("icl", &[0.1, 0.3]));
-        in_box.insert("lilad".to_string(), certified(&[0.01, 0.03], 1, 10));
+        in_box.insert("icl".to_string(), vec![evaluation("icl", &[0.1, 0.3])]);
+        in_box.insert("lilad".to_string(), vec![certified(&[0.01, 0.03], 1, 10)]);
         let mut out = BTreeMap::new();
         let mut icl = evaluation("icl", &[f64::INFINITY, 0.3]);
         icl.rollouts[0].diverged = true;
         icl.diverged = 1;
-        out.insert("icl".to_string(), icl);
-        out.insert("lilad".to_string(), certified(&[0.02, 0.04], 3, 10));
+        out.insert("icl".to_string(), vec![icl]);
+        out.insert("lilad".to_string(), vec![certified(&[0.02, 0.04], 3, 10)]);
         out.insert(
             LILAD_UNCERTIFIED.to_string(),
-            evaluation(LILAD_UNCERTIFIED, &[0.01, 0.02]),
+            vec![evaluation(LILAD_UNCERTIFIED, &[0.01, 0.02])],
         );
         let results = vec![SystemResults {
             system: "sp".into(),
             dim: 2,
             converged_radius: 0.1,
+            seeds: 1,
             evaluations: in_box,
+            comparisons: vec![],
             beyond_paper: vec![],
             truth_converged: (2, 2),
             out_of_box: OutOfBox {
@@ -599,9 +867,10 @@ mod tests {
                 scaled: vec![],
                 truth_converged: (1, 2),
                 evaluations: out,
+                comparisons: vec![],
             },
         }];
-        let summary = CertificateSummary::of(&results[0].evaluations["lilad"]);
+        let summary = CertificateSummary::of(&results[0].evaluations["lilad"][0]);
         assert_eq!(
             summary,
             CertificateSummary {
@@ -629,7 +898,7 @@ mod tests {
         let csv = csv(&results, &paper(), &columns).unwrap();
         // Out of the box: no paper value, ICL's converged share 0 and one diverged rollout.
         assert!(
-            csv.contains("out_of_box,sp,2,MAE,icl,inf,NaN,,,0,1\n"),
+            csv.contains("out_of_box,sp,2,MAE,icl,inf,NaN,,,0,1,1,inf,inf,,,,,\n"),
             "{csv}"
         );
     }

@@ -154,7 +154,8 @@ struct Matmul {
 pub fn run(args: Args) -> Result<()> {
     let spec = load_system(&args.system)?;
     let dim = spec.dim();
-    let mut config = TrainConfig::profile(args.profile, Method::Lilad, &spec.name, dim);
+    // The alternation's steps, which cost the same from the profile's warm start.
+    let mut config = TrainConfig::from_scratch(args.profile, Method::Lilad, &spec.name, dim);
     if let Some(shards) = args.batch_shards {
         config.batch_shards = shards as usize;
     }

@@ -55,6 +55,14 @@ pub struct Args {
     /// Where generated pools are cached (default: results/pools).
     #[arg(long)]
     pools: Option<PathBuf>,
+    /// LILAD with a `[warm_start]` table: the trained model directory (an ICL run's
+    /// `DIR/model`, of the same pool and sizes) whose G it starts from.
+    #[arg(long, value_name = "DIR")]
+    dynamics_from: Option<PathBuf>,
+    /// LILAD as the paper's Algorithm 1, `G` and `V` from their seeded initialisation (the
+    /// profile's LILAD starts from a trained ICL `G`).
+    #[arg(long, conflicts_with_all = ["config", "dynamics_from"])]
+    from_scratch: bool,
     #[command(flatten)]
     report: ReportArgs,
 }
@@ -102,7 +110,7 @@ pub fn run(args: Args) -> Result<()> {
     };
     let config = match &args.config {
         Some(path) => TrainConfig::from_toml_file(path)?,
-        None => TrainConfig::profile(args.profile, method, &spec.name, spec.dim()),
+        None => profile_config(&args, method, &spec.name, spec.dim()),
     };
     check_method(&config, method)?;
     if args.print_config {
@@ -121,6 +129,69 @@ pub fn run(args: Args) -> Result<()> {
         &progress,
     )?;
     train_and_report(&args, &config, &pool, (beta, beta_source), &progress)
+}
+
+/// A warm-started LILAD without `--dynamics-from`: the profile's ICL of the same seed trained
+/// on the same pool into its own run directory (or found finished there), whose model
+/// directory is returned.
+fn train_icl_to_start_from(
+    args: &Args,
+    config: &TrainConfig,
+    pool: &TaskPool,
+    progress: &Reporter,
+) -> Result<PathBuf> {
+    let mut icl = TrainConfig::profile(args.profile, Method::Icl, pool.system(), pool.dim());
+    if args.pool.is_some() {
+        icl = fit_to_pool(icl, pool)?;
+    }
+    icl.seed = config.seed;
+    anyhow::ensure!(
+        icl.model == config.model && icl.validation_tasks == config.validation_tasks,
+        "this LILAD configuration starts from a trained G ([warm_start]) whose sizes or \
+         validation split differ from the {} profile's ICL; train that ICL yourself and pass \
+         its model directory with --dynamics-from DIR",
+        args.profile.name()
+    );
+    let system = pool.system().to_string();
+    // Beside LILAD's by default; with --out, inside it (the two runs need directories of their
+    // own).
+    let dir = match &args.out {
+        Some(out) => out.join("icl"),
+        None => run_dir(args, &system, "icl"),
+    };
+    progress.line(format!(
+        "{system}-lilad starts from the G of an ICL model: training it first in {}",
+        dir.display()
+    ));
+    train_run(
+        format!("{system}-icl"),
+        &icl,
+        pool,
+        Start {
+            beta: 0.99,
+            beta_source: Some("unused by ICL".into()),
+            initial_dynamics: None,
+        },
+        args.backend,
+        &dir,
+        true,
+        progress,
+    )
+    .map_err(|err| {
+        training_error(err, &system, &icl, &dir).context(
+            "the ICL model a warm-started LILAD starts from (or pass one with --dynamics-from)",
+        )
+    })?;
+    Ok(dir.join(lilad_trainer::MODEL_DIR))
+}
+
+/// The profile's configuration of `method`, LILAD from scratch with `--from-scratch`.
+fn profile_config(args: &Args, method: Method, system: &str, dim: usize) -> TrainConfig {
+    if args.from_scratch {
+        TrainConfig::from_scratch(args.profile, method, system, dim)
+    } else {
+        TrainConfig::profile(args.profile, method, system, dim)
+    }
 }
 
 /// `--method` and the configuration's method agree.
@@ -154,6 +225,10 @@ fn train_and_report(
     progress: &Reporter,
 ) -> Result<()> {
     let system = pool.system().to_string();
+    let initial_dynamics = match (&config.warm_start, &args.dynamics_from) {
+        (Some(_), None) => Some(train_icl_to_start_from(args, config, pool, progress)?),
+        (_, given) => given.clone(),
+    };
     let out = run_dir(args, &system, config.method.name());
     let start = Instant::now();
     // The user's own run directory: whatever it holds is theirs, so an unreadable model or
@@ -162,7 +237,11 @@ fn train_and_report(
         format!("{system}-{}", config.method.name()),
         config,
         pool,
-        beta,
+        Start {
+            beta: beta.0,
+            beta_source: beta.1,
+            initial_dynamics,
+        },
         args.backend,
         &out,
         args.resume,
@@ -200,7 +279,7 @@ fn run_on_pool(args: &Args, path: &Path) -> Result<()> {
     let config = match &args.config {
         Some(file) => TrainConfig::from_toml_file(file)?,
         None => fit_to_pool(
-            TrainConfig::profile(args.profile, method, pool.system(), pool.dim()),
+            profile_config(args, method, pool.system(), pool.dim()),
             &pool,
         )?,
     };
@@ -377,12 +456,14 @@ fn spec_label(spec: &SystemSpec, method: Method) -> String {
 /// With `resume`, `dir` is treated as a cache entry: one whose `config.toml` is not this
 /// configuration, or whose model or checkpoint cannot be read (a torn or corrupted
 /// directory), is named on stderr with the reason, removed and trained again from scratch.
+#[allow(clippy::too_many_arguments)]
 pub fn train_in_context(
     spec: &SystemSpec,
     config: &TrainConfig,
     pool: &TaskPool,
     backend: BackendKind,
     dir: &Path,
+    initial_dynamics: Option<&Path>,
     resume: bool,
     progress: &Reporter,
 ) -> Result<RunOutcome> {
@@ -392,7 +473,11 @@ pub fn train_in_context(
             label.clone(),
             config,
             pool,
-            (spec.beta, None),
+            Start {
+                beta: spec.beta,
+                beta_source: None,
+                initial_dynamics: initial_dynamics.map(Path::to_path_buf),
+            },
             backend,
             dir,
             resume,
@@ -468,13 +553,21 @@ fn training_error(
     ))
 }
 
+/// What a run starts from beside its configuration and pool: the decrease rate (and where it
+/// came from, when not the system's), and a warm start's trained model.
+struct Start {
+    beta: f64,
+    beta_source: Option<String>,
+    initial_dynamics: Option<PathBuf>,
+}
+
 /// One call of [`lilad_trainer::run`], reporting its events to `progress`.
 #[allow(clippy::too_many_arguments)]
 fn train_run(
     label: String,
     config: &TrainConfig,
     pool: &TaskPool,
-    (beta, beta_source): (f64, Option<String>),
+    start: Start,
     backend: BackendKind,
     dir: &Path,
     resume: bool,
@@ -483,11 +576,13 @@ fn train_run(
     let device = backend.autodiff_device();
     let mut bar = progress.training(&label, config.max_steps());
     let mut last_validation = String::new();
+    let beta = start.beta;
     let options = RunOptions {
         dir: dir.to_owned(),
         resume,
         stop_after: None,
-        beta_source,
+        beta_source: start.beta_source,
+        initial_dynamics: start.initial_dynamics,
     };
     let outcome = lilad_trainer::run(
         config,

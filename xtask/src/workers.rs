@@ -12,8 +12,7 @@
 //! not depend on the threads it gets: the shards of a step are summed in their order, and
 //! every parallel kernel splits its work the same way on any number of threads.
 
-use std::sync::Mutex;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Condvar, Mutex};
 
 use anyhow::{Context, Result};
 
@@ -36,16 +35,32 @@ impl Workers {
         }
     }
 
-    /// Runs `job(i)` for every `i` in `0..count`, started in that order, and returns the
-    /// results in that order. After a job fails no other starts; the first error (in job
-    /// order) is returned once the jobs under way have ended.
-    pub fn run<T: Send>(
+    /// Runs `job(i)` for every `i` in `0..after.len()`, started in that order except that job
+    /// `i` starts only once job `after[i]` (when there is one) has ended: a free worker takes
+    /// the first job in order whose prerequisite is done, and waits while there is none.
+    /// Returns the results in job order. After a job fails no other starts; the first error
+    /// (in job order) is returned once the jobs under way have ended.
+    ///
+    /// # Panics
+    ///
+    /// If a prerequisite does not come before its job (`after[i] >= i`).
+    pub fn run_after<T: Send>(
         &self,
-        count: usize,
+        after: &[Option<usize>],
         job: impl Fn(usize) -> Result<T> + Sync,
     ) -> Result<Vec<T>> {
-        let next = AtomicUsize::new(0);
-        let failed = AtomicBool::new(false);
+        let count = after.len();
+        for (i, &a) in after.iter().enumerate() {
+            assert!(
+                a.is_none_or(|a| a < i),
+                "job {i} waits for job {a:?}, which does not come before it"
+            );
+        }
+        let board = Mutex::new(Board {
+            state: vec![JobState::Waiting; count],
+            failed: false,
+        });
+        let changed = Condvar::new();
         let results: Vec<Mutex<Option<Result<T>>>> = (0..count).map(|_| Mutex::new(None)).collect();
         let pools = (0..self.workers.min(count))
             .map(|w| {
@@ -59,19 +74,17 @@ impl Workers {
         // A panic in a job ends the scope with that panic, as it would without workers.
         std::thread::scope(|scope| {
             for pool in &pools {
-                let (next, failed, results, job) = (&next, &failed, &results, &job);
+                let (board, changed, results, job) = (&board, &changed, &results, &job);
                 scope.spawn(move || {
                     pool.install(|| {
-                        while !failed.load(Ordering::SeqCst) {
-                            let i = next.fetch_add(1, Ordering::SeqCst);
-                            if i >= count {
-                                break;
-                            }
+                        while let Some(i) = board_next(board, changed, after) {
                             let outcome = job(i);
-                            if outcome.is_err() {
-                                failed.store(true, Ordering::SeqCst);
-                            }
+                            let failed = outcome.is_err();
                             *results[i].lock().expect("no job panicked holding it") = Some(outcome);
+                            let mut b = board.lock().expect("no job panicked holding it");
+                            b.state[i] = JobState::Done;
+                            b.failed |= failed;
+                            changed.notify_all();
                         }
                     })
                 });
@@ -96,9 +109,46 @@ impl Workers {
     }
 }
 
+/// Where each job of [`Workers::run_after`] stands.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum JobState {
+    Waiting,
+    Running,
+    Done,
+}
+
+/// The jobs' states, and whether one failed.
+struct Board {
+    state: Vec<JobState>,
+    failed: bool,
+}
+
+/// The next job a free worker takes (marked running): the first waiting one whose prerequisite
+/// is done, waiting for one while others run; `None` when none is left or a job failed.
+fn board_next(board: &Mutex<Board>, changed: &Condvar, after: &[Option<usize>]) -> Option<usize> {
+    let mut b = board.lock().expect("no job panicked holding it");
+    loop {
+        if b.failed {
+            return None;
+        }
+        let ready = (0..b.state.len()).find(|&i| {
+            b.state[i] == JobState::Waiting && after[i].is_none_or(|a| b.state[a] == JobState::Done)
+        });
+        if let Some(i) = ready {
+            b.state[i] = JobState::Running;
+            return Some(i);
+        }
+        if !b.state.contains(&JobState::Waiting) {
+            return None;
+        }
+        b = changed.wait(b).expect("no job panicked holding it");
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::sync::atomic::{AtomicUsize, Ordering};
 
     #[test]
     fn workers_split_the_cores_and_never_outnumber_the_jobs() {
@@ -123,7 +173,7 @@ mod tests {
     fn every_job_runs_once_on_a_pool_of_the_workers_threads_and_results_keep_their_order() {
         let workers = Workers::new(2, 7, 4);
         let results = workers
-            .run(7, |i| Ok((i * i, rayon::current_num_threads())))
+            .run_after(&[None; 7], |i| Ok((i * i, rayon::current_num_threads())))
             .unwrap();
         let squares: Vec<usize> = results.iter().map(|r| r.0).collect();
         assert_eq!(squares, vec![0, 1, 4, 9, 16, 25, 36]);
@@ -135,7 +185,7 @@ mod tests {
         let started = AtomicUsize::new(0);
         // One worker: the jobs run in order, so none after the failure starts.
         let err = Workers::new(1, 10, 2)
-            .run(10, |i| {
+            .run_after(&[None; 10], |i| {
                 started.fetch_add(1, Ordering::SeqCst);
                 if i == 3 {
                     anyhow::bail!("job {i} failed")
@@ -145,5 +195,42 @@ mod tests {
             .unwrap_err();
         assert_eq!(err.to_string(), "job 3 failed");
         assert_eq!(started.load(Ordering::SeqCst), 4);
+    }
+
+    #[test]
+    fn a_job_starts_only_after_its_prerequisite_has_ended() {
+        // Jobs 2 and 3 wait for 0 and 1; job 1 does not end before job 4 has started, so a
+        // worker that finds 3 not ready must take 4 rather than wait (else job 1 gives up after
+        // its timeout and the test fails).
+        let after = [None, None, Some(0), Some(1), None];
+        let log = Mutex::new(Vec::new());
+        let four_started = (Mutex::new(false), Condvar::new());
+        let results = Workers::new(2, after.len(), 2)
+            .run_after(&after, |i| {
+                log.lock().unwrap().push(("start", i));
+                if i == 4 {
+                    *four_started.0.lock().unwrap() = true;
+                    four_started.1.notify_all();
+                }
+                if i == 1 {
+                    let started = four_started.0.lock().unwrap();
+                    let (started, _) = four_started
+                        .1
+                        .wait_timeout_while(started, std::time::Duration::from_secs(30), |s| !*s)
+                        .unwrap();
+                    anyhow::ensure!(*started, "job 4 did not start while job 1 ran");
+                }
+                log.lock().unwrap().push(("end", i));
+                Ok(i)
+            })
+            .unwrap();
+        assert_eq!(results, vec![0, 1, 2, 3, 4]);
+        let log = log.into_inner().unwrap();
+        let at = |event: (&str, usize)| log.iter().position(|&e| e == event).unwrap();
+        for (i, a) in after.iter().enumerate() {
+            if let Some(a) = *a {
+                assert!(at(("end", a)) < at(("start", i)), "{log:?}");
+            }
+        }
     }
 }

@@ -231,7 +231,16 @@ fn a_trained_model_predicts_from_a_users_pairs_and_rejects_a_wrong_dimension() {
     let model = run.join("model");
     assert!(model.join("trained.json").is_file());
     let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
-    assert_eq!(metrics.lines().count(), 20);
+    // 12 steps (5 of V on the ICL G, 7 of the alternation), then at most 10 of the V fit.
+    let steps = metrics.lines().count();
+    assert!((12..=22).contains(&steps), "{steps} steps");
+    // The ICL model it started from, trained first inside --out.
+    assert!(run.join("icl").join("model").join("trained.json").is_file());
+    assert!(
+        stderr(&out).contains("starts from the G of an ICL model"),
+        "{}",
+        stderr(&out)
+    );
 
     // A context from the true pendulum: x then f(x), via `simulate`.
     let sim = xtask(&[
@@ -356,6 +365,7 @@ fn a_rerun_reuses_the_cached_models_gives_the_same_table_and_keeps_training_time
         "icl,maml,stable-linear",
         "--out",
         dir.path().to_str().unwrap(),
+        "--skip-stress",
     ];
     let root = dir.path().join("smoke");
     let manifest = || -> serde_json::Value {
@@ -410,6 +420,7 @@ fn the_table_is_the_same_whatever_number_of_models_train_at_once() {
             "--out",
             out_dir.to_str().unwrap(),
             "--quiet",
+            "--skip-stress",
         ]);
         assert!(out.status.success(), "--jobs {jobs}: {}", stderr(&out));
         let root = out_dir.join("smoke");
@@ -615,6 +626,7 @@ fn reproducing_into_a_log_file_prints_a_line_per_stage() {
         "train icl",
         "train lilad",
         "evaluate lilad",
+        "stress lilad",
         "figures",
     ] {
         assert!(
@@ -626,13 +638,17 @@ fn reproducing_into_a_log_file_prints_a_line_per_stage() {
             "no {stage} end in\n{text}"
         );
     }
-    // LILAD's 20 steps, and up to 10 of the V fit, which ends the run when it meets its
+    // LILAD's 12 steps (5 of V on ICL's G, 7 of the alternation), and up to 10 of the V fit, which ends the run when it meets its
     // target: either way the last line says the run is done.
     assert!(
-        (20..=30).any(|n| has(&format!("] sp-lilad step {n}/{n} "))),
+        (12..=22).any(|n| has(&format!("] sp-lilad step {n}/{n} "))),
         "no end of sp-lilad in\n{text}"
     );
-    for needle in ["] table 1: 2/2 methods evaluated", "] figure 1: "] {
+    for needle in [
+        "] table 1: 2/2 methods evaluated",
+        "] figure 1: ",
+        "] figure 3: ",
+    ] {
         assert!(has(needle), "no `{needle}` in\n{text}");
     }
 
@@ -661,6 +677,7 @@ fn a_corrupted_cached_model_is_named_and_trained_again() {
         "--out",
         dir.path().to_str().unwrap(),
         "--quiet",
+        "--skip-stress",
     ];
     let (ok, _, text) = xtask_logged(&args, &log);
     assert!(ok, "{text}");
@@ -700,4 +717,179 @@ fn a_corrupted_cached_model_is_named_and_trained_again() {
     // Trained again, the entries load on the next run.
     let (ok, _, text) = xtask_logged(&args, &log);
     assert!(ok && !text.contains("warning"), "{text}");
+}
+
+/// The tables of a smoke run of `sp` in `dir` with `extra` arguments: `table1.md`, `table1.json`
+/// and the manifest.
+fn smoke_sp(dir: &Path, extra: &[&str]) -> (String, serde_json::Value, serde_json::Value) {
+    let mut args = vec![
+        "reproduce-table1",
+        "--profile",
+        "smoke",
+        "--systems",
+        "sp",
+        "--methods",
+        "icl,lilad,stable-linear",
+        "--out",
+        dir.to_str().unwrap(),
+        "--quiet",
+        "--skip-stress",
+    ];
+    args.extend_from_slice(extra);
+    let out = xtask(&args);
+    assert!(out.status.success(), "{extra:?}: {}", stderr(&out));
+    let root = dir.join("smoke");
+    let read = |name: &str| std::fs::read_to_string(root.join(name)).unwrap();
+    (
+        read("table1.md"),
+        serde_json::from_str(&read("table1.json")).unwrap(),
+        serde_json::from_str(&read("manifest.json")).unwrap(),
+    )
+}
+
+#[test]
+fn one_seed_is_the_default_table_and_more_seeds_reuse_the_first_seeds_models() {
+    let dir = tempfile::tempdir().unwrap();
+    let (table, json, _) = smoke_sp(dir.path(), &[]);
+    let other = tempfile::tempdir().unwrap();
+    let (one_seed, one_seed_json, _) = smoke_sp(other.path(), &["--seeds", "1"]);
+    assert_eq!(one_seed, table, "--seeds 1 is the default table");
+    assert_eq!(one_seed_json, json);
+    assert!(
+        !table.contains("(seeds "),
+        "one seed has no spread: {table}"
+    );
+    assert!(table.contains("| LILAD vs ICL |"), "{table}");
+
+    // Three seeds in the first run's directory: seed 1's models come from its cache.
+    let (three, json3, manifest) = smoke_sp(dir.path(), &["--seeds", "3"]);
+    for model in manifest["models"].as_array().unwrap() {
+        let first = model["seed"] == 1;
+        assert_eq!(model["reused"], first, "{model}");
+    }
+    let methods: Vec<(String, u64)> = manifest["models"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| {
+            (
+                m["method"].as_str().unwrap().to_string(),
+                m["seed"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        methods,
+        [1, 2, 3]
+            .into_iter()
+            .flat_map(|s| [("icl".to_string(), s), ("lilad".to_string(), s)])
+            .collect::<Vec<_>>()
+    );
+    let system = &json3["systems"][0];
+    for method in ["icl", "lilad", "lilad-uncertified", "stable-linear"] {
+        let seeds = system["evaluations"][method].as_array().unwrap();
+        assert_eq!(seeds.len(), 3, "{method}");
+        assert_eq!(
+            seeds[0], json["systems"][0]["evaluations"][method][0],
+            "{method}: seed 1's rollouts are those of the one-seed run"
+        );
+    }
+    assert_ne!(
+        system["evaluations"]["icl"][1], system["evaluations"]["icl"][0],
+        "another seed trains another model"
+    );
+    // The tables show the spread between seeds, and the comparisons resample them.
+    assert!(three.contains("(seeds "), "{three}");
+    assert!(
+        three.contains("5 test tasks and 3 training seeds"),
+        "{three}"
+    );
+    let comparison = &system["comparisons"][0];
+    assert_eq!(comparison["seeds"], 3);
+    assert_eq!(comparison["tasks"], 5);
+}
+
+#[test]
+fn more_test_tasks_widen_the_protocol_and_reuse_the_models() {
+    let dir = tempfile::tempdir().unwrap();
+    smoke_sp(dir.path(), &[]);
+    let (table, json, manifest) = smoke_sp(dir.path(), &["--test-tasks", "7"]);
+    for model in manifest["models"].as_array().unwrap() {
+        assert_eq!(model["reused"], true, "{model}");
+    }
+    let rollouts = json["systems"][0]["evaluations"]["icl"][0]["rollouts"]
+        .as_array()
+        .unwrap()
+        .len();
+    assert_eq!(rollouts, 7 * 4);
+    assert!(
+        table.contains("| SP | 0.1 | 28/28 |") || table.contains("/28 |"),
+        "{table}"
+    );
+    assert!(table.contains("resamples the 7 test tasks"), "{table}");
+}
+
+#[test]
+fn bad_seed_and_task_counts_name_their_flag() {
+    for (flag, value) in [("--seeds", "0"), ("--test-tasks", "0"), ("--seeds", "two")] {
+        let out = xtask(&["reproduce-table1", "--profile", "smoke", flag, value]);
+        assert!(!out.status.success(), "{flag} {value}");
+        let message = stderr(&out);
+        assert!(message.contains(flag), "{flag} {value}: {message}");
+    }
+    let out = xtask(&["stress", "--profile", "smoke", "--skip-stress"]);
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("--skip-stress"), "{}", stderr(&out));
+}
+
+#[test]
+fn stress_writes_its_tables_and_figure_3() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = xtask(&[
+        "stress",
+        "--profile",
+        "smoke",
+        "--systems",
+        "sp",
+        "--methods",
+        "icl,lilad",
+        "--out",
+        dir.path().to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let root = dir.path().join("smoke");
+    let md = std::fs::read_to_string(root.join("stress.md")).unwrap();
+    assert_eq!(
+        String::from_utf8_lossy(&out.stdout),
+        md,
+        "the sweep on stdout is stress.md"
+    );
+    assert!(
+        md.contains("## SP: 3200 steps, a base context of 16 pairs, 1 seed"),
+        "{md}"
+    );
+    for row in [
+        "| scale | x5 |",
+        "| context pairs | 4 |",
+        "| context pairs | 16 |",
+        "| context noise | 10% |",
+    ] {
+        assert!(md.contains(row), "no {row} in {md}");
+    }
+    assert!(md.contains("every certificate held"), "{md}");
+    // No table run: no table, and the sweep's own manifest.
+    assert!(!root.join("table1.md").exists());
+    assert!(root.join("stress-manifest.json").is_file());
+    let csv = std::fs::read_to_string(root.join("stress.csv")).unwrap();
+    // Header, then 3 methods (ICL, LILAD, its G) x (4 scales + 3 lengths, the smoke model's
+    // 16 pairs among them, + 4 noise levels).
+    assert_eq!(csv.lines().count(), 1 + 3 * 11, "{csv}");
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("stress.json")).unwrap()).unwrap();
+    let cells = json["systems"][0]["cells"].as_array().unwrap();
+    assert_eq!(cells.len(), 11);
+    assert_eq!(cells[0]["methods"]["lilad"]["rollouts"], 20);
+    let png = image::open(root.join("figures").join("figure3.png")).unwrap();
+    assert!(png.width() > 1000 && png.height() > 300);
 }

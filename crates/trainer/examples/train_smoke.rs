@@ -5,7 +5,8 @@
 //! cargo run -p lilad-trainer --example train_smoke [-- [icl|lilad] [OUT_DIR]]
 //! ```
 //!
-//! LILAD by default. `OUT_DIR` keeps the run (a temporary directory otherwise); its `model/`
+//! LILAD by default; it starts from the `G` of an ICL model (the profile's warm start), so
+//! that ICL trains first, into `OUT_DIR/icl`. `OUT_DIR` keeps the run (a temporary directory otherwise); its `model/`
 //! directory is what `cargo run -p lilad-certify --example certify_rollout -- OUT_DIR/model`
 //! certifies. The numbers say only that the pipeline runs: the smoke profile is far too short
 //! to train a useful model.
@@ -56,13 +57,43 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         pool.pairs_per_task()
     );
 
+    let device = BackendKind::default().autodiff_device();
+    // LILAD's G starts from a trained ICL model's: train that first.
+    let initial_dynamics = match config.warm_start {
+        Some(_) => {
+            let icl = TrainConfig::profile(Profile::Smoke, Method::Icl, &spec.name, spec.dim());
+            let icl_dir = dir.join("icl");
+            let options = RunOptions {
+                dir: icl_dir.clone(),
+                resume: false,
+                stop_after: None,
+                beta_source: None,
+                initial_dynamics: None,
+            };
+            run(
+                &icl,
+                &pool,
+                spec.beta,
+                device.clone(),
+                &options,
+                &mut |_| {},
+            )?;
+            println!(
+                "ICL's G to start from: {} steps into {}",
+                icl.steps,
+                icl_dir.display()
+            );
+            Some(icl_dir.join(MODEL_DIR))
+        }
+        None => None,
+    };
     let options = RunOptions {
         dir: dir.clone(),
         resume: false,
         stop_after: None,
         beta_source: None,
+        initial_dynamics,
     };
-    let device = BackendKind::default().autodiff_device();
     let outcome = run(&config, &pool, spec.beta, device, &options, &mut |event| {
         if let Event::Step(record) = event {
             let step = &record.step;

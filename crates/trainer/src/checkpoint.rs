@@ -152,6 +152,8 @@ impl Trainer<'_> {
             });
         }
         let device = self.device.clone();
+        // The checkpoint holds G, a warm start's included.
+        self.needs_dynamics = false;
         self.dynamics = InContextTransformer::load(checkpoint.join(DYNAMICS_DIR), &device)?;
         let path = checkpoint.join(OPTIM_DYNAMICS);
         let record = OptimizerRecord::load(&path).map_err(record_error(&path))?;

@@ -175,6 +175,18 @@ impl LyapunovFit {
     }
 }
 
+/// LILAD started from a trained `G` instead of the seeded initialisation (a deviation from the
+/// paper, which trains both from scratch): the run's first `lyapunov_steps` steps train `V`
+/// alone on that `G`, frozen, and the alternation's `G` phases then go on from it with `G`'s
+/// schedule over the remaining steps. The `G` comes from outside the configuration (the ICL
+/// model of the same pool, sizes and seed; [`RunOptions::initial_dynamics`](crate::RunOptions)).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WarmStart {
+    /// Steps of `V` alone before the alternation, counted in `steps`.
+    pub lyapunov_steps: u64,
+}
+
 /// Learning-rate schedule of one optimiser: linear warm-up, then cosine decay.
 ///
 /// `lr(k) = peak * (k + 1) / warmup` for `k < warmup`, then
@@ -237,6 +249,10 @@ pub struct TrainConfig {
     /// `V` alone after the alternation (LILAD; a file without the table has none).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lyapunov_fit: Option<LyapunovFit>,
+    /// `G` from a trained model, `V` first trained alone on it (LILAD; a file without the
+    /// table trains both from their seeded initialisation, as the paper does).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub warm_start: Option<WarmStart>,
     /// Tasks in the training pool (the last `validation_tasks` of them are held out).
     pub pool_tasks: usize,
     /// Pairs per pool task.
@@ -257,7 +273,44 @@ pub struct TrainConfig {
 impl TrainConfig {
     /// The configuration of `profile` for system `system` (one of the builtin names; other
     /// systems get the defaults of the profile).
+    ///
+    /// LILAD starts from the ICL model of the same profile, pool and seed
+    /// ([`with_warm_start`](Self::with_warm_start)); [`from_scratch`](Self::from_scratch) is
+    /// the paper's Algorithm 1 alone.
     pub fn profile(profile: Profile, method: Method, system: &str, state_dim: usize) -> Self {
+        let config = Self::from_scratch(profile, method, system, state_dim);
+        match method {
+            Method::Lilad => config.with_warm_start(profile, system),
+            Method::Icl => config,
+        }
+    }
+
+    /// LILAD of [`from_scratch`](Self::from_scratch) started from a trained ICL `G`
+    /// ([`WarmStart`]): `V` alone for a quarter of ICL's steps, then an alternation of
+    /// three eighths of them (two thirds of its steps `G`'s) at a tenth of `G`'s learning
+    /// rate, then the `V` fit. At the quick profile: 1000 steps of `V`, 1500 of the
+    /// alternation (1000 of `G`), at most 1000 of the fit.
+    pub fn with_warm_start(mut self, profile: Profile, system: &str) -> Self {
+        let icl = Self::from_scratch(profile, Method::Icl, system, 1).steps;
+        let (warm, alternation) = (icl / 4, icl * 3 / 8);
+        self.warm_start = Some(WarmStart {
+            lyapunov_steps: warm,
+        });
+        self.steps = warm + alternation;
+        if profile != Profile::Paper {
+            // A fine-tune of a trained G: a short warm-up, then cosine decay to a tenth.
+            self.dynamics = Schedule {
+                learning_rate: self.dynamics.learning_rate / 10.0,
+                warmup_steps: self.dynamics.warmup_steps / 2,
+                final_fraction: 0.1,
+            };
+        }
+        self
+    }
+
+    /// The configuration of `profile` with LILAD's `G` and `V` both trained from their seeded
+    /// initialisation, as the paper's Algorithm 1 does.
+    pub fn from_scratch(profile: Profile, method: Method, system: &str, state_dim: usize) -> Self {
         let paper_steps = match system {
             "sp" => 300_000,
             "dp" => 500_000,
@@ -332,6 +385,7 @@ impl TrainConfig {
                 validate_every: 100,
                 stop_at_violation: Some(0.03),
             }),
+            warm_start: None,
             pool_tasks: 100,
             pairs_per_task: 2000,
             validation_tasks: 10,
@@ -531,6 +585,23 @@ impl TrainConfig {
                 );
             }
         }
+        if let Some(warm) = &self.warm_start {
+            if self.method != Method::Lilad {
+                return bad(
+                    "warm_start",
+                    "only LILAD starts from a trained G; remove the table for ICL".into(),
+                );
+            }
+            if warm.lyapunov_steps >= self.steps {
+                return bad(
+                    "warm_start.lyapunov_steps",
+                    format!(
+                        "must be below steps ({}), which count it: the alternation needs a step",
+                        self.steps
+                    ),
+                );
+            }
+        }
         if !(self.grad_clip.is_finite() && self.grad_clip >= 0.0) {
             return bad(
                 "grad_clip",
@@ -611,11 +682,28 @@ impl TrainConfig {
     /// `G`, then `lyapunov_switch_every` (default `switch_every`) steps of `V`. Always false for
     /// ICL.
     /// Steps past `steps` belong to the [`LyapunovFit`] and train `V`.
+    /// With a [`WarmStart`], its first `lyapunov_steps` steps train `V` and the cycles count
+    /// from the step after them.
     pub fn is_lyapunov_step(&self, step: u64) -> bool {
         let lyapunov_steps = self.lyapunov_switch_every.unwrap_or(self.switch_every);
+        let warm = self.warm_start_steps();
         self.method == Method::Lilad
-            && (step >= self.steps
-                || step % (self.switch_every + lyapunov_steps) >= self.switch_every)
+            && (step < warm
+                || step >= self.steps
+                || (step - warm) % (self.switch_every + lyapunov_steps) >= self.switch_every)
+    }
+
+    /// Steps of `V` alone at the start ([`WarmStart::lyapunov_steps`], 0 without one).
+    pub fn warm_start_steps(&self) -> u64 {
+        self.warm_start.as_ref().map_or(0, |w| w.lyapunov_steps)
+    }
+
+    /// `G`'s learning rate at step `k`: its schedule over the alternation (the steps after a
+    /// warm start's `V` steps), held at its last value once the alternation is over.
+    pub fn dynamics_learning_rate(&self, k: u64) -> f64 {
+        let warm = self.warm_start_steps();
+        let span = self.steps - warm;
+        self.dynamics.at(k.clamp(warm, self.steps - 1) - warm, span)
     }
 
     /// The most steps a run takes: the alternation's `steps` and the [`LyapunovFit`]'s.
@@ -664,8 +752,62 @@ mod tests {
     use super::*;
 
     #[test]
+    fn the_profiles_start_lilad_from_icl_and_from_scratch_is_algorithm_1() {
+        for profile in [Profile::Smoke, Profile::Quick, Profile::Paper] {
+            let icl = TrainConfig::profile(profile, Method::Icl, "sp", 2);
+            let lilad = TrainConfig::profile(profile, Method::Lilad, "sp", 2);
+            let warm = lilad
+                .warm_start
+                .as_ref()
+                .expect("the profile's LILAD starts warm");
+            // A quarter of ICL's steps of V, then three eighths of alternation.
+            assert_eq!(warm.lyapunov_steps, icl.steps / 4, "{profile:?}");
+            assert_eq!(
+                lilad.steps,
+                icl.steps / 4 + icl.steps * 3 / 8,
+                "{profile:?}"
+            );
+            assert_eq!(
+                lilad.model, icl.model,
+                "{profile:?}: the G it starts from fits"
+            );
+            let scratch = TrainConfig::from_scratch(profile, Method::Lilad, "sp", 2);
+            assert!(scratch.warm_start.is_none());
+            assert_eq!(
+                icl,
+                TrainConfig::from_scratch(profile, Method::Icl, "sp", 2)
+            );
+            lilad.validate().unwrap();
+        }
+        let quick = TrainConfig::profile(Profile::Quick, Method::Lilad, "sp", 2);
+        assert_eq!(
+            (
+                quick.steps,
+                quick.dynamics.learning_rate,
+                quick.dynamics.warmup_steps
+            ),
+            (2500, 1e-4, 50)
+        );
+        // G's schedule starts after the V steps and spans the alternation.
+        assert_eq!(quick.dynamics_learning_rate(0), quick.dynamics.at(0, 1500));
+        assert_eq!(
+            quick.dynamics_learning_rate(1000),
+            quick.dynamics.at(0, 1500)
+        );
+        assert_eq!(quick.dynamics_learning_rate(1049), 1e-4);
+        assert_eq!(
+            quick.dynamics_learning_rate(2499),
+            quick.dynamics.at(1499, 1500)
+        );
+        assert_eq!(
+            quick.dynamics_learning_rate(3000),
+            quick.dynamics.at(1499, 1500)
+        );
+    }
+
+    #[test]
     fn phases_alternate_g_first_with_their_own_lengths() {
-        let mut config = TrainConfig::profile(Profile::Smoke, Method::Lilad, "sp", 2);
+        let mut config = TrainConfig::from_scratch(Profile::Smoke, Method::Lilad, "sp", 2);
         config.switch_every = 3;
         config.lyapunov_switch_every = None;
         let phases = |config: &TrainConfig| -> String {
@@ -676,6 +818,11 @@ mod tests {
         assert_eq!(phases(&config), "GGGVVVGGGVVV");
         config.lyapunov_switch_every = Some(1);
         assert_eq!(phases(&config), "GGGVGGGVGGGV");
+        // A warm start's V steps first, the cycles counted from their end.
+        config.lyapunov_switch_every = None;
+        config.warm_start = Some(WarmStart { lyapunov_steps: 2 });
+        assert_eq!(phases(&config), "VVGGGVVVGGGV");
+        config.warm_start = None;
         config.method = Method::Icl;
         assert_eq!(phases(&config), "GGGGGGGGGGGG");
         config.method = Method::Lilad;

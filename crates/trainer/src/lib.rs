@@ -19,7 +19,9 @@
 //! use lilad_trainer::{Method, Profile, TrainConfig, Trainer};
 //!
 //! let spec = SystemSpec::builtin("sp").unwrap();
-//! let mut config = TrainConfig::profile(Profile::Smoke, Method::Lilad, "sp", spec.dim());
+//! // Algorithm 1 from scratch: the profiles' LILAD starts from a trained ICL `G` instead
+//! // (`TrainConfig::profile`, [`Trainer::start_from`]).
+//! let mut config = TrainConfig::from_scratch(Profile::Smoke, Method::Lilad, "sp", spec.dim());
 //! config.validate().unwrap();
 //! config.model.context = 8;
 //! let pool_config = PoolConfig { tasks: 4, pairs_per_task: 16, rollout_steps: 8, seed: 1 };
@@ -45,7 +47,7 @@ mod trainer;
 pub use checkpoint::{CHECKPOINTS_DIR, replace_dir, write_atomic};
 pub use config::{
     DataLoss, LyapunovFit, LyapunovLossConfig, Method, ModelSizes, Profile, Schedule, TrainConfig,
-    ViolationForm, WarpConfig,
+    ViolationForm, WarmStart, WarpConfig,
 };
 pub use error::TrainError;
 /// The layout of `G`'s matrix, a field of [`ModelSizes`].

@@ -85,6 +85,9 @@ pub struct RunOptions {
     /// Where `beta` came from when it is not the system's own, recorded in the model's
     /// `trained.json` ([`TrainedInfo::beta_source`]).
     pub beta_source: Option<String>,
+    /// The trained model directory (a [`TrainedModel`]'s, usually an ICL model of the same pool,
+    /// sizes and seed) whose `G` a run with a [`WarmStart`](crate::WarmStart) starts from.
+    pub initial_dynamics: Option<PathBuf>,
 }
 
 /// Trains `config` on `pool` into `options.dir`.
@@ -156,13 +159,15 @@ fn run_on_this_thread(
         Err(_) => write_atomic(&config_path, toml.as_bytes())?,
     }
 
-    let mut trainer = Trainer::new(config.clone(), pool, beta, device)?;
+    let mut trainer = Trainer::new(config.clone(), pool, beta, device.clone())?;
     let mut last_checkpoint = None;
     if options.resume
         && let Some(checkpoint) = Trainer::latest_checkpoint(dir)
     {
         trainer.load_checkpoint(&checkpoint)?;
         last_checkpoint = Some(checkpoint);
+    } else {
+        start_dynamics(&mut trainer, options.initial_dynamics.as_deref(), &device)?;
     }
     let metrics_path = dir.join(METRICS_FILE);
     truncate_metrics(&metrics_path, trainer.step_index())?;
@@ -247,6 +252,39 @@ fn run_on_this_thread(
         model,
         already_done: false,
     })
+}
+
+/// A fresh run's `G`: the seeded one, or, with a warm start, the `G` of the trained model in
+/// `initial` (an error when one is given without the other).
+fn start_dynamics(
+    trainer: &mut Trainer<'_>,
+    initial: Option<&Path>,
+    device: &Device,
+) -> Result<(), TrainError> {
+    match (&trainer.config().warm_start, initial) {
+        (None, None) => Ok(()),
+        (None, Some(dir)) => Err(TrainError::Config {
+            field: "warm_start".into(),
+            message: format!(
+                "a G to start from was given ({}), but the configuration has no [warm_start] table",
+                dir.display()
+            ),
+        }),
+        (Some(_), None) => Err(TrainError::Config {
+            field: "warm_start".into(),
+            message: "the configuration starts from a trained G, and no model to take it from was \
+                      given"
+                .into(),
+        }),
+        (Some(_), Some(dir)) => {
+            let trained = TrainedModel::load(dir, &device.clone().inner())?;
+            let dynamics = lilad_icl_transformer::InContextTransformer::load(
+                dir.join(lilad_lyapunov::DYNAMICS_DIR),
+                device,
+            )?;
+            trainer.start_from(dynamics, trained.scale())
+        }
+    }
 }
 
 /// Keeps the metrics of steps before `next_step` (those a resumed run does not repeat).

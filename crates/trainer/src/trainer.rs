@@ -108,6 +108,8 @@ pub struct Trainer<'p> {
     pub(crate) step: u64,
     /// Whether the [`crate::config::LyapunovFit`] met its target and ended the run early.
     pub(crate) fit_done: bool,
+    /// A warm-started run whose `G` has not been given yet ([`Trainer::start_from`]).
+    pub(crate) needs_dynamics: bool,
     train_prompts: PromptSampler<'p>,
     validation_prompts: PromptSampler<'p>,
 }
@@ -195,8 +197,57 @@ impl<'p> Trainer<'p> {
             device,
             step: 0,
             fit_done: false,
+            needs_dynamics: config.warm_start.is_some(),
             config,
         })
+    }
+
+    /// Starts a warm-started run ([`WarmStart`](crate::WarmStart)) from `dynamics`, a trained
+    /// `G` of this run's sizes whose states were scaled by `scale` (a trained ICL model's): it
+    /// replaces the seeded `G` before the first step. `G`'s optimiser starts fresh.
+    ///
+    /// An error when the run has no warm start, has already stepped, or when the sizes or the
+    /// scale differ from the run's.
+    pub fn start_from(
+        &mut self,
+        dynamics: InContextTransformer,
+        scale: &StateScale,
+    ) -> Result<(), TrainError> {
+        let bad = |message: String| TrainError::Config {
+            field: "warm_start".into(),
+            message,
+        };
+        if self.config.warm_start.is_none() {
+            return Err(bad(
+                "this run trains G from its seeded initialisation; add a [warm_start] table to \
+                 start from a trained G"
+                    .into(),
+            ));
+        }
+        if self.step > 0 {
+            return Err(bad(format!(
+                "a trained G replaces the initial one only before the first step (this run is at \
+                 step {})",
+                self.step
+            )));
+        }
+        if dynamics.config() != self.dynamics.config() {
+            return Err(bad(format!(
+                "the G to start from is {}, this run's is {}",
+                dynamics.config().summary(),
+                self.dynamics.config().summary()
+            )));
+        }
+        if scale != &self.scale {
+            return Err(bad(
+                "the G to start from saw states under another scale (trained on another pool, \
+                 or without scale_states)"
+                    .into(),
+            ));
+        }
+        self.dynamics = dynamics;
+        self.needs_dynamics = false;
+        Ok(())
     }
 
     /// The configuration.
@@ -309,8 +360,17 @@ impl<'p> Trainer<'p> {
     pub fn next_step_gradients(&self) -> Result<(GradientsParams, StepMetrics), TrainError> {
         let k = self.step;
         let steps = self.config.steps;
-        // In the fit G no longer steps: its rate stays at the alternation's last.
-        let lr_dynamics = self.config.dynamics.at(k.min(steps - 1), steps);
+        if self.needs_dynamics {
+            return Err(TrainError::Config {
+                field: "warm_start".into(),
+                message: "the run starts from a trained G, and none was given (pass the ICL \
+                          model whose G LILAD starts from)"
+                    .into(),
+            });
+        }
+        // Before a warm start's alternation and in the fit G does not step: its rate stays at
+        // its schedule's first, then its last.
+        let lr_dynamics = self.config.dynamics_learning_rate(k);
         let lr_lyapunov = self.lyapunov.as_ref().map(|_| {
             match (&self.config.lyapunov_fit, k.checked_sub(steps)) {
                 (Some(fit), Some(j)) => fit.learning_rate_at(j),
@@ -324,7 +384,9 @@ impl<'p> Trainer<'p> {
         } else {
             Phase::Dynamics
         };
-        let frozen_dynamics = (k >= steps).then(|| self.dynamics.valid());
+        // G frozen for many V steps in a row (a warm start's, the fit's): on the inner backend.
+        let frozen_dynamics =
+            (k < self.config.warm_start_steps() || k >= steps).then(|| self.dynamics.valid());
         let step = StepModels {
             dynamics: &self.dynamics,
             frozen_dynamics: frozen_dynamics.as_ref(),

@@ -42,7 +42,9 @@ fn pendulum_pool(tasks: usize, pairs: usize) -> (TaskPool, f64) {
 
 /// A tiny LILAD configuration.
 fn tiny(method: Method, steps: u64) -> TrainConfig {
-    let mut config = TrainConfig::profile(Profile::Smoke, method, "sp", 2);
+    // Algorithm 1 itself: both models from their seeded initialisation (the warm start has
+    // tests of its own below).
+    let mut config = TrainConfig::from_scratch(Profile::Smoke, method, "sp", 2);
     config.steps = steps;
     config.pool_tasks = 12;
     config.pairs_per_task = 100;
@@ -287,6 +289,7 @@ fn options(dir: &Path, resume: bool, stop_after: Option<u64>) -> RunOptions {
         resume,
         stop_after,
         beta_source: None,
+        initial_dynamics: None,
     }
 }
 
@@ -823,4 +826,200 @@ fn the_frozen_partner_untracked_leaves_each_phase_gradient_unchanged() {
         trainer.train_step().unwrap();
     }
     assert_eq!(phases_seen, [true, true]);
+}
+
+/// A finished tiny ICL run in `dir`: the model whose `G` a warm start takes.
+fn icl_model(pool: &TaskPool, beta: f64, dir: &Path) -> TrainedModel {
+    let config = tiny(Method::Icl, 6);
+    run(
+        &config,
+        pool,
+        beta,
+        device(),
+        &options(dir, false, None),
+        &mut |_| {},
+    )
+    .unwrap()
+    .model
+}
+
+/// The tiny LILAD configuration started from a trained `G`: `warm` V steps, then the
+/// alternation, `steps` in all.
+fn warm(steps: u64, warm: u64) -> TrainConfig {
+    let mut config = tiny(Method::Lilad, steps);
+    config.warm_start = Some(lilad_trainer::WarmStart {
+        lyapunov_steps: warm,
+    });
+    config
+}
+
+#[test]
+fn a_warm_start_trains_v_alone_on_the_given_g_then_alternates_from_it() {
+    let (pool, beta) = pendulum_pool(12, 100);
+    let root = tempfile::tempdir().unwrap();
+    let icl = icl_model(&pool, beta, &root.path().join("icl"));
+    let config = warm(12, 4);
+    let mut trainer = Trainer::new(config.clone(), &pool, beta, device()).unwrap();
+    // Without the G it is to start from, the run does not step.
+    let err = trainer.train_step().unwrap_err();
+    assert!(err.to_string().contains("warm_start"), "{err}");
+    let dynamics = lilad_icl_transformer::InContextTransformer::load(
+        root.path()
+            .join("icl/model")
+            .join(lilad_trainer::DYNAMICS_DIR),
+        &device(),
+    )
+    .unwrap();
+    trainer.start_from(dynamics, icl.scale()).unwrap();
+    assert!(parameters(trainer.dynamics()) == parameters(&icl.dynamics));
+    let mut v_before = parameters(trainer.lyapunov().unwrap());
+    for k in 0..4 {
+        let metrics = trainer.train_step().unwrap();
+        assert_eq!(metrics.phase, Phase::Lyapunov, "step {k}");
+        let v_after = parameters(trainer.lyapunov().unwrap());
+        assert!(v_after != v_before, "V steps at step {k}");
+        v_before = v_after;
+    }
+    assert!(
+        parameters(trainer.dynamics()) == parameters(&icl.dynamics),
+        "G is the ICL model's, bit for bit, through the V steps"
+    );
+    // Then the alternation, G first, its schedule starting over.
+    let metrics = trainer.train_step().unwrap();
+    assert_eq!(metrics.phase, Phase::Dynamics);
+    assert_eq!(metrics.lr_dynamics, config.dynamics.at(0, 8));
+    assert!(parameters(trainer.dynamics()) != parameters(&icl.dynamics));
+    // The cycle counts from the end of the warm start: switch_every G steps, then V.
+    let phases: Vec<bool> = (0..12).map(|k| config.is_lyapunov_step(k)).collect();
+    let cycle = config.switch_every as usize;
+    assert!(phases[..4].iter().all(|&v| v));
+    assert!(
+        phases[4..4 + cycle.min(8)].iter().all(|&v| !v),
+        "{phases:?}"
+    );
+}
+
+#[test]
+fn a_warm_start_refuses_a_g_of_other_sizes_or_scale_and_a_late_or_unasked_start() {
+    let (pool, beta) = pendulum_pool(12, 100);
+    let root = tempfile::tempdir().unwrap();
+    let icl = icl_model(&pool, beta, &root.path().join("icl"));
+    let load = || {
+        lilad_icl_transformer::InContextTransformer::load(
+            root.path()
+                .join("icl/model")
+                .join(lilad_trainer::DYNAMICS_DIR),
+            &device(),
+        )
+        .unwrap()
+    };
+    let mut wider = warm(12, 4);
+    wider.model.d_model *= 2;
+    let mut trainer = Trainer::new(wider, &pool, beta, device()).unwrap();
+    let err = trainer.start_from(load(), icl.scale()).unwrap_err();
+    assert!(err.to_string().contains("the G to start from is"), "{err}");
+
+    let mut trainer = Trainer::new(warm(12, 4), &pool, beta, device()).unwrap();
+    let other = StateScale::identity(2);
+    let err = trainer.start_from(load(), &other).unwrap_err();
+    assert!(err.to_string().contains("another scale"), "{err}");
+    trainer.start_from(load(), icl.scale()).unwrap();
+    trainer.train_step().unwrap();
+    let err = trainer.start_from(load(), icl.scale()).unwrap_err();
+    assert!(err.to_string().contains("before the first step"), "{err}");
+
+    let mut plain = Trainer::new(tiny(Method::Lilad, 12), &pool, beta, device()).unwrap();
+    let err = plain.start_from(load(), icl.scale()).unwrap_err();
+    assert!(err.to_string().contains("[warm_start]"), "{err}");
+
+    // The configuration checks: ICL has no warm start, and the alternation needs a step.
+    let mut icl_warm = tiny(Method::Icl, 12);
+    icl_warm.warm_start = warm(12, 4).warm_start;
+    assert!(
+        icl_warm
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("warm_start")
+    );
+    let err = warm(12, 12).validate().unwrap_err();
+    assert!(
+        err.to_string().contains("warm_start.lyapunov_steps"),
+        "{err}"
+    );
+
+    // A run of a warm start without a model to start from, or a model without a warm start.
+    let err = run(
+        &warm(12, 4),
+        &pool,
+        beta,
+        device(),
+        &options(&root.path().join("a"), false, None),
+        &mut |_| {},
+    )
+    .unwrap_err();
+    assert!(
+        err.to_string().contains("no model to take it from"),
+        "{err}"
+    );
+    let mut with_model = options(&root.path().join("b"), false, None);
+    with_model.initial_dynamics = Some(root.path().join("icl/model"));
+    let err = run(
+        &tiny(Method::Lilad, 12),
+        &pool,
+        beta,
+        device(),
+        &with_model,
+        &mut |_| {},
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("no [warm_start] table"), "{err}");
+}
+
+#[test]
+fn a_resumed_warm_start_ends_with_the_weights_of_an_uninterrupted_one() {
+    let (pool, beta) = pendulum_pool(12, 100);
+    let root = tempfile::tempdir().unwrap();
+    icl_model(&pool, beta, &root.path().join("icl"));
+    let config = warm(14, 3);
+    let opts = |dir: &str, resume: bool, stop: Option<u64>| {
+        let mut o = options(&root.path().join(dir), resume, stop);
+        o.initial_dynamics = Some(root.path().join("icl/model"));
+        o
+    };
+    let whole = run(
+        &config,
+        &pool,
+        beta,
+        device(),
+        &opts("whole", false, None),
+        &mut |_| {},
+    )
+    .unwrap()
+    .model;
+    // Killed after 8 steps (the checkpoint of step 5 kept), then resumed.
+    run(
+        &config,
+        &pool,
+        beta,
+        device(),
+        &opts("split", false, Some(8)),
+        &mut |_| {},
+    )
+    .unwrap_err();
+    let resumed = run(
+        &config,
+        &pool,
+        beta,
+        device(),
+        &opts("split", true, None),
+        &mut |_| {},
+    )
+    .unwrap()
+    .model;
+    assert!(parameters(&whole.dynamics) == parameters(&resumed.dynamics));
+    assert!(
+        parameters(whole.lyapunov.as_ref().unwrap())
+            == parameters(resumed.lyapunov.as_ref().unwrap())
+    );
 }
