@@ -39,7 +39,7 @@ fn lilad_step(c: &mut Criterion) {
             let spec = SystemSpec::builtin(system).unwrap();
             let mut config =
                 // The alternation's steps cost the same from a warm start.
-                TrainConfig::from_scratch(Profile::Quick, Method::Lilad, system, spec.dim());
+                TrainConfig::from_scratch(Profile::Quick, Method::Lilad, spec.dim(), &spec.train);
             // The alternation only, long enough that no sample reaches its end.
             config.steps = 1_000_000;
             config.lyapunov_fit = None;

@@ -68,7 +68,7 @@ pub fn parse_backends(text: &str) -> Result<Vec<BackendKind>, String> {
 ///
 /// Training and bisection allocate and free megabyte-sized tensors at every operation. glibc
 /// hands such blocks back to the kernel and the next operation faults them in again, zeroed
-/// page by page; mimalloc keeps freed pages for reuse (docs/performance.md).
+/// page by page; mimalloc keeps freed pages for reuse (docs/notes/2026-12-18-performance-history.md).
 #[macro_export]
 macro_rules! benchmark_allocator {
     () => {

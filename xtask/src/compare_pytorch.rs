@@ -23,7 +23,10 @@ use lilad_benches::{BATCH, SHARDS, STATE_DIM, StepSize, TrainStepBench, named_pa
 use lilad_tensor::BackendKind;
 use serde::{Deserialize, Serialize};
 
-use crate::util::{Machine, workspace_root, write_json_atomically};
+use lilad_cli::write_json_atomically;
+use lilad_experiments::manifest::Machine;
+
+use crate::workspace_root;
 
 /// The PyTorch reference, relative to the workspace root.
 const SCRIPT: &str = "benches/pytorch/train_step.py";
@@ -88,7 +91,7 @@ pub fn run(args: Args) -> Result<()> {
     });
 
     let report = Report {
-        machine: Machine::this(cores),
+        machine: Machine::this(),
         threads,
         steps: args.steps,
         warmup: args.warmup.max(1),
@@ -452,7 +455,7 @@ fn render(report: &Report) -> String {
     let mut out = format!(
         "machine: {}, {} cores; {} threads each; {} timed steps after {} warm-up, PyTorch \
          first, then ours, in one run\n",
-        report.machine.cpu, report.machine.cores, report.threads, report.steps, report.warmup
+        report.machine.cpu, report.machine.threads, report.threads, report.steps, report.warmup
     );
     for size in &report.sizes {
         out.push_str(&render_size(report, size));
@@ -582,7 +585,9 @@ mod tests {
         let report = Report {
             machine: Machine {
                 cpu: "Test CPU".into(),
-                cores: 2,
+                threads: 2,
+                memory_gib: 24.0,
+                os: "linux".into(),
             },
             threads: 2,
             steps: 5,
@@ -667,10 +672,10 @@ mod tests {
         let cpuinfo = "processor\t: 0\nvendor_id\t: GenuineIntel\nmodel name\t: Intel(R) Xeon(R) \
                        Processor\nprocessor\t: 1\nmodel name\t: other\n";
         assert_eq!(
-            crate::util::cpu_model(cpuinfo).as_deref(),
+            lilad_experiments::manifest::cpu_model(cpuinfo).as_deref(),
             Some("Intel(R) Xeon(R) Processor")
         );
-        assert_eq!(crate::util::cpu_model("flags: avx"), None);
+        assert_eq!(lilad_experiments::manifest::cpu_model("flags: avx"), None);
         assert_eq!(median(vec![3.0, 1.0, 2.0]), 2.0);
         assert_eq!(median(vec![4.0, 1.0, 2.0, 3.0]), 2.5);
     }
@@ -682,7 +687,9 @@ mod tests {
         let report = Report {
             machine: Machine {
                 cpu: "Test CPU".into(),
-                cores: 2,
+                threads: 2,
+                memory_gib: 24.0,
+                os: "linux".into(),
             },
             threads: 2,
             steps: 1,
@@ -695,7 +702,7 @@ mod tests {
         write_json_atomically("--json", &path, &report).unwrap();
         let written: serde_json::Value =
             serde_json::from_str(&fs::read_to_string(&path).unwrap()).unwrap();
-        assert_eq!(written["machine"]["cores"], 2);
+        assert_eq!(written["machine"]["threads"], 2);
         let names: Vec<_> = fs::read_dir(dir.path()).unwrap().collect();
         assert_eq!(names.len(), 1, "no temporary file is left behind");
         let err = write_json_atomically("--json", &dir.path().join("missing/x.json"), &report)

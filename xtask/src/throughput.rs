@@ -16,7 +16,7 @@
 //! - an `f32` matrix multiply on the same device, the yardstick of that rate.
 //!
 //! The figures print as a table; `--json FILE` also writes them (atomically). The run a GPU
-//! machine makes with it: docs/performance.md, "On a GPU".
+//! machine makes with it: docs/BENCHMARKS.md, "On a GPU".
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -27,9 +27,10 @@ use lilad_tensor::{BackendKind, Device, Tensor, tensor_from_f32, tensor_to_vec};
 use lilad_trainer::{Method, Phase, Profile, TrainConfig, Trainer};
 use serde::Serialize;
 
-use crate::report::{ReportArgs, Reporter};
-use crate::train::{pool_of_size, pools_dir};
-use crate::util::{Machine, load_system, write_json_atomically};
+use lilad_cli::report::{ReportArgs, Reporter};
+use lilad_cli::{load_system, write_json_atomically};
+use lilad_experiments::manifest::Machine;
+use lilad_experiments::training::pool_of_size;
 
 /// Arguments of `cargo xtask throughput`.
 #[derive(clap::Args)]
@@ -155,7 +156,7 @@ pub fn run(args: Args) -> Result<()> {
     let spec = load_system(&args.system)?;
     let dim = spec.dim();
     // The alternation's steps, which cost the same from the profile's warm start.
-    let mut config = TrainConfig::from_scratch(args.profile, Method::Lilad, &spec.name, dim);
+    let mut config = TrainConfig::from_scratch(args.profile, Method::Lilad, dim, &spec.train);
     if let Some(shards) = args.batch_shards {
         config.batch_shards = shards as usize;
     }
@@ -200,7 +201,10 @@ pub fn run(args: Args) -> Result<()> {
     });
 
     let report = Throughput {
-        machine: Machine::this(rayon::current_num_threads()),
+        machine: Machine {
+            threads: rayon::current_num_threads(),
+            ..Machine::this()
+        },
         backend: args.backend.name().to_owned(),
         device: format!("{inference:?}"),
         system: spec.name.clone(),
@@ -234,7 +238,8 @@ fn time_training(
     config.validate_every = total;
     config.checkpoint_every = total;
     (config.pool_tasks, config.pairs_per_task) = timing_pool_size(&config);
-    let cache = args.pools.clone().unwrap_or_else(pools_dir);
+    let cache =
+        (args.pools.clone()).unwrap_or_else(|| std::path::Path::new("results").join("pools"));
     let pool = pool_of_size(
         spec,
         config.pool_tasks,
@@ -366,7 +371,7 @@ fn render(report: &Throughput) -> String {
         report.backend,
         report.device,
         report.machine.cpu,
-        report.machine.cores,
+        report.machine.threads,
         m.d_model,
         m.n_layer,
         m.n_head,

@@ -4,7 +4,7 @@
 //!
 //! - ICL (a model without `V`): `x_{k+1} = G(x_k | C)`.
 //! - LILAD: `x_{k+1} = gamma(x_k) G(x_k | C)`, the certified rollout, with each rollout's
-//!   [`Certificate`] in its details; [`InContextMethod::uncertified`] rolls out its `G` alone.
+//!   [`Certificate`](crate::Certificate) in its details; [`InContextMethod::uncertified`] rolls out its `G` alone.
 //!
 //! The models see states divided by the trained model's state scale; the rollouts come back in
 //! the system's own coordinates. A context longer than the model's `max_context` is cut to its

@@ -14,7 +14,7 @@ pub enum PoolError {
         source: std::io::Error,
     },
     /// Not a pool file at all.
-    #[error("{}: not a lilad pool file (wrong magic bytes); generate one with `cargo xtask generate`", path.display())]
+    #[error("{}: not a lilad pool file (wrong magic bytes)", path.display())]
     NotAPool {
         /// The file.
         path: PathBuf,

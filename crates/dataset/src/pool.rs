@@ -293,8 +293,8 @@ impl TaskPool {
         if pool.header.spec_fingerprint != fingerprint(spec) {
             return Err(wrong(format!(
                 "pool was generated from another definition of system `{}` (the system file changed since); \
-                 regenerate it with `cargo xtask generate --system {}`",
-                spec.name, spec.name
+                 generate it again from the system",
+                spec.name
             )));
         }
         Ok(pool)

@@ -271,8 +271,8 @@ impl TrajectorySet {
         if holdout + 2 > count {
             return Err(invalid(format!(
                 "{count} tasks cannot hold {holdout} out for evaluation and leave the two or \
-                 more the trainer needs (one to train on, one to validate on): lower --holdout \
-                 to at most {} or record more tasks",
+                 more the trainer needs (one to train on, one to validate on): hold out at most \
+                 {} or record more tasks",
                 count.saturating_sub(2)
             )));
         }
@@ -288,10 +288,10 @@ impl TrajectorySet {
             .min()
             .expect("at least two training tasks");
         let n = match pairs_per_task {
-            Some(0) => return Err(invalid("--pairs-per-task must be at least 1".into())),
+            Some(0) => return Err(invalid("pairs per task: at least 1".into())),
             Some(n) if n > fewest.0 => {
                 return Err(invalid(format!(
-                    "--pairs-per-task {n}, but training task `{}` has only {} pairs; give at \
+                    "{n} pairs per task, but training task `{}` has only {} pairs; give at \
                      most {} or leave it out (every task then gives as many as the task with \
                      the fewest)",
                     self.tasks[fewest.1].name, fewest.0, fewest.0

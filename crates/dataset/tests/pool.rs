@@ -193,7 +193,7 @@ fn a_pool_of_another_system_is_rejected() {
     edited.discretisation.dt = 0.25;
     let message = TaskPool::load_for(&path, &edited).unwrap_err().to_string();
     assert!(
-        message.contains("another definition") && message.contains("cargo xtask generate"),
+        message.contains("another definition") && message.contains("generate it again"),
         "{message}"
     );
 }

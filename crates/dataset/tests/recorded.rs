@@ -329,13 +329,13 @@ fn too_many_held_out_tasks_or_pairs_are_refused_with_the_fix() {
         .to_pool("units", 5, 0, None, None)
         .unwrap_err()
         .to_string();
-    assert!(err.contains("lower --holdout to at most 4"), "{err}");
+    assert!(err.contains("hold out at most 4"), "{err}");
     let err = set
         .to_pool("units", 0, 0, Some(10_000), None)
         .unwrap_err()
         .to_string();
     assert!(
-        err.contains("--pairs-per-task 10000") && err.contains("has only"),
+        err.contains("10000 pairs per task") && err.contains("has only"),
         "{err}"
     );
 }

@@ -38,7 +38,7 @@ pub use linearise::{
 };
 pub use models::{ModelSpec, VectorField};
 pub use spec::{
-    Discretisation, InitialStateSampler, ParameterDistribution, PoolDefaults, Scheme, StressAxes,
-    SystemSpec, TestDefaults,
+    Discretisation, InitialStateSampler, PaperTraining, ParameterDistribution, PoolDefaults,
+    Scheme, StressAxes, SystemSpec, TestDefaults, TrainDefaults,
 };
 pub use task::{Task, rollout_tasks};

@@ -48,6 +48,39 @@ pub struct SystemSpec {
     /// The stress sweep's axes (a file without the table gets [`StressAxes::default`]).
     #[serde(default)]
     pub stress: StressAxes,
+    /// What the training profiles take from the system (a file without the table gets
+    /// [`TrainDefaults::default`]).
+    #[serde(default)]
+    pub train: TrainDefaults,
+}
+
+/// The system's own settings of the training profiles: `[train.paper]`, the paper's Table 2
+/// for it.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainDefaults {
+    /// The paper profile's iteration count and `G`'s learning rate.
+    pub paper: PaperTraining,
+}
+
+/// The paper's training of one system (its Table 2).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PaperTraining {
+    /// Training iterations of ICL (LILAD's follow from them).
+    pub steps: u64,
+    /// `G`'s learning rate (constant).
+    pub dynamics_learning_rate: f64,
+}
+
+impl Default for PaperTraining {
+    /// The paper's longest run and its common rate: 2,000,000 steps at `1e-8`.
+    fn default() -> Self {
+        Self {
+            steps: 2_000_000,
+            dynamics_learning_rate: 1e-8,
+        }
+    }
 }
 
 /// The axes of the stress sweep: the test protocol's tasks evaluated again with one setting
@@ -521,6 +554,16 @@ impl SystemSpec {
             }
         }
         self.validate_stress(&bad)?;
+        let paper = &self.train.paper;
+        if paper.steps == 0 {
+            return Err(bad("train.paper.steps", "must be at least 1".into()));
+        }
+        if !(paper.dynamics_learning_rate.is_finite() && paper.dynamics_learning_rate > 0.0) {
+            return Err(bad(
+                "train.paper.dynamics_learning_rate",
+                format!("must be positive, got {}", paper.dynamics_learning_rate),
+            ));
+        }
         self.model
             .validate(dim)
             .map_err(|(field, message)| bad(&format!("model.{field}"), message))

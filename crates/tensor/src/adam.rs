@@ -10,7 +10,7 @@
 //! so a run gives the numbers burn's optimiser gives, bit for bit, on every backend. burn
 //! composes the step from a dozen tensor operations per parameter, each a pass over the
 //! parameter and a buffer; on the small quick-profile models they run one after the other on
-//! the thread that steps, while the threads of the batch shards wait (docs/performance.md).
+//! the thread that steps, while the threads of the batch shards wait (docs/notes/2026-12-18-performance-history.md).
 //! On flex the fused step is one pass, in place where the tensors are not shared
 //! ([`crate::ops::adam_step`]); the other backends keep burn's composition. The first step
 //! (no moments yet) and the moves between devices are burn's `Adam`'s own.

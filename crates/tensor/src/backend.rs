@@ -117,8 +117,8 @@ fn describe(given: &str) -> String {
         .find(|(name, _)| *name == wanted)
     {
         Some((name, feature)) => format!(
-            "this build has no `{name}` backend (it has {}): build it with `--features \
-             {feature}` (e.g. `cargo build --release -p xtask --features {feature}`)",
+            "this build has no `{name}` backend (it has {}): build it with the cargo \
+             feature `{feature}` (`--features {feature}`)",
             BackendKind::names()
         ),
         None => format!(

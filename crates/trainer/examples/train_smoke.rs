@@ -29,7 +29,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let dir = kept.clone().unwrap_or_else(|| scratch.path().join("run"));
 
     let spec = SystemSpec::builtin("sp")?;
-    let mut config = TrainConfig::profile(Profile::Smoke, method, &spec.name, spec.dim());
+    let mut config = TrainConfig::profile(Profile::Smoke, method, spec.dim(), &spec.train);
     config.steps = 40;
     config.validate_every = 20;
     config.checkpoint_every = 20;
@@ -61,7 +61,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     // LILAD's G starts from a trained ICL model's: train that first.
     let initial_dynamics = match config.warm_start {
         Some(_) => {
-            let icl = TrainConfig::profile(Profile::Smoke, Method::Icl, &spec.name, spec.dim());
+            let icl = TrainConfig::profile(Profile::Smoke, Method::Icl, spec.dim(), &spec.train);
             let icl_dir = dir.join("icl");
             let options = RunOptions {
                 dir: icl_dir.clone(),

@@ -146,8 +146,8 @@ impl Trainer<'_> {
         if state.config != self.config.to_toml() {
             return Err(TrainError::Checkpoint {
                 path: checkpoint.to_owned(),
-                message: "was written by a run with another configuration; start a new run \
-                          (another --out, or without --resume to start over)"
+                message: "was written by a run with another configuration; start a new run in \
+                          another directory, or this one over without resuming"
                     .into(),
             });
         }

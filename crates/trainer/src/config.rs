@@ -9,6 +9,7 @@ use std::path::Path;
 
 use lilad_icl_transformer::{InContextTransformerConfig, MatrixLayout};
 use lilad_lyapunov::LyapunovConfig;
+pub use lilad_systems::TrainDefaults;
 use serde::{Deserialize, Serialize};
 
 use crate::error::TrainError;
@@ -271,14 +272,20 @@ pub struct TrainConfig {
 }
 
 impl TrainConfig {
-    /// The configuration of `profile` for system `system` (one of the builtin names; other
-    /// systems get the defaults of the profile).
+    /// The configuration of `profile` for `state_dim`-dimensional states of a system whose
+    /// own training settings are `system` (a system file's `[train]` table; for a pool
+    /// without one, [`TrainDefaults::default`]).
     ///
     /// LILAD starts from the ICL model of the same profile, pool and seed
     /// ([`with_warm_start`](Self::with_warm_start)); [`from_scratch`](Self::from_scratch) is
     /// the paper's Algorithm 1 alone.
-    pub fn profile(profile: Profile, method: Method, system: &str, state_dim: usize) -> Self {
-        let config = Self::from_scratch(profile, method, system, state_dim);
+    pub fn profile(
+        profile: Profile,
+        method: Method,
+        state_dim: usize,
+        system: &TrainDefaults,
+    ) -> Self {
+        let config = Self::from_scratch(profile, method, state_dim, system);
         match method {
             Method::Lilad => config.with_warm_start(profile, system),
             Method::Icl => config,
@@ -290,8 +297,8 @@ impl TrainConfig {
     /// three eighths of them (two thirds of its steps `G`'s) at a tenth of `G`'s learning
     /// rate, then the `V` fit. At the quick profile: 1000 steps of `V`, 1500 of the
     /// alternation (1000 of `G`), at most 1000 of the fit.
-    pub fn with_warm_start(mut self, profile: Profile, system: &str) -> Self {
-        let icl = Self::from_scratch(profile, Method::Icl, system, 1).steps;
+    pub fn with_warm_start(mut self, profile: Profile, system: &TrainDefaults) -> Self {
+        let icl = Self::from_scratch(profile, Method::Icl, 1, system).steps;
         let (warm, alternation) = (icl / 4, icl * 3 / 8);
         self.warm_start = Some(WarmStart {
             lyapunov_steps: warm,
@@ -310,14 +317,13 @@ impl TrainConfig {
 
     /// The configuration of `profile` with LILAD's `G` and `V` both trained from their seeded
     /// initialisation, as the paper's Algorithm 1 does.
-    pub fn from_scratch(profile: Profile, method: Method, system: &str, state_dim: usize) -> Self {
-        let paper_steps = match system {
-            "sp" => 300_000,
-            "dp" => 500_000,
-            "mg" => 400_000,
-            "seir" => 800_000,
-            _ => 2_000_000,
-        };
+    pub fn from_scratch(
+        profile: Profile,
+        method: Method,
+        state_dim: usize,
+        system: &TrainDefaults,
+    ) -> Self {
+        let paper = &system.paper;
         let large = state_dim >= 50;
         let base = TrainConfig {
             method,
@@ -329,7 +335,7 @@ impl TrainConfig {
                 Method::Lilad => 6000,
             },
             batch_tasks: 16,
-            // The reference machine's two cores (docs/performance.md).
+            // The reference machine's two cores (docs/BENCHMARKS.md).
             batch_shards: 2,
             data_loss: DataLoss::Norm,
             lambda: 1.0,
@@ -440,13 +446,13 @@ impl TrainConfig {
                     final_fraction: 1.0,
                 };
                 TrainConfig {
-                    steps: paper_steps,
+                    steps: paper.steps,
                     batch_tasks: 32,
                     // A GPU's kernels take the whole batch at once; shards pay on CPUs, whose
                     // element-wise kernels run on one thread per graph.
                     batch_shards: 1,
-                    // Table 2: 5e-7 for the pendulum's G, 1e-8 otherwise.
-                    dynamics: lr(if system == "sp" { 5e-7 } else { 1e-8 }),
+                    // Table 2, as the system file gives it.
+                    dynamics: lr(paper.dynamics_learning_rate),
                     lyapunov: lr(1e-8),
                     grad_clip: 0.0,
                     model: ModelSizes {
@@ -469,7 +475,7 @@ impl TrainConfig {
         };
         // The PDE's 100 x 100 M on the quick profile's 32-wide stream is applied without
         // forming it; in the columns layout that product reads the head's weight as stored
-        // (docs/performance.md). The smaller systems form M and keep the rows layout.
+        // (docs/notes/2026-12-18-performance-history.md). The smaller systems form M and keep the rows layout.
         config.model.matrix_layout = MatrixLayout::without_copies(state_dim, config.model.d_model);
         config
     }
@@ -751,11 +757,16 @@ impl Schedule {
 mod tests {
     use super::*;
 
+    /// The pendulum's training settings, as its system file gives them.
+    fn sp() -> TrainDefaults {
+        lilad_systems::SystemSpec::builtin("sp").unwrap().train
+    }
+
     #[test]
     fn the_profiles_start_lilad_from_icl_and_from_scratch_is_algorithm_1() {
         for profile in [Profile::Smoke, Profile::Quick, Profile::Paper] {
-            let icl = TrainConfig::profile(profile, Method::Icl, "sp", 2);
-            let lilad = TrainConfig::profile(profile, Method::Lilad, "sp", 2);
+            let icl = TrainConfig::profile(profile, Method::Icl, 2, &sp());
+            let lilad = TrainConfig::profile(profile, Method::Lilad, 2, &sp());
             let warm = lilad
                 .warm_start
                 .as_ref()
@@ -771,15 +782,23 @@ mod tests {
                 lilad.model, icl.model,
                 "{profile:?}: the G it starts from fits"
             );
-            let scratch = TrainConfig::from_scratch(profile, Method::Lilad, "sp", 2);
+            let scratch = TrainConfig::from_scratch(profile, Method::Lilad, 2, &sp());
             assert!(scratch.warm_start.is_none());
             assert_eq!(
                 icl,
-                TrainConfig::from_scratch(profile, Method::Icl, "sp", 2)
+                TrainConfig::from_scratch(profile, Method::Icl, 2, &sp())
             );
             lilad.validate().unwrap();
         }
-        let quick = TrainConfig::profile(Profile::Quick, Method::Lilad, "sp", 2);
+        // The paper profile reads the system file's [train.paper].
+        let paper = TrainConfig::profile(Profile::Paper, Method::Icl, 2, &sp());
+        assert_eq!((paper.steps, paper.dynamics.learning_rate), (300_000, 5e-7));
+        let other = TrainConfig::profile(Profile::Paper, Method::Icl, 2, &TrainDefaults::default());
+        assert_eq!(
+            (other.steps, other.dynamics.learning_rate),
+            (2_000_000, 1e-8)
+        );
+        let quick = TrainConfig::profile(Profile::Quick, Method::Lilad, 2, &sp());
         assert_eq!(
             (
                 quick.steps,
@@ -807,7 +826,7 @@ mod tests {
 
     #[test]
     fn phases_alternate_g_first_with_their_own_lengths() {
-        let mut config = TrainConfig::from_scratch(Profile::Smoke, Method::Lilad, "sp", 2);
+        let mut config = TrainConfig::from_scratch(Profile::Smoke, Method::Lilad, 2, &sp());
         config.switch_every = 3;
         config.lyapunov_switch_every = None;
         let phases = |config: &TrainConfig| -> String {

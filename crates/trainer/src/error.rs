@@ -39,6 +39,26 @@ pub enum TrainError {
         /// The cause.
         source: std::io::Error,
     },
+    /// The run directory holds a run of another configuration.
+    #[error(
+        "{}: this directory holds a run of another configuration; train in another directory \
+         (or delete this one to start over)",
+        path.display()
+    )]
+    OtherRun {
+        /// The run's configuration file.
+        path: PathBuf,
+    },
+    /// The run directory holds an unfinished run of this configuration, and the run was not
+    /// asked to resume it.
+    #[error(
+        "{}: holds an unfinished run of this configuration; resume it to continue",
+        path.display()
+    )]
+    Unfinished {
+        /// The run directory.
+        path: PathBuf,
+    },
     /// A checkpoint that cannot be read or does not belong to this run.
     #[error("checkpoint {}: {message}", path.display())]
     Checkpoint {
@@ -49,7 +69,7 @@ pub enum TrainError {
     },
     /// The loss became NaN or infinite.
     #[error(
-        "step {step}: the {what} became {value}; the run stopped. The last good checkpoint is {}; lower the learning rate or enable grad_clip and rerun with --resume",
+        "step {step}: the {what} became {value}; the run stopped. The last good checkpoint is {}; lower the learning rate or enable grad_clip and resume from it",
         checkpoint.as_ref().map_or("none (no checkpoint written yet)".to_string(), |p| p.display().to_string())
     )]
     NonFinite {

@@ -21,7 +21,7 @@
 //! let spec = SystemSpec::builtin("sp").unwrap();
 //! // Algorithm 1 from scratch: the profiles' LILAD starts from a trained ICL `G` instead
 //! // (`TrainConfig::profile`, [`Trainer::start_from`]).
-//! let mut config = TrainConfig::from_scratch(Profile::Smoke, Method::Lilad, "sp", spec.dim());
+//! let mut config = TrainConfig::from_scratch(Profile::Smoke, Method::Lilad, spec.dim(), &spec.train);
 //! config.validate().unwrap();
 //! config.model.context = 8;
 //! let pool_config = PoolConfig { tasks: 4, pairs_per_task: 16, rollout_steps: 8, seed: 1 };
@@ -47,7 +47,7 @@ mod trainer;
 pub use checkpoint::{CHECKPOINTS_DIR, replace_dir, write_atomic};
 pub use config::{
     DataLoss, LyapunovFit, LyapunovLossConfig, Method, ModelSizes, Profile, Schedule, TrainConfig,
-    ViolationForm, WarmStart, WarpConfig,
+    TrainDefaults, ViolationForm, WarmStart, WarpConfig,
 };
 pub use error::TrainError;
 /// The layout of `G`'s matrix, a field of [`ModelSizes`].

@@ -112,7 +112,7 @@ pub fn run(
     // The loop runs on a thread of rayon's pool (the caller waits for it): from there each
     // step's shards are split with the stepping thread computing the first, where from outside
     // the pool every step is handed to the pool's threads and the stepping thread woken when
-    // they are done (docs/performance.md, "The stepping thread and the hand-offs").
+    // they are done (docs/notes/2026-12-18-performance-history.md, "The stepping thread and the hand-offs").
     rayon::scope(|_| run_on_this_thread(config, pool, beta, device, options, observer))
 }
 
@@ -131,12 +131,7 @@ fn run_on_this_thread(
     let toml = config.to_toml();
     match fs::read_to_string(&config_path) {
         Ok(existing) if existing != toml => {
-            return Err(TrainError::ConfigFile {
-                path: config_path,
-                message: "this directory holds a run of another configuration; choose another \
-                          --out (or delete the directory to start over)"
-                    .into(),
-            });
+            return Err(TrainError::OtherRun { path: config_path });
         }
         Ok(_) => {
             let model_dir = dir.join(MODEL_DIR);
@@ -148,12 +143,7 @@ fn run_on_this_thread(
                 });
             }
             if !options.resume && Trainer::latest_checkpoint(dir).is_some() {
-                return Err(TrainError::Checkpoint {
-                    path: dir.clone(),
-                    message: "holds an unfinished run of this configuration; pass --resume to \
-                              continue it"
-                        .into(),
-                });
+                return Err(TrainError::Unfinished { path: dir.clone() });
             }
         }
         Err(_) => write_atomic(&config_path, toml.as_bytes())?,

@@ -17,7 +17,7 @@
 //! parameter ids under fresh autodiff leaves, so the shards record disjoint graphs whose
 //! backward passes do not wait for each other. Why it pays on a CPU: burn's CPU backends run
 //! element-wise kernels on the calling thread and parallelise only large matrix products, so
-//! one graph keeps a single core busy for about half of a step (docs/performance.md).
+//! one graph keeps a single core busy for about half of a step (docs/notes/2026-12-18-performance-history.md).
 
 use std::ops::Range;
 

@@ -29,6 +29,11 @@ fn parameters<M: Module>(module: &M) -> Vec<Vec<f32>> {
     collect.0
 }
 
+/// The pendulum's own training settings (its system file's `[train]`).
+fn sp_defaults() -> lilad_trainer::TrainDefaults {
+    SystemSpec::builtin("sp").unwrap().train
+}
+
 fn pendulum_pool(tasks: usize, pairs: usize) -> (TaskPool, f64) {
     let spec = SystemSpec::builtin("sp").unwrap();
     let config = PoolConfig {
@@ -44,7 +49,7 @@ fn pendulum_pool(tasks: usize, pairs: usize) -> (TaskPool, f64) {
 fn tiny(method: Method, steps: u64) -> TrainConfig {
     // Algorithm 1 itself: both models from their seeded initialisation (the warm start has
     // tests of its own below).
-    let mut config = TrainConfig::from_scratch(Profile::Smoke, method, "sp", 2);
+    let mut config = TrainConfig::from_scratch(Profile::Smoke, method, 2, &sp_defaults());
     config.steps = steps;
     config.pool_tasks = 12;
     config.pairs_per_task = 100;
@@ -322,7 +327,7 @@ fn a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one() {
     )
     .unwrap_err();
     assert!(matches!(err, TrainError::Checkpoint { .. }), "{err}");
-    // Without --resume an unfinished run is not silently restarted.
+    // Without resuming, an unfinished run is not silently restarted.
     let err = run(
         &config,
         &pool,
@@ -332,7 +337,8 @@ fn a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one() {
         &mut |_| {},
     )
     .unwrap_err();
-    assert!(err.to_string().contains("--resume"), "{err}");
+    assert!(matches!(err, TrainError::Unfinished { .. }), "{err}");
+    assert!(err.to_string().contains("unfinished run"), "{err}");
 
     let mut first = None;
     let resumed = run(
@@ -563,7 +569,7 @@ fn every_profile_is_valid_for_every_builtin_system() {
         let spec = SystemSpec::builtin(name).unwrap();
         for profile in [Profile::Smoke, Profile::Quick, Profile::Paper] {
             for method in [Method::Icl, Method::Lilad] {
-                let config = TrainConfig::profile(profile, method, name, spec.dim());
+                let config = TrainConfig::profile(profile, method, spec.dim(), &spec.train);
                 config
                     .validate()
                     .unwrap_or_else(|e| panic!("{name} {profile:?}: {e}"));
@@ -583,9 +589,10 @@ fn every_profile_is_valid_for_every_builtin_system() {
 #[test]
 fn the_matrix_layout_is_columns_where_the_state_is_wider_than_the_stream() {
     for name in lilad_systems::BUILTIN_SYSTEMS {
-        let dim = SystemSpec::builtin(name).unwrap().dim();
+        let spec = SystemSpec::builtin(name).unwrap();
+        let dim = spec.dim();
         for profile in [Profile::Smoke, Profile::Quick, Profile::Paper] {
-            let config = TrainConfig::profile(profile, Method::Lilad, name, dim);
+            let config = TrainConfig::profile(profile, Method::Lilad, dim, &spec.train);
             let expected = if dim > config.model.d_model {
                 MatrixLayout::Columns
             } else {
@@ -595,7 +602,12 @@ fn the_matrix_layout_is_columns_where_the_state_is_wider_than_the_stream() {
             assert_eq!(config.dynamics_config(dim).layout(), expected);
         }
     }
-    let pde = TrainConfig::profile(Profile::Quick, Method::Icl, "pde", 100);
+    let pde = TrainConfig::profile(
+        Profile::Quick,
+        Method::Icl,
+        100,
+        &SystemSpec::builtin("pde").unwrap().train,
+    );
     assert_eq!(pde.model.matrix_layout, MatrixLayout::Columns);
     let text = pde.to_toml();
     assert!(text.contains("matrix_layout = \"columns\""), "{text}");
@@ -608,7 +620,7 @@ fn the_matrix_layout_is_columns_where_the_state_is_wider_than_the_stream() {
 fn config_errors_name_the_file_and_the_field() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("train.toml");
-    let config = TrainConfig::profile(Profile::Quick, Method::Lilad, "sp", 2);
+    let config = TrainConfig::profile(Profile::Quick, Method::Lilad, 2, &sp_defaults());
 
     let text = config
         .to_toml()

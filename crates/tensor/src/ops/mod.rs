@@ -30,7 +30,7 @@
 /// function compiled with them. A closure handed to `dispatch` reaches it through its
 /// `FnOnce::call_once` shim instead, which LLVM may compile out of line for the baseline
 /// x86-64: the exact GELU's backward pass, LayerNorm's and the attention's ran as 4-lane SSE
-/// code that way (docs/performance.md, "Vector code").
+/// code that way (docs/notes/2026-12-18-performance-history.md, "Vector code").
 macro_rules! simd_kernel {
     (
         $(#[$meta:meta])*

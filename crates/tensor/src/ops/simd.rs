@@ -15,7 +15,7 @@
 //! the body of a [`pulp::WithSimd`] implementation (`simd_kernel!`), which `dispatch` inlines
 //! into a function compiled with those extensions. burn's own
 //! `f32` GELU calls a scalar `erf` and `exp` per element, forward and backward; on the quick
-//! profile's LILAD step they were a fifth of the time (docs/performance.md).
+//! profile's LILAD step they were a fifth of the time (docs/notes/2026-12-18-performance-history.md).
 //!
 //! The `erf` is the rational approximation of Eigen and XLA, within `4e-7` of `erf` over the
 //! line in `f32` arithmetic (the worst near `|x| = 3.9`, where the quotient's rounding shows;

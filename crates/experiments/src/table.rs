@@ -6,32 +6,10 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 use lilad_dataset::{BootstrapConfig, Comparison, Evaluation, Summary, compare};
+use lilad_trainer::write_atomic;
 use serde::{Deserialize, Serialize};
 
-/// The methods in the paper's column order.
-pub const METHODS: [&str; 5] = ["icl", "maml", "cvar", "stable-linear", "lilad"];
-
-/// LILAD's `G` rolled out without `gamma`: a diagnostic column beside the methods (never
-/// bold), evaluated whenever LILAD is.
-pub const LILAD_UNCERTIFIED: &str = "lilad-uncertified";
-
-/// Whether a column is a diagnostic rather than a method of the comparison.
-pub fn is_diagnostic(method: &str) -> bool {
-    method == LILAD_UNCERTIFIED
-}
-
-/// Column titles of [`METHODS`].
-pub fn method_title(method: &str) -> &'static str {
-    match method {
-        "icl" => "ICL",
-        "maml" => "MAML",
-        "cvar" => "CVaR",
-        "stable-linear" => "Stable-Linear",
-        "lilad" => "LILAD",
-        LILAD_UNCERTIFIED => "LILAD (G uncertified)",
-        _ => "?",
-    }
-}
+use crate::method::{Column, MethodId};
 
 /// The paper's name of a builtin system.
 pub fn paper_system_name(system: &str) -> String {
@@ -69,21 +47,26 @@ pub struct PaperRow {
     pub rmse: Vec<Option<[f64; 2]>>,
 }
 
+/// The paper's Table 1 as `data/paper-table1.json` holds it, compiled in.
+const PAPER_TABLE: &str = include_str!("../../../data/paper-table1.json");
+
 impl PaperTable {
-    /// Reads the copy under `data/`.
+    /// The paper's table, compiled in (`data/paper-table1.json`).
+    pub fn builtin() -> Self {
+        serde_json::from_str(PAPER_TABLE).expect("data/paper-table1.json is valid")
+    }
+
+    /// Reads a copy of the paper's table from `path`.
     pub fn load(path: &Path) -> Result<Self> {
         let text =
             std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
     }
 
-    /// The paper's `[mean, std]` for a system, metric and method, if reported.
-    pub fn value(&self, system: &str, metric: Metric, method: &str) -> Option<[f64; 2]> {
+    /// The paper's `[mean, std]` for a system, metric and column, if reported.
+    pub fn value(&self, system: &str, metric: Metric, method: Column) -> Option<[f64; 2]> {
         let row = self.systems.get(&paper_system_name(system))?;
-        let column = self
-            .methods
-            .iter()
-            .position(|m| m == method_title(method))?;
+        let column = self.methods.iter().position(|m| m == method.title())?;
         let values = match metric {
             Metric::Mae => &row.mae,
             Metric::Rmse => &row.rmse,
@@ -121,7 +104,7 @@ impl Metric {
 /// Every method's evaluations on one protocol, keyed by method (table column): one per training
 /// seed, in seed order (a method without training, stable-linear, has the same evaluation under
 /// every seed).
-pub type SeedEvaluations = BTreeMap<String, Vec<Evaluation>>;
+pub type SeedEvaluations = BTreeMap<Column, Vec<Evaluation>>;
 
 /// One system's results: every method evaluated on its test protocol.
 #[derive(Clone, Debug, Serialize)]
@@ -139,7 +122,7 @@ pub struct SystemResults {
     /// The paired comparisons of the evaluations ([`comparisons`]).
     pub comparisons: Vec<Comparison>,
     /// Methods the paper did not run on this system.
-    pub beyond_paper: Vec<String>,
+    pub beyond_paper: Vec<Column>,
     /// Ground-truth rollouts of the test protocol that converge, of how many.
     pub truth_converged: (usize, usize),
     /// The same test tasks and contexts from initial states outside the training box.
@@ -148,7 +131,7 @@ pub struct SystemResults {
 
 impl SystemResults {
     /// The in-box evaluations, each method's seeds pooled.
-    pub fn pooled(&self) -> BTreeMap<String, Evaluation> {
+    pub fn pooled(&self) -> BTreeMap<Column, Evaluation> {
         pooled(&self.evaluations)
     }
 }
@@ -169,10 +152,10 @@ pub struct OutOfBox {
 }
 
 /// Each method's evaluations with its seeds pooled ([`Evaluation::pooled`]).
-pub fn pooled(evaluations: &SeedEvaluations) -> BTreeMap<String, Evaluation> {
+pub fn pooled(evaluations: &SeedEvaluations) -> BTreeMap<Column, Evaluation> {
     evaluations
         .iter()
-        .map(|(method, seeds)| (method.clone(), Evaluation::pooled(seeds)))
+        .map(|(&method, seeds)| (method, Evaluation::pooled(seeds)))
         .collect()
 }
 
@@ -180,20 +163,20 @@ pub fn pooled(evaluations: &SeedEvaluations) -> BTreeMap<String, Evaluation> {
 /// method against ICL, LILAD against every other method, and two diagnostics: LILAD's `G`
 /// uncertified against ICL (what training did to `G`) and LILAD against it (what the
 /// certificate costs or gains).
-pub fn comparison_pairs(columns: &[&str]) -> Vec<(&'static str, &'static str)> {
-    let mut pairs: Vec<(&'static str, &'static str)> = Vec::new();
-    for &m in &METHODS {
-        if m != "icl" {
-            pairs.push((m, "icl"));
+pub fn comparison_pairs(columns: &[Column]) -> Vec<(Column, Column)> {
+    let mut pairs: Vec<(Column, Column)> = Vec::new();
+    for m in MethodId::ALL {
+        if m != MethodId::Icl {
+            pairs.push((m.into(), Column::Icl));
         }
     }
-    for &m in &METHODS {
-        if m != "icl" && m != "lilad" {
-            pairs.push(("lilad", m));
+    for m in MethodId::ALL {
+        if m != MethodId::Icl && m != MethodId::Lilad {
+            pairs.push((Column::Lilad, m.into()));
         }
     }
-    pairs.push((LILAD_UNCERTIFIED, "icl"));
-    pairs.push(("lilad", LILAD_UNCERTIFIED));
+    pairs.push((Column::LiladUncertified, Column::Icl));
+    pairs.push((Column::Lilad, Column::LiladUncertified));
     pairs.retain(|(a, b)| columns.contains(a) && columns.contains(b));
     pairs
 }
@@ -201,12 +184,12 @@ pub fn comparison_pairs(columns: &[&str]) -> Vec<(&'static str, &'static str)> {
 /// The paired comparisons of [`comparison_pairs`] among the methods evaluated.
 pub fn comparisons(
     evaluations: &SeedEvaluations,
-    columns: &[&str],
+    columns: &[Column],
     bootstrap: &BootstrapConfig,
 ) -> Result<Vec<Comparison>> {
     comparison_pairs(columns)
         .into_iter()
-        .filter_map(|(a, b)| Some((evaluations.get(a)?, evaluations.get(b)?)))
+        .filter_map(|(a, b)| Some((evaluations.get(&a)?, evaluations.get(&b)?)))
         .map(|(a, b)| Ok(compare(a, b, bootstrap)?))
         .collect()
 }
@@ -286,9 +269,9 @@ fn significant(v: f64) -> String {
 
 /// The Markdown table: for each system and metric, ours (and the paper's in parentheses), the
 /// best of ours in bold; then the converged shares.
-pub fn markdown(results: &[SystemResults], paper: &PaperTable, methods: &[&str]) -> String {
+pub fn markdown(results: &[SystemResults], paper: &PaperTable, methods: &[Column]) -> String {
     let mut out = String::new();
-    let header: Vec<&str> = methods.iter().map(|m| method_title(m)).collect();
+    let header: Vec<&str> = methods.iter().map(|m| m.title()).collect();
     let _ = writeln!(out, "| Env | dim | Metric | {} |", header.join(" | "));
     let _ = writeln!(out, "|---|---|---|{}", "---|".repeat(methods.len()));
     for system in results {
@@ -297,16 +280,16 @@ pub fn markdown(results: &[SystemResults], paper: &PaperTable, methods: &[&str])
             let best = best_mean(&pooled, methods, metric);
             let cells: Vec<String> = methods
                 .iter()
-                .map(|m| {
-                    let Some(evaluation) = pooled.get(*m) else {
+                .map(|&m| {
+                    let Some(evaluation) = pooled.get(&m) else {
                         return "—".into();
                     };
                     let summary = metric.of(evaluation);
                     let mut cell = format_summary(summary);
-                    if summary.mean == best && !is_diagnostic(m) {
+                    if summary.mean == best && !m.is_diagnostic() {
                         cell = format!("**{cell}**");
                     }
-                    if let Some(spread) = seed_spread(&system.evaluations[*m], metric) {
+                    if let Some(spread) = seed_spread(&system.evaluations[&m], metric) {
                         cell.push(' ');
                         cell.push_str(&spread);
                     }
@@ -314,7 +297,7 @@ pub fn markdown(results: &[SystemResults], paper: &PaperTable, methods: &[&str])
                         Some([mean, std]) => {
                             let _ = write!(cell, " (paper {mean} ± {std})");
                         }
-                        None if system.beyond_paper.iter().any(|b| b == m) => {
+                        None if system.beyond_paper.contains(&m) => {
                             cell.push_str(" (beyond the paper)");
                         }
                         None => {}
@@ -342,7 +325,7 @@ pub fn markdown(results: &[SystemResults], paper: &PaperTable, methods: &[&str])
         let pooled = system.pooled();
         let cells: Vec<String> = methods
             .iter()
-            .map(|m| pooled.get(*m).map_or("—".into(), converged_cell))
+            .map(|m| pooled.get(m).map_or("—".into(), converged_cell))
             .collect();
         let _ = writeln!(
             out,
@@ -409,11 +392,8 @@ pub fn comparison_cell(c: &Comparison) -> String {
 
 /// `LILAD vs ICL`, a comparison's row title.
 fn comparison_title(c: &Comparison) -> String {
-    format!(
-        "{} vs {}",
-        method_title(&c.method),
-        method_title(&c.baseline)
-    )
+    let title = |name: &str| Column::of_name(name).map_or("?", Column::title);
+    format!("{} vs {}", title(&c.method), title(&c.baseline))
 }
 
 /// The paired comparisons, one table per protocol: a row per comparison, a column per system.
@@ -492,11 +472,15 @@ fn comparisons_markdown(out: &mut String, results: &[SystemResults]) {
 
 /// The smallest finite mean of `metric` among the methods (not the diagnostics) of
 /// `evaluations`: the one a table prints in bold.
-fn best_mean(evaluations: &BTreeMap<String, Evaluation>, methods: &[&str], metric: Metric) -> f64 {
+fn best_mean(
+    evaluations: &BTreeMap<Column, Evaluation>,
+    methods: &[Column],
+    metric: Metric,
+) -> f64 {
     methods
         .iter()
-        .filter(|m| !is_diagnostic(m))
-        .filter_map(|m| evaluations.get(*m))
+        .filter(|m| !m.is_diagnostic())
+        .filter_map(|m| evaluations.get(m))
         .map(|e| metric.of(e).mean)
         .filter(|v| v.is_finite())
         .fold(f64::INFINITY, f64::min)
@@ -513,8 +497,8 @@ fn certificates_markdown(out: &mut String, results: &[SystemResults]) {
     let rows: Vec<(String, [CertificateSummary; 2])> = results
         .iter()
         .filter_map(|system| {
-            let in_box = system.evaluations.get("lilad")?;
-            let out_of_box = system.out_of_box.evaluations.get("lilad");
+            let in_box = system.evaluations.get(&Column::Lilad)?;
+            let out_of_box = system.out_of_box.evaluations.get(&Column::Lilad);
             Some((
                 paper_system_name(&system.system),
                 [
@@ -557,11 +541,11 @@ fn certificates_markdown(out: &mut String, results: &[SystemResults]) {
 }
 
 /// The out-of-box table: MAE, converged and diverged rollouts of every method.
-fn out_of_box_markdown(out: &mut String, results: &[SystemResults], methods: &[&str]) {
+fn out_of_box_markdown(out: &mut String, results: &[SystemResults], methods: &[Column]) {
     if results.iter().all(|s| s.out_of_box.evaluations.is_empty()) {
         return;
     }
-    let header: Vec<&str> = methods.iter().map(|m| method_title(m)).collect();
+    let header: Vec<&str> = methods.iter().map(|m| m.title()).collect();
     let _ = writeln!(
         out,
         "\nOut of the training box: the same test tasks and contexts, rolled out from the test \
@@ -582,10 +566,10 @@ fn out_of_box_markdown(out: &mut String, results: &[SystemResults], methods: &[&
         }
         let pooled = pooled(&ood.evaluations);
         let best = best_mean(&pooled, methods, Metric::Mae);
-        let row = |cell: &dyn Fn(&str, &Evaluation) -> String| {
+        let row = |cell: &dyn Fn(Column, &Evaluation) -> String| {
             let cells: Vec<String> = methods
                 .iter()
-                .map(|m| pooled.get(*m).map_or("—".into(), |e| cell(m, e)))
+                .map(|&m| pooled.get(&m).map_or("—".into(), |e| cell(m, e)))
                 .collect();
             cells.join(" | ")
         };
@@ -600,10 +584,10 @@ fn out_of_box_markdown(out: &mut String, results: &[SystemResults], methods: &[&
                 "MAE",
                 row(&|m, e| {
                     let mut cell = format_summary(e.mae);
-                    if e.mae.mean == best && !is_diagnostic(m) {
+                    if e.mae.mean == best && !m.is_diagnostic() {
                         cell = format!("**{cell}**");
                     }
-                    if let Some(spread) = seed_spread(&ood.evaluations[m], Metric::Mae) {
+                    if let Some(spread) = seed_spread(&ood.evaluations[&m], Metric::Mae) {
                         cell.push(' ');
                         cell.push_str(&spread);
                     }
@@ -634,7 +618,7 @@ fn out_of_box_markdown(out: &mut String, results: &[SystemResults], methods: &[&
 /// The CSV table: one row per protocol (`in_box`, `out_of_box`), system, metric and method
 /// (the mean and std over every seed's rollouts, the smallest and largest per-seed mean), then
 /// one row per paired comparison (metric `MAE relative`: the method against `baseline`).
-pub fn csv(results: &[SystemResults], paper: &PaperTable, methods: &[&str]) -> Result<String> {
+pub fn csv(results: &[SystemResults], paper: &PaperTable, methods: &[Column]) -> Result<String> {
     let mut writer = csv::Writer::from_writer(Vec::new());
     writer.write_record([
         "protocol",
@@ -669,8 +653,8 @@ pub fn csv(results: &[SystemResults], paper: &PaperTable, methods: &[&str]) -> R
         for (protocol, evaluations, comparisons) in protocols {
             let pooled = pooled(evaluations);
             for metric in [Metric::Mae, Metric::Rmse] {
-                for m in methods {
-                    let Some(evaluation) = pooled.get(*m) else {
+                for &m in methods {
+                    let Some(evaluation) = pooled.get(&m) else {
                         continue;
                     };
                     let summary = metric.of(evaluation);
@@ -679,7 +663,7 @@ pub fn csv(results: &[SystemResults], paper: &PaperTable, methods: &[&str]) -> R
                         .then(|| paper.value(&system.system, metric, m))
                         .flatten();
                     let seed_means: Vec<f64> =
-                        evaluations[*m].iter().map(|e| metric.of(e).mean).collect();
+                        evaluations[&m].iter().map(|e| metric.of(e).mean).collect();
                     let extreme = |f: fn(f64, f64) -> f64, start: f64| {
                         seed_means.iter().copied().fold(start, f).to_string()
                     };
@@ -729,6 +713,34 @@ pub fn csv(results: &[SystemResults], paper: &PaperTable, methods: &[&str]) -> R
     Ok(String::from_utf8(writer.into_inner()?)?)
 }
 
+/// Writes `<root>/table1.md`, `table1.csv` and `table1.json` (every rollout's errors, each
+/// certificate) from the systems finished so far, each atomically.
+pub fn write_tables(
+    root: &Path,
+    results: &[SystemResults],
+    paper: &PaperTable,
+    methods: &[Column],
+) -> Result<()> {
+    write_atomic(
+        &root.join("table1.md"),
+        markdown(results, paper, methods).as_bytes(),
+    )?;
+    write_atomic(
+        &root.join("table1.csv"),
+        csv(results, paper, methods)?.as_bytes(),
+    )?;
+    let json = serde_json::json!({
+        "paper_source": paper.source,
+        "metrics": "MAE and RMSE per rollout over steps 1..=horizon and all coordinates; mean and population std over tasks x initial states",
+        "systems": results,
+    });
+    write_atomic(
+        &root.join("table1.json"),
+        serde_json::to_string_pretty(&json)?.as_bytes(),
+    )?;
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -763,32 +775,28 @@ mod tests {
     }
 
     fn paper() -> PaperTable {
-        let path = crate::util::workspace_root().join("data/paper-table1.json");
-        PaperTable::load(&path).unwrap()
+        PaperTable::builtin()
     }
 
     #[test]
     fn the_paper_table_reads_back_its_own_numbers() {
         let paper = paper();
         assert_eq!(
-            paper.value("sp", Metric::Mae, "lilad"),
+            paper.value("sp", Metric::Mae, Column::Lilad),
             Some([0.004, 0.020])
         );
         assert_eq!(
-            paper.value("dp", Metric::Rmse, "stable-linear"),
+            paper.value("dp", Metric::Rmse, Column::StableLinear),
             Some([0.42, 0.25])
         );
-        assert_eq!(paper.value("pde", Metric::Mae, "maml"), None);
+        assert_eq!(paper.value("pde", Metric::Mae, Column::Maml), None);
     }
 
     #[test]
     fn the_best_mean_is_bold_and_the_paper_is_beside_ours() {
         let mut evaluations = BTreeMap::new();
-        evaluations.insert("icl".to_string(), vec![evaluation("icl", &[0.1, 0.3])]);
-        evaluations.insert(
-            "lilad".to_string(),
-            vec![evaluation("lilad", &[0.01, 0.03])],
-        );
+        evaluations.insert(Column::Icl, vec![evaluation("icl", &[0.1, 0.3])]);
+        evaluations.insert(Column::Lilad, vec![evaluation("lilad", &[0.01, 0.03])]);
         let results = vec![SystemResults {
             system: "sp".into(),
             dim: 2,
@@ -806,14 +814,14 @@ mod tests {
                 comparisons: vec![],
             },
         }];
-        let md = markdown(&results, &paper(), &["icl", "lilad"]);
+        let md = markdown(&results, &paper(), &[Column::Icl, Column::Lilad]);
         let mae_row = md.lines().find(|l| l.contains("| MAE |")).unwrap();
         assert_eq!(
             mae_row,
             "| SP | 2 | MAE | 0.200 ± 0.100 (paper 0.018 ± 0.068) | **0.0200 ± 0.0100** (paper 0.004 ± 0.02) |"
         );
         assert!(md.contains("| SP | 0.1 | 0/2 | 2/2 |"), "{md}");
-        let csv = csv(&results, &paper(), &["icl", "lilad"]).unwrap();
+        let csv = csv(&results, &paper(), &[Column::Icl, Column::Lilad]).unwrap();
         assert_eq!(csv.lines().count(), 1 + 4);
         assert!(
             csv.contains("in_box,sp,2,MAE,lilad,0.02,0.01,0.004,0.02,1,0"),
@@ -841,17 +849,17 @@ mod tests {
     #[test]
     fn the_certificates_and_the_out_of_box_table_are_reported() {
         let mut in_box = BTreeMap::new();
-        in_box.insert("icl".to_string(), vec![evaluation("icl", &[0.1, 0.3])]);
-        in_box.insert("lilad".to_string(), vec![certified(&[0.01, 0.03], 1, 10)]);
+        in_box.insert(Column::Icl, vec![evaluation("icl", &[0.1, 0.3])]);
+        in_box.insert(Column::Lilad, vec![certified(&[0.01, 0.03], 1, 10)]);
         let mut out = BTreeMap::new();
         let mut icl = evaluation("icl", &[f64::INFINITY, 0.3]);
         icl.rollouts[0].diverged = true;
         icl.diverged = 1;
-        out.insert("icl".to_string(), vec![icl]);
-        out.insert("lilad".to_string(), vec![certified(&[0.02, 0.04], 3, 10)]);
+        out.insert(Column::Icl, vec![icl]);
+        out.insert(Column::Lilad, vec![certified(&[0.02, 0.04], 3, 10)]);
         out.insert(
-            LILAD_UNCERTIFIED.to_string(),
-            vec![evaluation(LILAD_UNCERTIFIED, &[0.01, 0.02])],
+            Column::LiladUncertified,
+            vec![evaluation("lilad-uncertified", &[0.01, 0.02])],
         );
         let results = vec![SystemResults {
             system: "sp".into(),
@@ -870,7 +878,7 @@ mod tests {
                 comparisons: vec![],
             },
         }];
-        let summary = CertificateSummary::of(&results[0].evaluations["lilad"][0]);
+        let summary = CertificateSummary::of(&results[0].evaluations[&Column::Lilad][0]);
         assert_eq!(
             summary,
             CertificateSummary {
@@ -880,7 +888,7 @@ mod tests {
                 resolved: 20,
             }
         );
-        let columns = ["icl", "lilad", LILAD_UNCERTIFIED];
+        let columns = [Column::Icl, Column::Lilad, Column::LiladUncertified];
         let md = markdown(&results, &paper(), &columns);
         assert!(md.contains("| SP | 1/2 | 10.0% | 1/2 | 30.0% |"), "{md}");
         // ICL's infinite MAE is "diverged"; the diagnostic column is never bold, though its

@@ -1,4 +1,4 @@
-//! `cargo xtask predict`: adapt a trained model to a user's own pairs and roll it out.
+//! `lilad predict`: adapt a trained model to a user's own pairs and roll it out.
 //!
 //! A LILAD model rolls out certified, `x_{k+1} = gamma(x_k) G(x_k | C)`, and reports `gamma`
 //! and `V` at every step with the rollout's certificate; an ICL model rolls out plainly.
@@ -26,7 +26,7 @@ enum Format {
     Npy,
 }
 
-/// Arguments of `cargo xtask predict`.
+/// Arguments of `lilad predict`.
 #[derive(clap::Args)]
 pub struct Args {
     /// A trained model directory (the `model/` of a training run).

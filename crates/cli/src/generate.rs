@@ -1,4 +1,4 @@
-//! `cargo xtask generate`: a multi-task pool file.
+//! `lilad generate`: a multi-task pool file.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -9,7 +9,7 @@ use lilad_dataset::{PoolConfig, TaskPool};
 
 use crate::util::load_system;
 
-/// Arguments of `cargo xtask generate`.
+/// Arguments of `lilad generate`.
 #[derive(clap::Args)]
 pub struct Args {
     /// System: sp, dp, mg, seir, pde, or a path to a system .toml file.

@@ -5,11 +5,11 @@ mod common;
 use std::path::Path;
 use std::process::Command;
 
-use common::{stderr, xtask};
+use common::{lilad, stderr};
 
 #[test]
 fn simulate_writes_json_with_steps_plus_one_states() {
-    let out = xtask(&[
+    let out = lilad(&[
         "simulate",
         "--system",
         "dp",
@@ -33,7 +33,7 @@ fn simulate_writes_json_with_steps_plus_one_states() {
 
 #[test]
 fn simulate_csv_uses_the_given_parameters() {
-    let out = xtask(&[
+    let out = lilad(&[
         "simulate",
         "--system",
         "sp",
@@ -89,7 +89,7 @@ fn simulate_rejects_bad_input_with_clear_messages() {
         ),
     ];
     for (args, expected) in cases {
-        let out = xtask(&[&["simulate"], args].concat());
+        let out = lilad(&[&["simulate"], args].concat());
         assert!(!out.status.success());
         let message = stderr(&out);
         assert!(message.contains(expected), "{args:?}: {message}");
@@ -101,9 +101,9 @@ fn simulate_rejects_bad_input_with_clear_messages() {
 fn a_broken_system_file_names_file_and_field() {
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("my-sp.toml");
-    let sp = include_str!("../../data/systems/sp.toml").replace("dt = 0.5", "dt = -1.0");
+    let sp = include_str!("../../../data/systems/sp.toml").replace("dt = 0.5", "dt = -1.0");
     std::fs::write(&file, sp).unwrap();
-    let out = xtask(&[
+    let out = lilad(&[
         "simulate",
         "--system",
         file.to_str().unwrap(),
@@ -124,7 +124,7 @@ fn a_broken_system_file_names_file_and_field() {
 fn generate_writes_a_pool_that_loads() {
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("pools").join("mg.pool");
-    let out = xtask(&[
+    let out = lilad(&[
         "generate",
         "--system",
         "mg",
@@ -148,7 +148,7 @@ fn generate_writes_a_pool_that_loads() {
 
 #[test]
 fn systems_lists_every_system() {
-    let out = xtask(&["systems", "--draws", "200", "--json"]);
+    let out = lilad(&["systems", "--draws", "200", "--json"]);
     assert!(out.status.success(), "{}", stderr(&out));
     let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let names: Vec<&str> = json
@@ -182,7 +182,7 @@ fn fit_stable_linear_reads_a_csv_and_prints_json() {
         "x1,x2,y1,y2\n# a comment\n1,0,2,0\n0,1,0,2\n1,1,2,2\n",
     )
     .unwrap();
-    let out = xtask(&[
+    let out = lilad(&[
         "fit-stable-linear",
         "--pairs",
         file.to_str().unwrap(),
@@ -200,7 +200,7 @@ fn fit_stable_linear_reads_a_csv_and_prints_json() {
     );
 
     std::fs::write(&file, "1,0,2,0\n0,1,0,oops\n").unwrap();
-    let out = xtask(&["fit-stable-linear", "--pairs", file.to_str().unwrap()]);
+    let out = lilad(&["fit-stable-linear", "--pairs", file.to_str().unwrap()]);
     assert!(!out.status.success());
     assert!(
         stderr(&out).contains("pairs.csv: line 2, column 4: `oops` is not a number"),
@@ -214,7 +214,7 @@ fn a_trained_model_predicts_from_a_users_pairs_and_rejects_a_wrong_dimension() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("sp-lilad");
     let pools = dir.path().join("pools");
-    let out = xtask(&[
+    let out = lilad(&[
         "train",
         "--system",
         "sp",
@@ -243,7 +243,7 @@ fn a_trained_model_predicts_from_a_users_pairs_and_rejects_a_wrong_dimension() {
     );
 
     // A context from the true pendulum: x then f(x), via `simulate`.
-    let sim = xtask(&[
+    let sim = lilad(&[
         "simulate", "--system", "sp", "--x0", "0.6,0", "--steps", "12", "--format", "json",
     ]);
     let json: serde_json::Value = serde_json::from_slice(&sim.stdout).unwrap();
@@ -269,7 +269,7 @@ fn a_trained_model_predicts_from_a_users_pairs_and_rejects_a_wrong_dimension() {
             "0.5,-0.2",
         ];
         args.extend_from_slice(rest);
-        xtask(&args)
+        lilad(&args)
     };
     let out = predict(&context, &["--steps", "30", "--format", "json"]);
     assert!(out.status.success(), "{}", stderr(&out));
@@ -317,7 +317,7 @@ fn a_trained_model_predicts_from_a_users_pairs_and_rejects_a_wrong_dimension() {
 #[test]
 fn train_rejects_a_config_file_with_a_misspelt_field() {
     let dir = tempfile::tempdir().unwrap();
-    let out = xtask(&[
+    let out = lilad(&[
         "train",
         "--system",
         "sp",
@@ -333,7 +333,7 @@ fn train_rejects_a_config_file_with_a_misspelt_field() {
         .replace("batch_tasks", "batch_task");
     let config = dir.path().join("bad.toml");
     std::fs::write(&config, text).unwrap();
-    let out = xtask(&[
+    let out = lilad(&[
         "train",
         "--system",
         "sp",
@@ -371,7 +371,7 @@ fn a_rerun_reuses_the_cached_models_gives_the_same_table_and_keeps_training_time
     let manifest = || -> serde_json::Value {
         serde_json::from_str(&std::fs::read_to_string(root.join("manifest.json")).unwrap()).unwrap()
     };
-    let first = xtask(&args);
+    let first = lilad(&args);
     assert!(first.status.success(), "{}", stderr(&first));
     let table = std::fs::read_to_string(root.join("table1.csv")).unwrap();
     let trained = manifest();
@@ -383,7 +383,7 @@ fn a_rerun_reuses_the_cached_models_gives_the_same_table_and_keeps_training_time
     let seconds = model["training_seconds"].as_f64().unwrap();
     assert!(seconds > 0.0, "{model}");
 
-    let second = xtask(&args);
+    let second = lilad(&args);
     assert!(second.status.success(), "{}", stderr(&second));
     let rerun = manifest();
     let model = &rerun["models"][0];
@@ -409,7 +409,7 @@ fn the_table_is_the_same_whatever_number_of_models_train_at_once() {
     let dir = tempfile::tempdir().unwrap();
     let run = |jobs: &str| {
         let out_dir = dir.path().join(format!("jobs-{jobs}"));
-        let out = xtask(&[
+        let out = lilad(&[
             "reproduce-table1",
             "--profile",
             "smoke",
@@ -457,7 +457,7 @@ fn the_table_is_the_same_whatever_number_of_models_train_at_once() {
     assert_eq!(models, expected);
     assert_eq!(models_side_by_side, expected);
 
-    let out = xtask(&[
+    let out = lilad(&[
         "reproduce-table1",
         "--jobs",
         "0",
@@ -468,16 +468,16 @@ fn the_table_is_the_same_whatever_number_of_models_train_at_once() {
     assert!(stderr(&out).contains("--jobs"), "{}", stderr(&out));
 }
 
-/// Runs xtask with stderr going to the file `log`, as `cargo xtask ... 2> log` does; returns
+/// Runs lilad with stderr going to the file `log`, as `lilad ... 2> log` does; returns
 /// whether it succeeded, its stdout and the log.
-fn xtask_logged(args: &[&str], log: &Path) -> (bool, String, String) {
+fn lilad_logged(args: &[&str], log: &Path) -> (bool, String, String) {
     let file = std::fs::File::create(log).unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_xtask"))
+    let out = Command::new(env!("CARGO_BIN_EXE_lilad"))
         .args(args)
         .stdout(std::process::Stdio::piped())
         .stderr(file)
         .output()
-        .expect("xtask runs");
+        .expect("lilad runs");
     let text = std::fs::read_to_string(log).unwrap();
     (
         out.status.success(),
@@ -526,7 +526,7 @@ fn training_into_a_log_file_prints_stage_and_step_lines_and_quiet_prints_none() 
             pools.to_str().unwrap(),
         ];
         args.extend_from_slice(extra);
-        xtask_logged(&args, &log)
+        lilad_logged(&args, &log)
     };
 
     let (ok, stdout, text) = train("run", &["--log-every", "5"]);
@@ -616,7 +616,7 @@ fn reproducing_into_a_log_file_prints_a_line_per_stage() {
         "--out",
         dir.path().to_str().unwrap(),
     ];
-    let (ok, stdout, text) = xtask_logged(&args, &log);
+    let (ok, stdout, text) = lilad_logged(&args, &log);
     assert!(ok, "{text}");
     assert!(stdout.contains("MAE"), "the table on stdout: {stdout}");
     let lines = progress_lines(&text);
@@ -652,7 +652,7 @@ fn reproducing_into_a_log_file_prints_a_line_per_stage() {
         assert!(has(needle), "no `{needle}` in\n{text}");
     }
 
-    let (ok, quiet_stdout, text) = xtask_logged(&[&args[..], &["--quiet"]].concat(), &log);
+    let (ok, quiet_stdout, text) = lilad_logged(&[&args[..], &["--quiet"]].concat(), &log);
     assert!(ok, "{text}");
     assert_eq!(quiet_stdout, stdout, "--quiet keeps the table");
     assert!(progress_lines(&text).is_empty(), "{text}");
@@ -679,7 +679,7 @@ fn a_corrupted_cached_model_is_named_and_trained_again() {
         "--quiet",
         "--skip-stress",
     ];
-    let (ok, _, text) = xtask_logged(&args, &log);
+    let (ok, _, text) = lilad_logged(&args, &log);
     assert!(ok, "{text}");
     let models = dir.path().join("smoke").join("models");
     let entry = |method: &str| {
@@ -696,7 +696,7 @@ fn a_corrupted_cached_model_is_named_and_trained_again() {
     std::fs::write(icl.join("model").join("trained.json"), "{\"meth").unwrap();
     std::fs::write(maml.join("model.bpk"), b"torn").unwrap();
 
-    let (ok, _, text) = xtask_logged(&args, &log);
+    let (ok, _, text) = lilad_logged(&args, &log);
     assert!(ok, "{text}");
     for (dir, why) in [(&icl, "trained.json"), (&maml, "model.bpk")] {
         let prefix = format!("warning: rejected the cached model {}: ", dir.display());
@@ -715,7 +715,7 @@ fn a_corrupted_cached_model_is_named_and_trained_again() {
         assert_eq!(model["reused"], false, "{model}");
     }
     // Trained again, the entries load on the next run.
-    let (ok, _, text) = xtask_logged(&args, &log);
+    let (ok, _, text) = lilad_logged(&args, &log);
     assert!(ok && !text.contains("warning"), "{text}");
 }
 
@@ -736,7 +736,7 @@ fn smoke_sp(dir: &Path, extra: &[&str]) -> (String, serde_json::Value, serde_jso
         "--skip-stress",
     ];
     args.extend_from_slice(extra);
-    let out = xtask(&args);
+    let out = lilad(&args);
     assert!(out.status.success(), "{extra:?}: {}", stderr(&out));
     let root = dir.join("smoke");
     let read = |name: &str| std::fs::read_to_string(root.join(name)).unwrap();
@@ -832,12 +832,12 @@ fn more_test_tasks_widen_the_protocol_and_reuse_the_models() {
 #[test]
 fn bad_seed_and_task_counts_name_their_flag() {
     for (flag, value) in [("--seeds", "0"), ("--test-tasks", "0"), ("--seeds", "two")] {
-        let out = xtask(&["reproduce-table1", "--profile", "smoke", flag, value]);
+        let out = lilad(&["reproduce-table1", "--profile", "smoke", flag, value]);
         assert!(!out.status.success(), "{flag} {value}");
         let message = stderr(&out);
         assert!(message.contains(flag), "{flag} {value}: {message}");
     }
-    let out = xtask(&["stress", "--profile", "smoke", "--skip-stress"]);
+    let out = lilad(&["stress", "--profile", "smoke", "--skip-stress"]);
     assert!(!out.status.success());
     assert!(stderr(&out).contains("--skip-stress"), "{}", stderr(&out));
 }
@@ -845,7 +845,7 @@ fn bad_seed_and_task_counts_name_their_flag() {
 #[test]
 fn stress_writes_its_tables_and_figure_3() {
     let dir = tempfile::tempdir().unwrap();
-    let out = xtask(&[
+    let out = lilad(&[
         "stress",
         "--profile",
         "smoke",
@@ -892,4 +892,32 @@ fn stress_writes_its_tables_and_figure_3() {
     assert_eq!(cells[0]["methods"]["lilad"]["rollouts"], 20);
     let png = image::open(root.join("figures").join("figure3.png")).unwrap();
     assert!(png.width() > 1000 && png.height() > 300);
+}
+
+/// The installed command knows nothing of the checkout it was built from: run from an empty
+/// directory elsewhere, it finds its systems and the paper's table compiled in, and writes
+/// under the working directory.
+#[test]
+fn lilad_runs_from_a_directory_outside_the_workspace() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_lilad"))
+        .args([
+            "reproduce-table1",
+            "--profile",
+            "smoke",
+            "--systems",
+            "sp",
+            "--methods",
+            "icl,lilad,stable-linear",
+            "--skip-stress",
+            "--quiet",
+        ])
+        .current_dir(dir.path())
+        .output()
+        .expect("lilad runs");
+    assert!(out.status.success(), "{}", stderr(&out));
+    let table = std::fs::read_to_string(dir.path().join("results/smoke/table1.md")).unwrap();
+    assert!(table.contains("| SP | 2 | MAE |"), "{table}");
+    assert!(table.contains("(paper 0.018 ± 0.068)"), "{table}");
+    assert!(dir.path().join("results/pools").is_dir());
 }

@@ -2,7 +2,7 @@
 //!
 //! MAML and CVaR train on the same pool and the same training split as ICL and LILAD, and are
 //! cached like them: `<root>/models/<system>-<method>-<hash>/` holds the saved model, written
-//! atomically. A cached model that fails to load is named on stderr with the reason and
+//! atomically. A cached model that fails to load is named in a warning with the reason and
 //! trained again.
 
 use std::path::{Path, PathBuf};
@@ -14,9 +14,10 @@ use lilad_baselines::{
 };
 use lilad_dataset::{DynamicsMethod, TaskPool};
 use lilad_tensor::BackendKind;
-use lilad_trainer::Profile;
+use lilad_trainer::{Profile, TrainConfig};
 
-use crate::report::Reporter;
+use crate::method::MethodId;
+use crate::observer::Observer;
 
 /// The configuration of MAML under a profile (batches of at most `train_tasks` tasks).
 pub fn maml_config(profile: Profile, seed: Option<u64>, train_tasks: usize) -> MamlConfig {
@@ -62,8 +63,8 @@ pub struct BaselineRun<'a> {
     pub dir: PathBuf,
     /// Backend.
     pub backend: BackendKind,
-    /// Progress display.
-    pub progress: &'a Reporter,
+    /// Where the training reports its progress.
+    pub progress: &'a dyn Observer,
 }
 
 /// Saves into a staging directory, then moves it into place ([`lilad_trainer::replace_dir`]).
@@ -87,14 +88,47 @@ pub enum BaselineConfig {
 }
 
 impl BaselineConfig {
-    /// The profile's configuration of the trained baseline `name` (`maml` or `cvar`; `None`
-    /// for any other name), in batches of at most `train_tasks` tasks.
-    pub fn of(name: &str, profile: Profile, seed: Option<u64>, train_tasks: usize) -> Option<Self> {
-        match name {
-            "maml" => Some(Self::Maml(maml_config(profile, seed, train_tasks))),
-            "cvar" => Some(Self::Cvar(cvar_config(profile, seed, train_tasks))),
+    /// The profile's configuration of the trained baseline `method` (MAML or CVaR; `None`
+    /// for any other method), in batches of at most `train_tasks` tasks.
+    pub fn of(
+        method: MethodId,
+        profile: Profile,
+        seed: Option<u64>,
+        train_tasks: usize,
+    ) -> Option<Self> {
+        match method {
+            MethodId::Maml => Some(Self::Maml(maml_config(profile, seed, train_tasks))),
+            MethodId::Cvar => Some(Self::Cvar(cvar_config(profile, seed, train_tasks))),
             _ => None,
         }
+    }
+
+    /// The profile's configuration of the trained baseline `method` for the split of the
+    /// in-context configuration `in_context`. MAML's support and query sets shrink to fit a
+    /// pool with fewer pairs per task than they take (a recorded pool of short trajectories;
+    /// the built-in pools are far larger), and a note says so.
+    pub fn for_split(
+        method: MethodId,
+        profile: Profile,
+        in_context: &TrainConfig,
+        observer: &dyn Observer,
+    ) -> Option<Self> {
+        let train_tasks = in_context.pool_tasks - in_context.validation_tasks;
+        let mut config = Self::of(method, profile, None, train_tasks)?;
+        let pairs = in_context.pairs_per_task;
+        if let Self::Maml(maml) = &mut config
+            && maml.support_pairs + maml.query_pairs > pairs
+        {
+            let support = maml.support_pairs.min((pairs / 3).max(1));
+            let query = maml.query_pairs.min(pairs - support);
+            observer.note(&format!(
+                "note: MAML's {} support and {} query pairs exceed the pool's {pairs} pairs per \
+                 task; using {support} and {query}",
+                maml.support_pairs, maml.query_pairs
+            ));
+            (maml.support_pairs, maml.query_pairs) = (support, query);
+        }
+        Some(config)
     }
 
     /// The same configuration with its seed advanced by `offset` (0: unchanged), for the
@@ -126,16 +160,16 @@ impl BaselineConfig {
 
 impl BaselineRun<'_> {
     /// `<system>-<method>`, the label of the bar and the lines.
-    fn label(&self, method: &str) -> String {
-        format!("{}-{method}", self.system)
+    fn label(&self, method: MethodId) -> String {
+        crate::training::label(self.system, method.name())
     }
 
     /// The model cached in `dir`, loaded with `load`: `None` when there is none, or when the
-    /// one there fails to load, which is then named on stderr with the reason and removed so
+    /// one there fails to load, which is then named in a warning with the reason and removed so
     /// that it is trained again.
     fn cached<M>(
         &self,
-        method: &str,
+        method: MethodId,
         load: impl FnOnce(&Path) -> Result<M, BaselineError>,
     ) -> Result<Option<M>> {
         if !self.dir.join(lilad_baselines::CONFIG_FILE).is_file() {
@@ -143,7 +177,7 @@ impl BaselineRun<'_> {
         }
         match load(&self.dir) {
             Ok(model) => {
-                self.progress.line(format!(
+                self.progress.line(&format!(
                     "{}: finished model in {} reused",
                     self.label(method),
                     self.dir.display()
@@ -151,7 +185,7 @@ impl BaselineRun<'_> {
                 Ok(Some(model))
             }
             Err(err) => {
-                self.progress.warn(format!(
+                self.progress.warn(&format!(
                     "rejected the cached model {}: {err}; training it again",
                     self.dir.display()
                 ));
@@ -165,33 +199,37 @@ impl BaselineRun<'_> {
 
 /// Trains MAML (or loads it when `run.dir` holds a finished model); whether it was loaded.
 fn maml(run: &BaselineRun<'_>, config: &MamlConfig) -> Result<(MamlModel, bool)> {
-    if let Some(model) = run.cached("maml", |dir| MamlModel::load(dir, &run.backend.device()))? {
+    if let Some(model) = run.cached(MethodId::Maml, |dir| {
+        MamlModel::load(dir, &run.backend.device())
+    })? {
         return Ok((model, true));
     }
     let device = run.backend.autodiff_device();
     let mut bar = run
         .progress
-        .training(&run.label("maml"), config.steps as u64);
+        .training(&run.label(MethodId::Maml), config.steps as u64);
     bar.start(0);
     let model = train_maml(run.pool, run.train_tasks, config, &device, |p| {
         let message = format!("support {:.4} query {:.4}", p.support_loss, p.query_loss);
         bar.update(p.step as u64, message, false);
     })
     .with_context(|| format!("training MAML on {}", run.system))?;
-    bar.finish();
+    drop(bar);
     save_atomically(&run.dir, |dir| Ok(model.save(dir)?))?;
     Ok((MamlModel::load(&run.dir, &run.backend.device())?, false))
 }
 
 /// Trains CVaR (or loads it when `run.dir` holds a finished model); whether it was loaded.
 fn cvar(run: &BaselineRun<'_>, config: &CvarConfig) -> Result<(CvarModel, bool)> {
-    if let Some(model) = run.cached("cvar", |dir| CvarModel::load(dir, &run.backend.device()))? {
+    if let Some(model) = run.cached(MethodId::Cvar, |dir| {
+        CvarModel::load(dir, &run.backend.device())
+    })? {
         return Ok((model, true));
     }
     let device = run.backend.autodiff_device();
     let mut bar = run
         .progress
-        .training(&run.label("cvar"), config.steps as u64);
+        .training(&run.label(MethodId::Cvar), config.steps as u64);
     bar.start(0);
     let model = train_cvar(run.pool, run.train_tasks, config, &device, |p| {
         let message = format!(
@@ -201,7 +239,7 @@ fn cvar(run: &BaselineRun<'_>, config: &CvarConfig) -> Result<(CvarModel, bool)>
         bar.update(p.step as u64, message, false);
     })
     .with_context(|| format!("training CVaR on {}", run.system))?;
-    bar.finish();
+    drop(bar);
     save_atomically(&run.dir, |dir| Ok(model.save(dir)?))?;
     Ok((CvarModel::load(&run.dir, &run.backend.device())?, false))
 }

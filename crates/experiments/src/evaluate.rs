@@ -1,4 +1,4 @@
-//! `cargo xtask evaluate`: trained models scored on a recorded pool's held-out trajectories.
+//! Trained models scored on a recorded pool's held-out trajectories ([`evaluate_pool`]).
 //!
 //! For each held-out trajectory `x_0, ..., x_{T-1}` and each method:
 //! - the first `n` pairs `(x_j, x_{j+1})`, `j < n`, are the context the method adapts to
@@ -10,46 +10,55 @@
 //!   `x_n`; LILAD's rollout carries its certificate.
 //!
 //! MAE and RMSE are those of the table ([`lilad_dataset::evaluation`]), step 0 left out.
+//!
+//! ```no_run
+//! use lilad_experiments::Silent;
+//! use lilad_experiments::evaluate::{EvaluateOptions, evaluate_pool, markdown};
+//!
+//! let options = EvaluateOptions {
+//!     pool: "my-system.pool".into(),
+//!     models: vec!["runs/my-lilad/model".into()],
+//!     stable_linear: true,
+//!     context_pairs: None,
+//!     certify: lilad_certify::CertifyConfig::default(),
+//!     backend: lilad_tensor::BackendKind::default(),
+//! };
+//! let report = evaluate_pool(&options, &Silent)?;
+//! print!("{}", markdown(&report));
+//! # Ok::<(), anyhow::Error>(())
+//! ```
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use lilad_baselines::{CvarModel, MamlModel};
-use lilad_certify::{CertifyConfig, GammaMode, InContextMethod};
+use lilad_certify::{CertifyConfig, InContextMethod};
 use lilad_dataset::evaluation::{diverged, rollout_errors};
 use lilad_dataset::{ContextPairs, DynamicsMethod, Summary, TaskPool, Trajectory};
-use lilad_tensor::BackendKind;
 use lilad_trainer::TrainedModel;
 use rayon::prelude::*;
 use serde::Serialize;
 
-/// Arguments of `cargo xtask evaluate`.
-#[derive(clap::Args)]
-pub struct Args {
-    /// A pool with held-out tasks (`cargo xtask pool --holdout K`).
-    #[arg(long)]
-    pool: PathBuf,
-    /// A trained model: an ICL or LILAD `model/` directory (or its run directory), or a MAML
-    /// or CVaR run directory. Repeat to compare several.
-    #[arg(long, required_unless_present = "stable_linear")]
-    model: Vec<PathBuf>,
-    /// Also score the stable-linear baseline (fitted on each context, nothing to train).
-    #[arg(long)]
-    stable_linear: bool,
-    /// Context pairs per trajectory (default: as many as the in-context models take, 32
+use crate::observer::Observer;
+
+/// What [`evaluate_pool`] scores: models on a pool's held-out trajectories.
+#[derive(Clone, Debug)]
+pub struct EvaluateOptions {
+    /// A pool with held-out tasks.
+    pub pool: PathBuf,
+    /// Trained models: ICL or LILAD `model/` directories (or their run directories), MAML or
+    /// CVaR run directories.
+    pub models: Vec<PathBuf>,
+    /// Also score the stable-linear baseline (fitted on each context).
+    pub stable_linear: bool,
+    /// Context pairs per trajectory (`None`: as many as the in-context models take, 32
     /// without one).
-    #[arg(long)]
-    context_pairs: Option<usize>,
-    /// LILAD's gamma search: bisection, or largest-root[:K] (a K-point grid, then bisection).
-    #[arg(long, default_value = "bisection", value_parser = crate::util::parse_gamma_mode)]
-    gamma_mode: GammaMode,
-    /// Directory for evaluation.md, evaluation.csv and evaluation.json (written atomically).
-    #[arg(long)]
-    out: Option<PathBuf>,
-    /// Backend: ndarray, flex or wgpu (when built with it).
-    #[arg(long, default_value_t = BackendKind::default())]
-    backend: BackendKind,
+    pub context_pairs: Option<usize>,
+    /// LILAD's certification settings.
+    pub certify: CertifyConfig,
+    /// The backend the models run on.
+    pub backend: lilad_tensor::BackendKind,
 }
 
 /// One trajectory's scores under one method.
@@ -123,76 +132,56 @@ pub struct EvaluationReport {
     pub trajectories: Vec<TrajectoryScore>,
 }
 
-/// A model given with `--model`, loaded.
-enum Loaded {
+/// A model loaded from a directory.
+pub enum LoadedModel {
+    /// ICL or LILAD.
     InContext(Box<TrainedModel>),
+    /// MAML or CVaR.
     Baseline(Box<dyn DynamicsMethod>),
 }
 
-pub fn run(args: Args) -> Result<()> {
-    let pool = TaskPool::load(&args.pool)?;
+/// Scores `options.models` (and stable-linear when asked) on the held-out trajectories of
+/// `options.pool`: the report [`markdown`] and [`write_report`] render.
+pub fn evaluate_pool(
+    options: &EvaluateOptions,
+    observer: &dyn Observer,
+) -> Result<EvaluationReport> {
+    let pool = TaskPool::load(&options.pool)?;
     anyhow::ensure!(
         !pool.held_out().is_empty(),
-        "{}: the pool holds no held-out task; build it with `cargo xtask pool --holdout K` \
-         (K tasks kept whole for evaluation)",
-        args.pool.display()
+        "{}: the pool holds no held-out task (build it with held-out tasks, kept whole for \
+         evaluation)",
+        options.pool.display()
     );
-    let device = args.backend.device();
-    let mut loaded = Vec::new();
-    for dir in &args.model {
-        let model = load_model(dir, &device)?;
-        if let Loaded::InContext(model) = &model {
-            anyhow::ensure!(
-                model.dim() == pool.dim(),
-                "--model {}: takes {}-dimensional states, the pool {} has {}",
-                dir.display(),
-                model.dim(),
-                args.pool.display(),
-                pool.dim()
-            );
-            if model.info.system != pool.system() {
-                eprintln!(
-                    "note: --model {} was trained on `{}`, the pool is `{}`",
-                    dir.display(),
-                    model.info.system,
-                    pool.system()
-                );
-            }
-        }
-        loaded.push((dir.display().to_string(), model));
-    }
-    let context_pairs = args.context_pairs.unwrap_or_else(|| {
+    let loaded = load_models(&options.models, &pool, options, observer)?;
+    let context_pairs = options.context_pairs.unwrap_or_else(|| {
         loaded
             .iter()
             .filter_map(|(_, m)| match m {
-                Loaded::InContext(model) => Some(model.dynamics.config().max_context),
-                Loaded::Baseline(_) => None,
+                LoadedModel::InContext(model) => Some(model.dynamics.config().max_context),
+                LoadedModel::Baseline(_) => None,
             })
             .min()
             .unwrap_or(32)
     });
-    anyhow::ensure!(context_pairs >= 1, "--context-pairs must be at least 1");
-    let certify = CertifyConfig {
-        mode: args.gamma_mode,
-        ..CertifyConfig::default()
-    };
+    anyhow::ensure!(context_pairs >= 1, "context pairs: at least 1");
     let mut methods: Vec<(Option<String>, Box<dyn DynamicsMethod + '_>)> = Vec::new();
     for (dir, model) in &loaded {
         let method: Box<dyn DynamicsMethod + '_> = match model {
-            Loaded::InContext(model) => Box::new(InContextMethod::new(
+            LoadedModel::InContext(model) => Box::new(InContextMethod::new(
                 model,
                 model.info.method.name(),
-                certify,
+                options.certify,
             )),
-            Loaded::Baseline(method) => Box::new(ByReference(method.as_ref())),
+            LoadedModel::Baseline(method) => Box::new(ByReference(method.as_ref())),
         };
         methods.push((Some(dir.clone()), method));
     }
-    if args.stable_linear {
+    if options.stable_linear {
         methods.push((None, crate::baselines::stable_linear()));
     }
     let mut report = EvaluationReport {
-        pool: args.pool.display().to_string(),
+        pool: options.pool.display().to_string(),
         system: pool.system().to_string(),
         held_out_tasks: pool.held_out().len(),
         context_pairs,
@@ -200,22 +189,48 @@ pub fn run(args: Args) -> Result<()> {
         trajectories: Vec::new(),
     };
     for (model, method) in &methods {
-        let scores = score_method(method.as_ref(), &pool, context_pairs)?;
+        let scores = score_method(method.as_ref(), &pool, context_pairs, observer)?;
         report
             .methods
             .push(summarise(method.name(), model.clone(), &scores));
         report.trajectories.extend(scores);
     }
-    let markdown = markdown(&report);
-    print!("{markdown}");
-    if let Some(out) = &args.out {
-        write_report(out, &report, &markdown)?;
-        eprintln!(
-            "wrote {0}/evaluation.md, evaluation.csv, evaluation.json",
-            out.display()
-        );
+    Ok(report)
+}
+
+/// Loads every model directory and checks it against the pool (its state dimension; a note
+/// when it was trained on another system).
+fn load_models(
+    dirs: &[PathBuf],
+    pool: &TaskPool,
+    options: &EvaluateOptions,
+    observer: &dyn Observer,
+) -> Result<Vec<(String, LoadedModel)>> {
+    let device = options.backend.device();
+    let mut loaded = Vec::new();
+    for dir in dirs {
+        let model = load_model(dir, &device)?;
+        if let LoadedModel::InContext(model) = &model {
+            anyhow::ensure!(
+                model.dim() == pool.dim(),
+                "{}: takes {}-dimensional states, the pool {} has {}",
+                dir.display(),
+                model.dim(),
+                options.pool.display(),
+                pool.dim()
+            );
+            if model.info.system != pool.system() {
+                observer.note(&format!(
+                    "note: {} was trained on `{}`, the pool is `{}`",
+                    dir.display(),
+                    model.info.system,
+                    pool.system()
+                ));
+            }
+        }
+        loaded.push((dir.display().to_string(), model));
     }
-    Ok(())
+    Ok(loaded)
 }
 
 /// A borrowed method, so that loaded baselines and in-context methods share one list.
@@ -234,30 +249,30 @@ impl DynamicsMethod for ByReference<'_> {
     }
 }
 
-/// Loads `--model DIR`: an in-context model (its `model/` directory or the run directory
+/// Loads a model directory: an in-context model (its `model/` directory or the run directory
 /// above it), or a MAML or CVaR run.
-fn load_model(dir: &Path, device: &lilad_tensor::Device) -> Result<Loaded> {
+pub fn load_model(dir: &Path, device: &lilad_tensor::Device) -> Result<LoadedModel> {
     for candidate in [dir.to_owned(), dir.join(lilad_trainer::MODEL_DIR)] {
         if candidate.join(lilad_trainer::TRAINED_FILE).is_file() {
             let model = TrainedModel::load(&candidate, device)
-                .with_context(|| format!("--model {}", dir.display()))?;
-            return Ok(Loaded::InContext(Box::new(model)));
+                .with_context(|| format!("{}", dir.display()))?;
+            return Ok(LoadedModel::InContext(Box::new(model)));
         }
     }
     if dir.join(lilad_baselines::CONFIG_FILE).is_file() {
         if let Ok(model) = MamlModel::load(dir, device) {
-            return Ok(Loaded::Baseline(Box::new(model)));
+            return Ok(LoadedModel::Baseline(Box::new(model)));
         }
         let model = CvarModel::load(dir, device).with_context(|| {
             format!(
-                "--model {}: neither a MAML nor a CVaR model loads from it",
+                "{}: neither a MAML nor a CVaR model loads from it",
                 dir.display()
             )
         })?;
-        return Ok(Loaded::Baseline(Box::new(model)));
+        return Ok(LoadedModel::Baseline(Box::new(model)));
     }
     anyhow::bail!(
-        "--model {}: not a trained model: expected {} (ICL or LILAD, from `cargo xtask train`), \
+        "{}: not a trained model: expected {} (ICL or LILAD, a training's output), \
          {}/{} in it, or a MAML/CVaR run with {}",
         dir.display(),
         lilad_trainer::TRAINED_FILE,
@@ -276,18 +291,19 @@ pub fn score_method(
     method: &dyn DynamicsMethod,
     pool: &TaskPool,
     context_pairs: usize,
+    observer: &dyn Observer,
 ) -> Result<Vec<TrajectoryScore>> {
     let mut scored = Vec::new();
     for task in pool.held_out() {
         for trajectory in &task.trajectories {
             if trajectory.rows() < 3 {
-                eprintln!(
+                observer.note(&format!(
                     "note: {}/{} has {} rows; scoring needs a context pair and a step after it, \
                      so it is left out",
                     task.name,
                     trajectory.name,
                     trajectory.rows()
-                );
+                ));
                 continue;
             }
             scored.push((task.name.as_str(), trajectory));
@@ -376,7 +392,7 @@ fn score_trajectory(
 }
 
 /// The summary of one method's trajectory scores.
-fn summarise(method: &str, model: Option<String>, scores: &[TrajectoryScore]) -> MethodSummary {
+pub fn summarise(method: &str, model: Option<String>, scores: &[TrajectoryScore]) -> MethodSummary {
     let of =
         |f: fn(&TrajectoryScore) -> f64| Summary::of(&scores.iter().map(f).collect::<Vec<_>>());
     let certified: Vec<bool> = scores.iter().filter_map(|s| s.certified).collect();
@@ -431,7 +447,7 @@ pub fn markdown(report: &EvaluationReport) -> String {
 }
 
 /// evaluation.md, evaluation.csv and evaluation.json in `dir`, each written atomically.
-fn write_report(dir: &Path, report: &EvaluationReport, markdown: &str) -> Result<()> {
+pub fn write_report(dir: &Path, report: &EvaluationReport, markdown: &str) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let mut csv = csv::Writer::from_writer(Vec::new());
     for score in &report.trajectories {

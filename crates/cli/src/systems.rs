@@ -1,4 +1,4 @@
-//! `cargo xtask systems`: what each system is, and whether its `beta` fits its tasks.
+//! `lilad systems`: what each system is, and whether its `beta` fits its tasks.
 
 use anyhow::Result;
 use lilad_systems::{BUILTIN_SYSTEMS, InitialStateSampler, SystemSpec, spectral_radius_at_origin};
@@ -6,7 +6,7 @@ use rayon::prelude::*;
 
 use crate::util::load_system;
 
-/// Arguments of `cargo xtask systems`.
+/// Arguments of `lilad systems`.
 #[derive(clap::Args)]
 pub struct Args {
     /// Systems to show (names or .toml paths); all built-in systems if omitted.

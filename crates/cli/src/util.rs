@@ -1,39 +1,15 @@
 //! Helpers shared by the commands.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::{Context, Result};
-use lilad_systems::{BUILTIN_SYSTEMS, SystemSpec};
+use lilad_systems::SystemSpec;
 use serde::Serialize;
 
-/// The workspace root (xtask lives one level below it).
-pub fn workspace_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .expect("xtask has a parent directory")
-        .to_path_buf()
-}
-
-/// A system by built-in name or path. Built-in names read `data/systems/<name>.toml` from the
-/// workspace, so edits to those files take effect; a path loads a user's variant.
+/// A system by built-in name (compiled in) or by the path of a system file (a user's
+/// variant).
 pub fn load_system(name_or_path: &str) -> Result<SystemSpec> {
-    let file = workspace_root()
-        .join("data/systems")
-        .join(format!("{name_or_path}.toml"));
-    let spec = if BUILTIN_SYSTEMS.contains(&name_or_path) && file.exists() {
-        SystemSpec::from_file(relative(&file))?
-    } else {
-        SystemSpec::load(name_or_path)?
-    };
-    Ok(spec)
-}
-
-/// `path` relative to the current directory when it lies below it (shorter messages).
-fn relative(path: &Path) -> PathBuf {
-    std::env::current_dir()
-        .ok()
-        .and_then(|cwd| path.strip_prefix(cwd).ok().map(Path::to_path_buf))
-        .unwrap_or_else(|| path.to_path_buf())
+    Ok(SystemSpec::load(name_or_path)?)
 }
 
 /// Parses `v1,v2,...` into numbers, naming the option on error.
@@ -127,35 +103,6 @@ pub fn parse_gamma_mode(text: &str) -> Result<lilad_certify::GammaMode, String> 
             )),
         },
         _ => Err(format!("`{text}`: {usage}")),
-    }
-}
-
-/// The first `model name` of a `/proc/cpuinfo`.
-pub fn cpu_model(cpuinfo: &str) -> Option<String> {
-    cpuinfo
-        .lines()
-        .filter_map(|line| line.split_once(':'))
-        .find(|(key, _)| key.trim() == "model name")
-        .map(|(_, value)| value.trim().to_owned())
-}
-
-/// The machine a measurement ran on.
-#[derive(Debug, Serialize)]
-pub struct Machine {
-    /// The CPU's model name.
-    pub cpu: String,
-    /// The cores the program may use.
-    pub cores: usize,
-}
-
-impl Machine {
-    /// This machine, with `cores` cores.
-    pub fn this(cores: usize) -> Self {
-        let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-        Self {
-            cpu: cpu_model(&cpuinfo).unwrap_or_else(|| "unknown CPU".to_owned()),
-            cores,
-        }
     }
 }
 

@@ -4,7 +4,7 @@
 //!   each with its one-step vector field and the rollouts from the protocol's first two initial
 //!   states, all in one bounding box.
 //! - Figure 2 (PDE): heatmaps of the ground truth, LILAD and ICL at the steps where the ground
-//!   truth still moves (see [`FIGURE2_LAST_SHARE`]) of the rollout of test task 0 from the
+//!   truth still moves (see `FIGURE2_LAST_SHARE`) of the rollout of test task 0 from the
 //!   first initial state, and below them the errors |LILAD - truth| and |ICL - truth| on a
 //!   scale of their own.
 
@@ -21,7 +21,8 @@ use crate::figures::{
     HeatmapGroup, HeatmapRow, HeatmapScale, PhasePanel, common_bounds, heatmap_sequence,
     phase_portraits, vector_field_grid,
 };
-use crate::report::Reporter;
+use crate::method::MethodId;
+use crate::observer::Observer;
 
 /// Arrows per side of the vector-field grid.
 const FIELD_GRID: usize = 15;
@@ -31,11 +32,12 @@ const FIELD_GRID: usize = 15;
 pub fn draw(
     spec: &SystemSpec,
     protocol: &TestProtocol,
-    trained: &BTreeMap<&str, TrainedModel>,
+    trained: &BTreeMap<MethodId, TrainedModel>,
     root: &Path,
-    progress: &Reporter,
+    progress: &dyn Observer,
 ) -> Result<()> {
-    let (Some(icl), Some(lilad)) = (trained.get("icl"), trained.get("lilad")) else {
+    let (Some(icl), Some(lilad)) = (trained.get(&MethodId::Icl), trained.get(&MethodId::Lilad))
+    else {
         return Ok(());
     };
     let figures = root.join("figures");
@@ -43,12 +45,12 @@ pub fn draw(
         "sp" => {
             std::fs::create_dir_all(&figures)?;
             let paths = figure1(spec, protocol, icl, lilad, &figures.join("figure1"))?;
-            progress.note(format!("figure 1: {}", paths.join(", ")));
+            progress.note(&format!("figure 1: {}", paths.join(", ")));
         }
         "pde" => {
             std::fs::create_dir_all(&figures)?;
             let paths = figure2(spec, protocol, icl, lilad, &figures.join("figure2"))?;
-            progress.note(format!("figure 2: {}", paths.join(", ")));
+            progress.note(&format!("figure 2: {}", paths.join(", ")));
         }
         _ => {}
     }
@@ -121,7 +123,10 @@ fn figure1(
         .map(|s| as_points(protocol.ground_truth(task, s)))
         .collect();
     // Each model's context is encoded once, for its rollouts and its vector field.
-    let (icl_method, lilad_method) = (method_of(icl, "icl"), method_of(lilad, "lilad"));
+    let (icl_method, lilad_method) = (
+        method_of(icl, MethodId::Icl.name()),
+        method_of(lilad, MethodId::Lilad.name()),
+    );
     let icl_adapted = icl_method.adapt_in_context(context(protocol, task))?;
     let lilad_adapted = lilad_method.adapt_in_context(context(protocol, task))?;
     let icl_rollouts = rollouts(&icl_adapted, starts, steps)?;
@@ -251,8 +256,10 @@ fn figure2(
             })
             .collect()
     };
-    let lilad_states = model_rollouts(lilad, "lilad", protocol, task, start, steps)?.remove(0);
-    let icl_states = model_rollouts(icl, "icl", protocol, task, start, steps)?.remove(0);
+    let lilad_states =
+        model_rollouts(lilad, MethodId::Lilad.name(), protocol, task, start, steps)?.remove(0);
+    let icl_states =
+        model_rollouts(icl, MethodId::Icl.name(), protocol, task, start, steps)?.remove(0);
     let row = |label: &str, frames: Vec<Vec<f64>>| HeatmapRow {
         label: label.into(),
         frames,

@@ -8,7 +8,7 @@
 //!
 //! Why on a CPU: a sharded training step joins its shards every step and steps the optimiser
 //! on one thread while the others wait; two trainings on a thread each keep both cores busy
-//! without those joins (docs/performance.md, "Trainings side by side"). A job's numbers do
+//! without those joins (docs/notes/2026-12-18-performance-history.md, "Trainings side by side"). A job's numbers do
 //! not depend on the threads it gets: the shards of a step are summed in their order, and
 //! every parallel kernel splits its work the same way on any number of threads.
 

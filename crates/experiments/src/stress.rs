@@ -7,7 +7,9 @@
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
+#[cfg(feature = "figures")]
+use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use lilad_dataset::{
@@ -16,13 +18,13 @@ use lilad_dataset::{
 use lilad_trainer::write_atomic;
 use serde::Serialize;
 
+#[cfg(feature = "figures")]
 use crate::figures::{LineFigure, LinePanel, line_panels};
-use crate::table::{
-    CertificateSummary, LILAD_UNCERTIFIED, comparison_cell, method_title, paper_system_name,
-};
+use crate::method::Column;
+use crate::table::{CertificateSummary, comparison_cell, paper_system_name};
 
 /// Each method's evaluations of a sweep: `[seed][protocol]`, the protocols in the sweep's order.
-pub type SweepEvaluations = BTreeMap<String, Vec<Vec<Evaluation>>>;
+pub type SweepEvaluations = BTreeMap<Column, Vec<Vec<Evaluation>>>;
 
 /// One system's stress sweep.
 #[derive(Clone, Debug, Serialize)]
@@ -53,7 +55,7 @@ pub struct CellResults {
     /// Ground-truth rollouts that converge, of how many.
     pub truth_converged: (usize, usize),
     /// Every method's score, keyed by method (table column).
-    pub methods: BTreeMap<String, CellScore>,
+    pub methods: BTreeMap<Column, CellScore>,
     /// LILAD's MAE against ICL's, paired, with its interval (when both ran).
     pub lilad_vs_icl: Option<Comparison>,
 }
@@ -101,8 +103,8 @@ pub fn results(
     bootstrap: &BootstrapConfig,
 ) -> Result<StressResults> {
     let seeds = evaluations.values().next().map_or(0, Vec::len);
-    let of_protocol = |method: &str, protocol: usize| -> Option<Vec<Evaluation>> {
-        let seeds = evaluations.get(method)?;
+    let of_protocol = |method: Column, protocol: usize| -> Option<Vec<Evaluation>> {
+        let seeds = evaluations.get(&method)?;
         Some(seeds.iter().map(|s| s[protocol].clone()).collect())
     };
     let cells = sweep
@@ -111,14 +113,14 @@ pub fn results(
         .map(|cell| {
             let methods = evaluations
                 .keys()
-                .map(|m| {
+                .map(|&m| {
                     let seeds = of_protocol(m, cell.protocol).expect("a key of the map");
-                    (m.clone(), CellScore::of(&seeds))
+                    (m, CellScore::of(&seeds))
                 })
                 .collect();
             let lilad_vs_icl = match (
-                of_protocol("lilad", cell.protocol),
-                of_protocol("icl", cell.protocol),
+                of_protocol(Column::Lilad, cell.protocol),
+                of_protocol(Column::Icl, cell.protocol),
             ) {
                 (Some(lilad), Some(icl)) => Some(compare(&lilad, &icl, bootstrap)?),
                 _ => None,
@@ -162,9 +164,9 @@ fn share(k: usize, n: usize) -> String {
 /// The Markdown tables: per system, the MAE of each method in each cell with LILAD's paired
 /// difference to ICL, then the diverged and converged rollouts with LILAD's certificates; at
 /// the end, every cell where a method other than LILAD diverged, and whether LILAD ever did.
-pub fn markdown(results: &[StressResults], columns: &[&str]) -> String {
+pub fn markdown(results: &[StressResults], columns: &[Column]) -> String {
     let mut out = String::new();
-    let header: Vec<&str> = columns.iter().map(|m| method_title(m)).collect();
+    let header: Vec<&str> = columns.iter().map(|m| m.title()).collect();
     let _ = writeln!(
         out,
         "# Stress sweep\n\nThe test tasks again, one setting moved at a time from the base (scale 1, \
@@ -200,7 +202,7 @@ pub fn markdown(results: &[StressResults], columns: &[&str]) -> String {
                 .iter()
                 .map(|m| {
                     cell.methods
-                        .get(*m)
+                        .get(m)
                         .map_or("—".into(), |s| crate::table::format_summary(s.mae))
                 })
                 .collect();
@@ -229,7 +231,7 @@ pub fn markdown(results: &[StressResults], columns: &[&str]) -> String {
             let counts: Vec<String> = columns
                 .iter()
                 .map(|m| {
-                    cell.methods.get(*m).map_or("—".into(), |s| {
+                    cell.methods.get(m).map_or("—".into(), |s| {
                         format!(
                             "{} / {}",
                             share(s.diverged, s.rollouts),
@@ -238,7 +240,7 @@ pub fn markdown(results: &[StressResults], columns: &[&str]) -> String {
                     })
                 })
                 .collect();
-            let lilad = cell.methods.get("lilad");
+            let lilad = cell.methods.get(&Column::Lilad);
             let certified = lilad
                 .and_then(|s| Some(share(s.certified?, s.rollouts)))
                 .unwrap_or_else(|| "—".into());
@@ -262,7 +264,7 @@ pub fn markdown(results: &[StressResults], columns: &[&str]) -> String {
 
 /// The closing lines: LILAD's divergences and failed certificates (none, or each cell), and
 /// every cell where another method diverged.
-fn verdict_markdown(out: &mut String, results: &[StressResults], columns: &[&str]) {
+fn verdict_markdown(out: &mut String, results: &[StressResults], columns: &[Column]) {
     let mut lilad_faults = Vec::new();
     let mut others = Vec::new();
     let (mut certified, mut rollouts) = (0, 0);
@@ -274,11 +276,11 @@ fn verdict_markdown(out: &mut String, results: &[StressResults], columns: &[&str
                 cell.axis.name(),
                 value_label(cell.axis, cell.value)
             );
-            for m in columns {
-                let Some(s) = cell.methods.get(*m) else {
+            for &m in columns {
+                let Some(s) = cell.methods.get(&m) else {
                     continue;
                 };
-                if *m == "lilad" {
+                if m == Column::Lilad {
                     certified += s.certified.unwrap_or(0);
                     rollouts += s.rollouts;
                     let failed = s.rollouts - s.certified.unwrap_or(0);
@@ -288,17 +290,17 @@ fn verdict_markdown(out: &mut String, results: &[StressResults], columns: &[&str
                             share(s.diverged, s.rollouts)
                         ));
                     }
-                } else if s.diverged > 0 && *m != LILAD_UNCERTIFIED {
+                } else if s.diverged > 0 && !m.is_diagnostic() {
                     others.push(format!(
                         "{at}: {} {}",
-                        method_title(m),
+                        m.title(),
                         share(s.diverged, s.rollouts)
                     ));
                 }
             }
         }
     }
-    if !columns.contains(&"lilad") {
+    if !columns.contains(&Column::Lilad) {
         return;
     }
     let _ = writeln!(out, "\n## Where a method diverged\n");
@@ -325,7 +327,7 @@ fn verdict_markdown(out: &mut String, results: &[StressResults], columns: &[&str
 
 /// The CSV: one row per system, cell and method; LILAD's rows carry its paired difference to
 /// ICL.
-pub fn csv(results: &[StressResults], columns: &[&str]) -> Result<String> {
+pub fn csv(results: &[StressResults], columns: &[Column]) -> Result<String> {
     let mut writer = csv::Writer::from_writer(Vec::new());
     writer.write_record([
         "system",
@@ -348,11 +350,11 @@ pub fn csv(results: &[StressResults], columns: &[&str]) -> Result<String> {
     ])?;
     for system in results {
         for cell in &system.cells {
-            for m in columns {
-                let Some(s) = cell.methods.get(*m) else {
+            for &m in columns {
+                let Some(s) = cell.methods.get(&m) else {
                     continue;
                 };
-                let comparison = cell.lilad_vs_icl.as_ref().filter(|_| *m == "lilad");
+                let comparison = cell.lilad_vs_icl.as_ref().filter(|_| m == Column::Lilad);
                 let opt = |v: Option<String>| v.unwrap_or_default();
                 writer.write_record([
                     system.system.clone(),
@@ -380,7 +382,7 @@ pub fn csv(results: &[StressResults], columns: &[&str]) -> Result<String> {
 }
 
 /// Writes `<root>/stress.{md,csv,json}` from the systems swept so far.
-pub fn write_tables(root: &Path, results: &[StressResults], columns: &[&str]) -> Result<()> {
+pub fn write_tables(root: &Path, results: &[StressResults], columns: &[Column]) -> Result<()> {
     write_atomic(
         &root.join("stress.md"),
         markdown(results, columns).as_bytes(),
@@ -397,9 +399,10 @@ pub fn write_tables(root: &Path, results: &[StressResults], columns: &[&str]) ->
     Ok(())
 }
 
+#[cfg(feature = "figures")]
 /// Figure 3: for each system (a row) and axis, the MAE (log scale) and the diverged share of
 /// every method against the axis's values; written to `<root>/figures/figure3.{png,svg}`.
-pub fn figure3(root: &Path, results: &[StressResults], columns: &[&str]) -> Result<Vec<PathBuf>> {
+pub fn figure3(root: &Path, results: &[StressResults], columns: &[Column]) -> Result<Vec<PathBuf>> {
     let mut panels = Vec::new();
     for system in results {
         let name = paper_system_name(&system.system);
@@ -412,7 +415,7 @@ pub fn figure3(root: &Path, results: &[StressResults], columns: &[&str]) -> Resu
                     .map(|m| {
                         cells
                             .iter()
-                            .map(|c| c.methods.get(*m).map_or(f64::NAN, f))
+                            .map(|c| c.methods.get(m).map_or(f64::NAN, f))
                             .collect()
                     })
                     .collect()
@@ -437,13 +440,10 @@ pub fn figure3(root: &Path, results: &[StressResults], columns: &[&str]) -> Resu
     }
     let horizon_factor = results.first().map_or(0, |r| r.horizon_factor);
     let figure = LineFigure {
-        series: columns
-            .iter()
-            .map(|m| method_title(m).to_string())
-            .collect(),
+        series: columns.iter().map(|m| m.title().to_string()).collect(),
         panels,
         columns: 2 * StressAxis::ALL.len(),
-        front: columns.iter().position(|&m| m == "lilad"),
+        front: columns.iter().position(|&m| m == Column::Lilad),
         caption: vec![
             format!(
                 "Figure 3: the stress sweep. Each row a system, each pair of panels an axis: the \

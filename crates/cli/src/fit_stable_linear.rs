@@ -1,4 +1,4 @@
-//! `cargo xtask fit-stable-linear`: the stable-linear baseline on a user's own pairs.
+//! `lilad fit-stable-linear`: the stable-linear baseline on a user's own pairs.
 
 use std::path::PathBuf;
 
@@ -7,7 +7,7 @@ use lilad_baselines::{StableLinearConfig, fit_stable_linear};
 
 use crate::util::read_pairs;
 
-/// Arguments of `cargo xtask fit-stable-linear`.
+/// Arguments of `lilad fit-stable-linear`.
 #[derive(clap::Args)]
 pub struct Args {
     /// CSV of state/next-state pairs: one pair a row, x then f(x) (2 d columns); an optional

@@ -18,6 +18,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
+use lilad_experiments::{Counter, Observer, Stages as ObservedStages};
 
 /// The options of every command that reports progress.
 #[derive(clap::Args, Clone, Debug)]
@@ -34,6 +35,17 @@ pub struct ReportArgs {
     /// training run or a pool generation goes on.
     #[arg(long, value_name = "T", default_value_t = 30.0, value_parser = positive_seconds)]
     pub log_secs: f64,
+}
+
+impl Default for ReportArgs {
+    /// Progress shown, a training line every 500 steps or 30 seconds: the flags' defaults.
+    fn default() -> Self {
+        Self {
+            quiet: false,
+            log_every: 500,
+            log_secs: 30.0,
+        }
+    }
 }
 
 /// Parses `--log-secs`: a positive, finite number of seconds.
@@ -364,6 +376,73 @@ impl Stages<'_> {
         if let Some(bar) = &self.bar {
             bar.finish_and_clear();
         }
+    }
+}
+
+/// The libraries' pipelines report here: each event goes to the display chosen.
+impl Observer for Reporter {
+    fn line(&self, text: &str) {
+        Reporter::line(self, text);
+    }
+
+    fn note(&self, text: &str) {
+        Reporter::note(self, text);
+    }
+
+    fn warn(&self, text: &str) {
+        Reporter::warn(self, text);
+    }
+
+    fn stage_started(&self, subject: &str, stage: &str) {
+        Reporter::stage_started(self, subject, stage);
+    }
+
+    fn stage_done(&self, subject: &str, stage: &str, seconds: f64) {
+        Reporter::stage_done(self, subject, stage, seconds);
+    }
+
+    fn training(&self, label: &str, steps: u64) -> Box<dyn Counter + '_> {
+        Box::new(Reporter::training(self, label, steps))
+    }
+
+    fn pool(&self, system: &str, tasks: u64) -> Box<dyn Counter + '_> {
+        Box::new(Reporter::pool(self, system, tasks))
+    }
+
+    fn stages(&self, label: &str, count: u64, unit: &str) -> Box<dyn ObservedStages + '_> {
+        Box::new(Reporter::stages(self, label, count, unit))
+    }
+}
+
+impl Counter for Progress<'_> {
+    fn start(&mut self, first: u64) {
+        Progress::start(self, first);
+    }
+
+    fn update(&mut self, position: u64, message: String, milestone: bool) {
+        Progress::update(self, position, message, milestone);
+    }
+
+    fn end_at(&mut self, position: u64, message: String) {
+        Progress::end_at(self, position, message);
+    }
+}
+
+impl ObservedStages for Stages<'_> {
+    fn start(&self, subject: &str, stage: &str) {
+        Stages::start(self, subject, stage);
+    }
+
+    fn done(&self, subject: &str, stage: &str, seconds: f64) {
+        Stages::done(self, subject, stage, seconds);
+    }
+
+    fn inc(&self, n: u64) {
+        Stages::inc(self, n);
+    }
+
+    fn finish(&self) {
+        self.finish_and_clear();
     }
 }
 

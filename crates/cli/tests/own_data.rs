@@ -7,7 +7,7 @@ mod common;
 use std::path::Path;
 use std::process::Output;
 
-use common::{stderr, xtask};
+use common::{lilad, stderr};
 
 fn ok(out: Output) -> Output {
     assert!(out.status.success(), "{}", stderr(&out));
@@ -55,11 +55,11 @@ fn recorded_trajectories_go_from_pool_to_certified_prediction() {
 
     // The data settle at (2, 0): without --shift the pool is refused, with the fix named.
     fails_with(
-        xtask(&["pool", "--from", data_s, "--out", pool_s, "--holdout", "1"]),
+        lilad(&["pool", "--from", data_s, "--out", pool_s, "--holdout", "1"]),
         &["do not settle near the origin", "is --shift 1.9"],
     );
     assert!(!pool.exists());
-    let out = ok(xtask(&[
+    let out = ok(lilad(&[
         "pool",
         "--from",
         data_s,
@@ -81,7 +81,7 @@ fn recorded_trajectories_go_from_pool_to_certified_prediction() {
 
     // beta: the tasks are linear with rho^2 = r^2, the slowest r = 0.95 (task 5) unless it
     // is the held-out one; the suggestion lies between the slowest rho^2 and 1.
-    let out = ok(xtask(&["beta", "--pool", pool_s, "--json"]));
+    let out = ok(lilad(&["beta", "--pool", pool_s, "--json"]));
     let beta: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let tasks = beta["tasks"].as_array().unwrap();
     assert_eq!(tasks.len(), 5);
@@ -100,7 +100,7 @@ fn recorded_trajectories_go_from_pool_to_certified_prediction() {
     // `train` of `method` on the pool, smoke profile, into `own-<method>`.
     let train = |method: &str| {
         let run = dir.path().join(format!("own-{method}"));
-        let out = ok(xtask(&[
+        let out = ok(lilad(&[
             "train",
             "--pool",
             pool_s,
@@ -133,7 +133,7 @@ fn recorded_trajectories_go_from_pool_to_certified_prediction() {
             trained["beta_source"]
                 .as_str()
                 .unwrap()
-                .contains("cargo xtask beta"),
+                .contains("lilad beta"),
             "{trained}"
         );
         models.push(run);
@@ -145,7 +145,7 @@ fn recorded_trajectories_go_from_pool_to_certified_prediction() {
 
     // Evaluate both (the run directory is accepted for the model directory) and stable-linear.
     let results = dir.path().join("evaluation");
-    let out = ok(xtask(&[
+    let out = ok(lilad(&[
         "evaluate",
         "--pool",
         pool_s,
@@ -221,7 +221,7 @@ fn recorded_trajectories_go_from_pool_to_certified_prediction() {
             mode,
         ];
         args.extend_from_slice(rest);
-        xtask(&args)
+        lilad(&args)
     };
     ok(predict(
         "12",
@@ -284,7 +284,7 @@ fn bad_recorded_data_and_misuse_get_clear_errors() {
     let text = std::fs::read_to_string(&bad).unwrap();
     std::fs::write(&bad, text.replacen("\n", "\nNaN,0\n", 1)).unwrap();
     fails_with(
-        xtask(&["pool", "--from", data_s, "--out", pool_s]),
+        lilad(&["pool", "--from", data_s, "--out", pool_s]),
         &["run-2.csv", "line 2", "column 1 (`position`)", "NaN"],
     );
     assert!(!pool.exists());
@@ -292,11 +292,11 @@ fn bad_recorded_data_and_misuse_get_clear_errors() {
 
     // Too many held out, a shift of the wrong size, an empty directory.
     fails_with(
-        xtask(&["pool", "--from", data_s, "--out", pool_s, "--holdout", "2"]),
-        &["lower --holdout to at most 1"],
+        lilad(&["pool", "--from", data_s, "--out", pool_s, "--holdout", "2"]),
+        &["hold out at most 1", "--holdout"],
     );
     fails_with(
-        xtask(&[
+        lilad(&[
             "pool", "--from", data_s, "--out", pool_s, "--shift", "1,2,3",
         ]),
         &["--shift has 3 values", "have 2"],
@@ -304,18 +304,18 @@ fn bad_recorded_data_and_misuse_get_clear_errors() {
     let empty = dir.path().join("empty");
     std::fs::create_dir_all(&empty).unwrap();
     fails_with(
-        xtask(&["pool", "--from", empty.to_str().unwrap(), "--out", pool_s]),
+        lilad(&["pool", "--from", empty.to_str().unwrap(), "--out", pool_s]),
         &["no task directories"],
     );
 
     // A pool without held-out tasks cannot be evaluated on.
-    ok(xtask(&["pool", "--from", data_s, "--out", pool_s]));
+    ok(lilad(&["pool", "--from", data_s, "--out", pool_s]));
     fails_with(
-        xtask(&["evaluate", "--pool", pool_s, "--stable-linear"]),
+        lilad(&["evaluate", "--pool", pool_s, "--stable-linear"]),
         &["no held-out task", "--holdout K"],
     );
     // Not a model directory.
-    ok(xtask(&[
+    ok(lilad(&[
         "pool",
         "--from",
         data_s,
@@ -325,7 +325,7 @@ fn bad_recorded_data_and_misuse_get_clear_errors() {
         "1",
     ]));
     fails_with(
-        xtask(&["evaluate", "--pool", pool_s, "--model", data_s]),
+        lilad(&["evaluate", "--pool", pool_s, "--model", data_s]),
         &["not a trained model"],
     );
 }

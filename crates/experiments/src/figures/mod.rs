@@ -11,9 +11,11 @@
 //! to a hidden temporary file in the same directory and then renamed over the target, so a
 //! reader never sees half a figure and a failed drawing leaves no file behind.
 //!
-//! Text is drawn with a subset of DejaVu Sans embedded in the binary (`xtask/assets`, with its
-//! licence), so the PNGs have their titles and labels on a machine without any fonts installed.
+//! Text is drawn with a subset of DejaVu Sans embedded in the binary (`assets/` of this crate, with
+//! its licence), so the PNGs have their titles and labels on a machine without any fonts installed.
 //! The SVGs name the `sans-serif` family and leave the glyphs to the viewer.
+
+pub mod run;
 
 use std::ffi::OsString;
 use std::fs;
@@ -28,7 +30,7 @@ use plotters::style::text_anchor::{HPos, Pos, VPos};
 use plotters::style::{FontStyle, register_font};
 
 /// The embedded font: DejaVu Sans cut down to printable ASCII, Greek and a few symbols.
-static FONT: &[u8] = include_bytes!("../assets/DejaVuSans-subset.ttf");
+static FONT: &[u8] = include_bytes!("../../assets/DejaVuSans-subset.ttf");
 
 /// The family every text element asks for.
 const FONT_FAMILY: &str = "sans-serif";

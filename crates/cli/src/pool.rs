@@ -1,4 +1,4 @@
-//! `cargo xtask pool` and `cargo xtask beta`: a pool from a user's recorded trajectories, and
+//! `lilad pool` and `lilad beta`: a pool from a user's recorded trajectories, and
 //! the decrease rate `beta` its data allow.
 
 use std::path::{Path, PathBuf};
@@ -8,7 +8,7 @@ use lilad_dataset::{BetaSuggestion, TaskPool, TrajectorySet, suggest_beta};
 
 use crate::util::parse_vector;
 
-/// Arguments of `cargo xtask pool`.
+/// Arguments of `lilad pool`.
 #[derive(clap::Args)]
 pub struct Args {
     /// Directory of recorded trajectories: DIR/<task>/<trajectory>.csv or .npy, one directory
@@ -22,7 +22,7 @@ pub struct Args {
     /// the equilibrium (the method requires it).
     #[arg(long, allow_hyphen_values = true)]
     shift: Option<String>,
-    /// Tasks held out (kept whole) for `cargo xtask evaluate`.
+    /// Tasks held out (kept whole) for `lilad evaluate`.
     #[arg(long, default_value_t = 0)]
     holdout: usize,
     /// Seed of the hold-out choice and of the pairs' shuffle.
@@ -105,7 +105,14 @@ pub fn run(args: Args) -> Result<()> {
             anyhow::bail!(message);
         }
     }
-    let pool = set.to_pool(&name, args.holdout, args.seed, args.pairs_per_task, args.dt)?;
+    let pool = set
+        .to_pool(&name, args.holdout, args.seed, args.pairs_per_task, args.dt)
+        .with_context(|| {
+            let pairs = args
+                .pairs_per_task
+                .map_or(String::new(), |n| format!(", --pairs-per-task {n}"));
+            format!("--holdout {}{pairs}", args.holdout)
+        })?;
     if let Some(dir) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
@@ -143,10 +150,10 @@ fn directory_name(path: &Path) -> String {
         .unwrap_or_else(|| "recorded".into())
 }
 
-/// Arguments of `cargo xtask beta`.
+/// Arguments of `lilad beta`.
 #[derive(clap::Args)]
 pub struct BetaArgs {
-    /// A pool file (from `cargo xtask pool` or `cargo xtask generate`).
+    /// A pool file (from `lilad pool` or `lilad generate`).
     #[arg(long)]
     pool: PathBuf,
     /// Print JSON instead of a table.
@@ -182,7 +189,7 @@ pub fn suggested_beta(pool: &TaskPool, path: &Path) -> Result<(f64, String)> {
         Some(beta) => Ok((
             beta,
             format!(
-                "suggested by `cargo xtask beta --pool {}`: {}",
+                "suggested by `lilad beta --pool {}`: {}",
                 path.display(),
                 suggestion.reason
             ),

@@ -1,4 +1,4 @@
-//! `cargo xtask simulate`: one ground-truth trajectory on stdout.
+//! `lilad simulate`: one ground-truth trajectory on stdout.
 
 use std::io::Write;
 
@@ -15,7 +15,7 @@ pub enum Format {
     Json,
 }
 
-/// Arguments of `cargo xtask simulate`.
+/// Arguments of `lilad simulate`.
 #[derive(clap::Args)]
 pub struct Args {
     /// System: sp, dp, mg, seir, pde, or a path to a system .toml file.

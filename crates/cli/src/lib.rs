@@ -1,0 +1,85 @@
+//! The `lilad` command, as a library: its subcommands ([`Command`]) and their runs
+//! ([`run`]), so that `cargo xtask` offers every one of them under the same names.
+//!
+//! Each subcommand is a module of its own: its arguments, then the library call
+//! ([`lilad_experiments`], [`lilad_dataset`], ...), then what it prints. Progress goes to
+//! stderr through [`report::Reporter`]: bars on a terminal, time-stamped lines in a log,
+//! nothing with `--quiet`.
+
+mod evaluate;
+mod fit_stable_linear;
+mod generate;
+mod pool;
+mod predict;
+pub mod report;
+mod reproduce;
+mod simulate;
+mod systems;
+mod train;
+mod util;
+
+use std::process::ExitCode;
+
+pub use util::{load_system, write_json_atomically};
+
+/// The subcommands of `lilad` (and of `cargo xtask`).
+#[derive(clap::Subcommand)]
+pub enum Command {
+    /// List the systems and their settings, with rho^2 of the drawn tasks against beta.
+    Systems(systems::Args),
+    /// Write one ground-truth trajectory to stdout.
+    Simulate(simulate::Args),
+    /// Generate a multi-task pool of state/next-state pairs and save it.
+    Generate(generate::Args),
+    /// Build a pool from your own recorded trajectories (`DIR/<task>/<trajectory>.csv` or `.npy`).
+    Pool(pool::Args),
+    /// Fit each task of a pool near the origin and suggest the decrease rate beta.
+    Beta(pool::BetaArgs),
+    /// Fit the stable-linear baseline (|A|_2 <= 1 - eta) to pairs from a CSV file.
+    FitStableLinear(fit_stable_linear::Args),
+    /// Train ICL, LILAD, MAML or CVaR on a system's task pool (resumable, with checkpoints).
+    Train(train::Args),
+    /// Adapt a trained ICL or LILAD model to your own pairs and roll it out (certified for LILAD).
+    Predict(predict::Args),
+    /// Score trained models on a recorded pool's held-out trajectories (one-step, open loop).
+    Evaluate(evaluate::Args),
+    /// The paper's Table 1, the stress sweep and Figures 1 to 3: every system, every method,
+    /// one command.
+    #[command(name = "reproduce-table1")]
+    ReproduceTable1(reproduce::Args),
+    /// The stress sweep alone: every method with the initial states scaled, the contexts cut
+    /// or noisy, over a longer horizon (the models of reproduce-table1, trained or cached).
+    Stress(reproduce::Args),
+}
+
+/// Runs `command`.
+pub fn run(command: Command) -> anyhow::Result<()> {
+    match command {
+        Command::Systems(args) => systems::run(args),
+        Command::Simulate(args) => simulate::run(args),
+        Command::Generate(args) => generate::run(args),
+        Command::Pool(args) => pool::run(args),
+        Command::Beta(args) => pool::run_beta(args),
+        Command::FitStableLinear(args) => fit_stable_linear::run(args),
+        Command::Train(args) => train::run(args),
+        Command::Predict(args) => predict::run(args),
+        Command::Evaluate(args) => evaluate::run(args),
+        Command::ReproduceTable1(args) => reproduce::run(args),
+        Command::Stress(args) => reproduce::run_stress(args),
+    }
+}
+
+/// The exit status of a command's result: on an error, its message and the chain of causes
+/// on stderr, never a backtrace (a user's mistake is not a crash).
+pub fn exit_code(result: anyhow::Result<()>) -> ExitCode {
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("error: {err}");
+            for cause in err.chain().skip(1) {
+                eprintln!("  caused by: {cause}");
+            }
+            ExitCode::FAILURE
+        }
+    }
+}
