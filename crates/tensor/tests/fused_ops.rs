@@ -223,7 +223,7 @@ proptest! {
                 // The gradient at x scales with 1 / std of its row: where two values of a short
                 // row nearly agree, two f32 evaluations of the same formula in another order
                 // part by up to about 1e-4 of it (measured: 4.264921 against 4.264469). The
-                // exact formula is checked in f64 against central differences (ops/simd.rs).
+                // exact formula is checked in f64 against central differences (ops/kernels/layer_norm.rs).
                 assert_close(
                     "layer norm gradient at x",
                     input.grad(&fused_grads).unwrap(),

@@ -1,7 +1,7 @@
 //! Fused operations the models use in place of burn's compositions: the exact GELU, the
 //! softmax, LayerNorm and multi-head attention, forward and backward, each one node of the
 //! autodiff graph; and the linear layer, burn's own arithmetic with its products written
-//! straight into their outputs on flex (`linear`).
+//! straight into their outputs on flex (`kernels::linear`).
 //!
 //! ```text
 //! gelu(x)       = x Phi(x)                 d/dx = Phi(x) + x phi(x)
@@ -11,13 +11,20 @@
 //! ```
 //!
 //! They run on every backend through [`FusedOps`], a burn backend extension: flex computes them
-//! with the vectorised loops of `simd` (`erf` within `4e-7`, so the GELU within `2e-7 |x|` of
+//! with the vectorised loops of `kernels` (`erf` within `4e-7`, so the GELU within `2e-7 |x|` of
 //! its `f64` value), the other backends with their own operations. Same values on every thread
 //! count: each output element depends on its own inputs (the softmax and LayerNorm on their own
 //! row) only, and LayerNorm's parameter gradients are summed over the rows in order on one
-//! thread. The attention (`attention`) reads the heads straight from `c_attn`'s projections,
+//! thread. The attention (`kernels::attention`) reads the heads straight from `c_attn`'s projections,
 //! multiplies with faer's products per batch element and head, and computes each batch
 //! element on one task in a fixed order.
+//!
+//! The files, from the interface down:
+//! - `fused_ops`: the [`FusedOps`] trait, each operation's default body from `composed`
+//! - `composed`: each operation from a backend's own operations, the reference
+//! - `flex`: flex's implementation, the `kernels` on contiguous `f32` tensors
+//! - `autodiff`: the autodiff implementation, each operation one node of the graph
+//! - `kernels`: the `f32` loops, one file per operation
 //!
 //! # Shapes
 //! The GELU, softmax and LayerNorm: any shape, the output has the input's; the softmax and
@@ -27,10 +34,9 @@
 /// A fused kernel's loop as the body of a [`pulp::WithSimd`] implementation on a struct of its
 /// inputs, so that `Arch::new().dispatch(Name { .. })` runs it compiled for the widest vector
 /// extensions the CPU has (AVX2 and FMA on x86-64): `dispatch` inlines `with_simd` into a
-/// function compiled with them. A closure handed to `dispatch` reaches it through its
-/// `FnOnce::call_once` shim instead, which LLVM may compile out of line for the baseline
-/// x86-64: the exact GELU's backward pass, LayerNorm's and the attention's ran as 4-lane SSE
-/// code that way (docs/notes/2026-12-18-performance-history.md, "Vector code").
+/// function compiled with them. A closure handed to `dispatch` would reach it through its
+/// `FnOnce::call_once` shim, which LLVM may compile out of line for the baseline x86-64,
+/// without the wider extensions; hence a struct per kernel.
 macro_rules! simd_kernel {
     (
         $(#[$meta:meta])*
@@ -54,20 +60,21 @@ macro_rules! simd_kernel {
     };
 }
 
-mod attention;
-mod extension;
-mod linear;
-mod simd;
+mod autodiff;
+mod composed;
+mod flex;
+mod fused_ops;
+mod kernels;
 
 use burn::backend::Dispatch;
 use burn::tensor::Tensor;
 
-pub use extension::FusedOps;
-pub use simd::AdamCoefficients;
+pub use fused_ops::FusedOps;
+pub use kernels::adam::AdamCoefficients;
 
 /// The linear layer `x W + b`: burn's [`linear`](burn::tensor::module::linear), its values to
 /// the last bit, with the products written straight into their outputs on flex (see
-/// `linear`).
+/// `kernels::linear`).
 ///
 /// # Shapes
 /// - x: `[.., d_in]`

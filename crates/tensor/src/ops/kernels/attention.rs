@@ -33,7 +33,7 @@ use faer::{Accum, MatMut, MatRef, Par};
 use pulp::Arch;
 use rayon::prelude::*;
 
-use super::simd;
+use super::math;
 
 /// The sizes of one fused attention.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -196,10 +196,10 @@ impl Rows<'_> {
             let own_score = self.scale * dot(self.query(i, 0, h), self.query(i, 1, h));
             let (seen, unseen) = row.split_at_mut(prefix);
             let max = lanes(seen, own_score, f32::max);
-            let own_exp = simd::exp(own_score - max);
+            let own_exp = math::exp(own_score - max);
             // The exponentials in a loop of their own, which vectorises; the sum after it.
             for w in seen.iter_mut() {
-                *w = simd::exp(*w - max);
+                *w = math::exp(*w - max);
             }
             let inv = (lanes(seen, 0.0, |a, b| a + b) + own_exp).recip();
             for w in seen.iter_mut() {
