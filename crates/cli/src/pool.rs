@@ -42,6 +42,8 @@ pub struct Args {
     allow_offset: bool,
 }
 
+/// `lilad pool`: reads the trajectories, shifts them, checks that they settle at the origin,
+/// then builds and saves the pool.
 pub fn run(args: Args) -> Result<()> {
     let mut set = TrajectorySet::read_dir(&args.from)?;
     let name = match &args.name {
@@ -65,7 +67,27 @@ pub fn run(args: Args) -> Result<()> {
             "--dt must be a positive number of time units, got {dt}"
         );
     }
-    eprintln!(
+    eprintln!("{}", read_summary(&args, &set));
+    check_equilibrium(&args, &set)?;
+    let pool = set
+        .to_pool(&name, args.holdout, args.seed, args.pairs_per_task, args.dt)
+        .with_context(|| {
+            let pairs = args
+                .pairs_per_task
+                .map_or(String::new(), |n| format!(", --pairs-per-task {n}"));
+            format!("--holdout {}{pairs}", args.holdout)
+        })?;
+    if let Some(dir) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    pool.save(&args.out)?;
+    eprintln!("{}", written_summary(&args, &name, &pool, &set));
+    Ok(())
+}
+
+/// `read DIR: <tasks> tasks, ...`: what was read.
+fn read_summary(args: &Args, set: &TrajectorySet) -> String {
+    format!(
         "read {}: {} tasks, {} trajectories, {} rows, {} pairs, d = {}{}{}",
         args.from.display(),
         set.tasks.len(),
@@ -80,45 +102,45 @@ pub fn run(args: Args) -> Result<()> {
         },
         args.dt
             .map_or(String::new(), |dt| format!(", sampled every {dt}"))
-    );
+    )
+}
+
+/// The method needs the equilibrium at the origin: an error (a warning with
+/// `--allow-offset`) when the trajectories settle elsewhere, with the `--shift` that would
+/// move them.
+fn check_equilibrium(args: &Args, set: &TrajectorySet) -> Result<()> {
     let check = set.equilibrium_check();
-    if !check.settles_near_origin() {
-        let settle = check
-            .final_mean
-            .iter()
-            .zip(&set.shift)
-            .map(|(m, s)| format!("{:.4}", m + s))
-            .collect::<Vec<_>>()
-            .join(",");
-        let message = format!(
-            "{}: the trajectories do not settle near the origin: their last rows average {:.3} \
-             from it, against a typical |x| of {:.3}. The method needs the equilibrium at the \
-             origin (f(0) = 0): pass it with --shift (the last rows' mean, in the files' \
-             coordinates, is --shift {settle}), or --allow-offset to build the pool anyway",
-            args.from.display(),
-            check.final_mean_norm,
-            check.rms_norm
-        );
-        if args.allow_offset {
-            eprintln!("warning: {message}");
-        } else {
-            anyhow::bail!(message);
-        }
+    if check.settles_near_origin() {
+        return Ok(());
     }
-    let pool = set
-        .to_pool(&name, args.holdout, args.seed, args.pairs_per_task, args.dt)
-        .with_context(|| {
-            let pairs = args
-                .pairs_per_task
-                .map_or(String::new(), |n| format!(", --pairs-per-task {n}"));
-            format!("--holdout {}{pairs}", args.holdout)
-        })?;
-    if let Some(dir) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let settle = check
+        .final_mean
+        .iter()
+        .zip(&set.shift)
+        .map(|(m, s)| format!("{:.4}", m + s))
+        .collect::<Vec<_>>()
+        .join(",");
+    let message = format!(
+        "{}: the trajectories do not settle near the origin: their last rows average {:.3} \
+         from it, against a typical |x| of {:.3}. The method needs the equilibrium at the \
+         origin (f(0) = 0): pass it with --shift (the last rows' mean, in the files' \
+         coordinates, is --shift {settle}), or --allow-offset to build the pool anyway",
+        args.from.display(),
+        check.final_mean_norm,
+        check.rms_norm
+    );
+    if args.allow_offset {
+        eprintln!("warning: {message}");
+        Ok(())
+    } else {
+        anyhow::bail!(message)
     }
-    pool.save(&args.out)?;
+}
+
+/// `wrote FILE: ...`: the pool's sizes and its held-out tasks.
+fn written_summary(args: &Args, name: &str, pool: &TaskPool, set: &TrajectorySet) -> String {
     let held_out: Vec<&str> = pool.held_out().iter().map(|t| t.name.as_str()).collect();
-    eprintln!(
+    format!(
         "wrote {}: `{name}`, {} training tasks x {} pairs (of {} pairs read){}",
         args.out.display(),
         pool.tasks(),
@@ -136,8 +158,7 @@ pub fn run(args: Args) -> Result<()> {
                     .sum::<usize>()
             )
         }
-    );
-    Ok(())
+    )
 }
 
 /// The last component of `path` (`.` and `..` resolved), the pool's default name.

@@ -68,6 +68,8 @@ struct Prediction {
     certificate: Option<lilad_certify::Certificate>,
 }
 
+/// `lilad predict`: loads the model, adapts it to the context pairs, rolls it out from
+/// `--x0` and writes the prediction.
 pub fn run(args: Args) -> Result<()> {
     let device = args.backend.device();
     let model = TrainedModel::load(&args.model, &device)
@@ -120,6 +122,16 @@ pub fn run(args: Args) -> Result<()> {
         lyapunov: rollout.certified.as_ref().map(|c| c.lyapunov.clone()),
         certificate: rollout.certified.map(|c| c.certificate),
     };
+    write_prediction(&args, &prediction, d)?;
+    if let Some(certificate) = &prediction.certificate {
+        eprintln!("{}", certificate_line(certificate));
+    }
+    Ok(())
+}
+
+/// Writes the prediction in `--format` (by default from `--out`'s extension: `.npy`, else
+/// CSV) to `--out` or stdout.
+fn write_prediction(args: &Args, prediction: &Prediction, d: usize) -> Result<()> {
     let format = args.format.unwrap_or_else(|| match &args.out {
         Some(path)
             if path
@@ -132,7 +144,7 @@ pub fn run(args: Args) -> Result<()> {
     });
     match (format, &args.out) {
         (Format::Npy, Some(path)) => {
-            lilad_dataset::recorded::write_npy_matrix(path, d + 2, &npy_rows(&prediction))?;
+            lilad_dataset::recorded::write_npy_matrix(path, d + 2, &npy_rows(prediction))?;
         }
         (Format::Npy, None) => {
             anyhow::bail!("--format npy writes a binary file: give it with --out FILE.npy")
@@ -140,28 +152,30 @@ pub fn run(args: Args) -> Result<()> {
         (Format::Json, out) => {
             emit(
                 out.as_deref(),
-                serde_json::to_string_pretty(&prediction)?.as_bytes(),
+                serde_json::to_string_pretty(prediction)?.as_bytes(),
             )?;
         }
-        (Format::Csv, out) => emit(out.as_deref(), &csv_rows(&prediction, d)?)?,
-    }
-    if let Some(certificate) = &prediction.certificate {
-        eprintln!(
-            "certificate: decrease {} at every step, exponential bound {}; {:.1}% of steps attenuated",
-            if certificate.decrease_holds {
-                "holds"
-            } else {
-                "FAILS"
-            },
-            if certificate.exponential_bound_holds {
-                "holds"
-            } else {
-                "FAILS"
-            },
-            100.0 * certificate.attenuated_fraction
-        );
+        (Format::Csv, out) => emit(out.as_deref(), &csv_rows(prediction, d)?)?,
     }
     Ok(())
+}
+
+/// `certificate: decrease holds at every step, ...`: the rollout's certificate in one line.
+fn certificate_line(certificate: &lilad_certify::Certificate) -> String {
+    format!(
+        "certificate: decrease {} at every step, exponential bound {}; {:.1}% of steps attenuated",
+        if certificate.decrease_holds {
+            "holds"
+        } else {
+            "FAILS"
+        },
+        if certificate.exponential_bound_holds {
+            "holds"
+        } else {
+            "FAILS"
+        },
+        100.0 * certificate.attenuated_fraction
+    )
 }
 
 /// The prediction on stdout, or atomically into `out`.

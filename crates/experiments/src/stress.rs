@@ -187,79 +187,90 @@ pub fn markdown(results: &[StressResults], columns: &[Column]) -> String {
             system.seeds,
             if system.seeds == 1 { "" } else { "s" }
         );
-        let _ = writeln!(
-            out,
-            "| axis | value | {} | LILAD vs ICL (MAE) |",
-            header
-                .iter()
-                .map(|h| format!("{h} MAE"))
-                .collect::<Vec<_>>()
-                .join(" | ")
-        );
-        let _ = writeln!(out, "|---|---|{}---|", "---|".repeat(columns.len()));
-        for cell in &system.cells {
-            let maes: Vec<String> = columns
-                .iter()
-                .map(|m| {
-                    cell.methods
-                        .get(m)
-                        .map_or("—".into(), |s| crate::table::format_summary(s.mae))
-                })
-                .collect();
-            let _ = writeln!(
-                out,
-                "| {} | {} | {} | {} |",
-                cell.axis.name(),
-                value_label(cell.axis, cell.value),
-                maes.join(" | "),
-                cell.lilad_vs_icl
-                    .as_ref()
-                    .map_or("—".into(), comparison_cell)
-            );
-        }
-        let _ = writeln!(
-            out,
-            "\n| axis | value | truth converged | {} | LILAD certified | attenuated |",
-            header
-                .iter()
-                .map(|h| format!("{h} diverged / converged"))
-                .collect::<Vec<_>>()
-                .join(" | ")
-        );
-        let _ = writeln!(out, "|---|---|---|{}---|---|", "---|".repeat(columns.len()));
-        for cell in &system.cells {
-            let counts: Vec<String> = columns
-                .iter()
-                .map(|m| {
-                    cell.methods.get(m).map_or("—".into(), |s| {
-                        format!(
-                            "{} / {}",
-                            share(s.diverged, s.rollouts),
-                            share(s.converged, s.rollouts)
-                        )
-                    })
-                })
-                .collect();
-            let lilad = cell.methods.get(&Column::Lilad);
-            let certified = lilad
-                .and_then(|s| Some(share(s.certified?, s.rollouts)))
-                .unwrap_or_else(|| "—".into());
-            let attenuated = lilad
-                .and_then(|s| s.attenuated_share)
-                .map_or("—".into(), |a| format!("{:.1}%", 100.0 * a));
-            let (k, n) = cell.truth_converged;
-            let _ = writeln!(
-                out,
-                "| {} | {} | {} | {} | {certified} | {attenuated} |",
-                cell.axis.name(),
-                value_label(cell.axis, cell.value),
-                share(k, n),
-                counts.join(" | ")
-            );
-        }
+        mae_table(&mut out, system, columns, &header);
+        rollouts_table(&mut out, system, columns, &header);
     }
     verdict_markdown(&mut out, results, columns);
     out
+}
+
+/// One system's MAE table: each method's MAE per cell and LILAD's paired difference to ICL.
+fn mae_table(out: &mut String, system: &StressResults, columns: &[Column], header: &[&str]) {
+    let _ = writeln!(
+        out,
+        "| axis | value | {} | LILAD vs ICL (MAE) |",
+        header
+            .iter()
+            .map(|h| format!("{h} MAE"))
+            .collect::<Vec<_>>()
+            .join(" | ")
+    );
+    let _ = writeln!(out, "|---|---|{}---|", "---|".repeat(columns.len()));
+    for cell in &system.cells {
+        let maes: Vec<String> = columns
+            .iter()
+            .map(|m| {
+                cell.methods
+                    .get(m)
+                    .map_or("—".into(), |s| crate::table::format_summary(s.mae))
+            })
+            .collect();
+        let _ = writeln!(
+            out,
+            "| {} | {} | {} | {} |",
+            cell.axis.name(),
+            value_label(cell.axis, cell.value),
+            maes.join(" | "),
+            cell.lilad_vs_icl
+                .as_ref()
+                .map_or("—".into(), comparison_cell)
+        );
+    }
+}
+
+/// One system's rollouts table: per cell, the rollouts whose truth converged, each method's
+/// diverged and converged rollouts, LILAD's certificates and its attenuated share.
+fn rollouts_table(out: &mut String, system: &StressResults, columns: &[Column], header: &[&str]) {
+    let _ = writeln!(
+        out,
+        "\n| axis | value | truth converged | {} | LILAD certified | attenuated |",
+        header
+            .iter()
+            .map(|h| format!("{h} diverged / converged"))
+            .collect::<Vec<_>>()
+            .join(" | ")
+    );
+    let _ = writeln!(out, "|---|---|---|{}---|---|", "---|".repeat(columns.len()));
+    for cell in &system.cells {
+        let counts: Vec<String> = columns
+            .iter()
+            .map(|m| {
+                cell.methods.get(m).map_or("—".into(), |s| {
+                    format!(
+                        "{} / {}",
+                        share(s.diverged, s.rollouts),
+                        share(s.converged, s.rollouts)
+                    )
+                })
+            })
+            .collect();
+        let lilad = cell.methods.get(&Column::Lilad);
+        let certified = lilad
+            .and_then(|s| Some(share(s.certified?, s.rollouts)))
+            .unwrap_or_else(|| "—".into());
+        let attenuated = lilad
+            .and_then(|s| s.attenuated_share)
+            .map_or("—".into(), |a| format!("{:.1}%", 100.0 * a));
+        let (k, n) = cell.truth_converged;
+        let _ = writeln!(
+            out,
+            "| {} | {} | {} | {} | {certified} | {attenuated} |",
+            cell.axis.name(),
+            value_label(cell.axis, cell.value),
+            share(k, n),
+            counts.join(" | ")
+        );
+    }
 }
 
 /// The closing lines: LILAD's divergences and failed certificates (none, or each cell), and

@@ -620,27 +620,7 @@ fn out_of_box_markdown(out: &mut String, results: &[SystemResults], methods: &[C
 /// one row per paired comparison (metric `MAE relative`: the method against `baseline`).
 pub fn csv(results: &[SystemResults], paper: &PaperTable, methods: &[Column]) -> Result<String> {
     let mut writer = csv::Writer::from_writer(Vec::new());
-    writer.write_record([
-        "protocol",
-        "system",
-        "dim",
-        "metric",
-        "method",
-        "mean",
-        "std",
-        "paper_mean",
-        "paper_std",
-        "converged_share",
-        "diverged",
-        "seeds",
-        "seed_mean_min",
-        "seed_mean_max",
-        "baseline",
-        "relative",
-        "low",
-        "high",
-        "verdict",
-    ])?;
+    writer.write_record(CSV_HEADER)?;
     for system in results {
         let protocols = [
             ("in_box", &system.evaluations, &system.comparisons),
@@ -652,65 +632,119 @@ pub fn csv(results: &[SystemResults], paper: &PaperTable, methods: &[Column]) ->
         ];
         for (protocol, evaluations, comparisons) in protocols {
             let pooled = pooled(evaluations);
+            let row = CsvRow {
+                protocol,
+                system,
+                paper,
+            };
             for metric in [Metric::Mae, Metric::Rmse] {
                 for &m in methods {
-                    let Some(evaluation) = pooled.get(&m) else {
-                        continue;
-                    };
-                    let summary = metric.of(evaluation);
-                    // The paper reports only the in-box protocol.
-                    let paper_value = (protocol == "in_box")
-                        .then(|| paper.value(&system.system, metric, m))
-                        .flatten();
-                    let seed_means: Vec<f64> =
-                        evaluations[&m].iter().map(|e| metric.of(e).mean).collect();
-                    let extreme = |f: fn(f64, f64) -> f64, start: f64| {
-                        seed_means.iter().copied().fold(start, f).to_string()
-                    };
-                    let mut record = vec![
-                        protocol.to_string(),
-                        system.system.clone(),
-                        system.dim.to_string(),
-                        metric.name().to_string(),
-                        m.to_string(),
-                        summary.mean.to_string(),
-                        summary.std.to_string(),
-                        paper_value.map_or(String::new(), |v| v[0].to_string()),
-                        paper_value.map_or(String::new(), |v| v[1].to_string()),
-                        evaluation.converged_share.to_string(),
-                        evaluation.diverged.to_string(),
-                        seed_means.len().to_string(),
-                        extreme(f64::min, f64::INFINITY),
-                        extreme(f64::max, f64::NEG_INFINITY),
-                    ];
-                    record.extend(std::iter::repeat_n(String::new(), 5));
-                    writer.write_record(&record)?;
+                    if let Some(evaluation) = pooled.get(&m) {
+                        let seeds = &evaluations[&m];
+                        writer.write_record(row.method(metric, m, evaluation, seeds))?;
+                    }
                 }
             }
             for c in comparisons.iter() {
-                let mut record = vec![
-                    protocol.to_string(),
-                    system.system.clone(),
-                    system.dim.to_string(),
-                    "MAE relative".to_string(),
-                    c.method.clone(),
-                ];
-                record.extend(std::iter::repeat_n(String::new(), 6));
-                record.extend([
-                    c.seeds.to_string(),
-                    String::new(),
-                    String::new(),
-                    c.baseline.clone(),
-                    c.relative.to_string(),
-                    c.low.to_string(),
-                    c.high.to_string(),
-                    c.verdict.word().to_string(),
-                ]);
-                writer.write_record(&record)?;
+                writer.write_record(row.comparison(c))?;
             }
         }
     }
     Ok(String::from_utf8(writer.into_inner()?)?)
+}
+
+/// The CSV table's columns.
+const CSV_HEADER: [&str; 19] = [
+    "protocol",
+    "system",
+    "dim",
+    "metric",
+    "method",
+    "mean",
+    "std",
+    "paper_mean",
+    "paper_std",
+    "converged_share",
+    "diverged",
+    "seeds",
+    "seed_mean_min",
+    "seed_mean_max",
+    "baseline",
+    "relative",
+    "low",
+    "high",
+    "verdict",
+];
+
+/// The columns a CSV row of one protocol and system starts with.
+struct CsvRow<'a> {
+    protocol: &'static str,
+    system: &'a SystemResults,
+    paper: &'a PaperTable,
+}
+
+impl CsvRow<'_> {
+    /// The first three columns.
+    fn start(&self) -> Vec<String> {
+        vec![
+            self.protocol.to_string(),
+            self.system.system.clone(),
+            self.system.dim.to_string(),
+        ]
+    }
+
+    /// A method's row: its mean and std over every seed's rollouts, the paper's beside it (the
+    /// paper reports only the in-box protocol), the smallest and largest per-seed mean.
+    fn method(
+        &self,
+        metric: Metric,
+        m: Column,
+        evaluation: &Evaluation,
+        seeds: &[Evaluation],
+    ) -> Vec<String> {
+        let summary = metric.of(evaluation);
+        let paper_value = (self.protocol == "in_box")
+            .then(|| self.paper.value(&self.system.system, metric, m))
+            .flatten();
+        let seed_means: Vec<f64> = seeds.iter().map(|e| metric.of(e).mean).collect();
+        let extreme = |f: fn(f64, f64) -> f64, start: f64| {
+            seed_means.iter().copied().fold(start, f).to_string()
+        };
+        let mut record = self.start();
+        record.extend([
+            metric.name().to_string(),
+            m.to_string(),
+            summary.mean.to_string(),
+            summary.std.to_string(),
+            paper_value.map_or(String::new(), |v| v[0].to_string()),
+            paper_value.map_or(String::new(), |v| v[1].to_string()),
+            evaluation.converged_share.to_string(),
+            evaluation.diverged.to_string(),
+            seed_means.len().to_string(),
+            extreme(f64::min, f64::INFINITY),
+            extreme(f64::max, f64::NEG_INFINITY),
+        ]);
+        record.extend(std::iter::repeat_n(String::new(), 5));
+        record
+    }
+
+    /// A paired comparison's row (metric `MAE relative`: the method against `baseline`).
+    fn comparison(&self, c: &Comparison) -> Vec<String> {
+        let mut record = self.start();
+        record.extend(["MAE relative".to_string(), c.method.clone()]);
+        record.extend(std::iter::repeat_n(String::new(), 6));
+        record.extend([
+            c.seeds.to_string(),
+            String::new(),
+            String::new(),
+            c.baseline.clone(),
+            c.relative.to_string(),
+            c.low.to_string(),
+            c.high.to_string(),
+            c.verdict.word().to_string(),
+        ]);
+        record
+    }
 }
 
 /// Writes `<root>/table1.md`, `table1.csv` and `table1.json` (every rollout's errors, each

@@ -335,13 +335,12 @@ impl TrainConfig {
                 Method::Lilad => 6000,
             },
             batch_tasks: 16,
-            // The reference machine's two cores (docs/BENCHMARKS.md).
+            // One shard per core of a 2-core machine; the numbers do not depend on it.
             batch_shards: 2,
             data_loss: DataLoss::Norm,
             lambda: 1.0,
             switch_every: 10,
-            // G 10 steps, V 5: G gets two thirds of the steps, which closed most of LILAD's
-            // accuracy gap to ICL (docs/REPRODUCTION.md).
+            // G 10 steps, V 5: G gets two thirds of the steps.
             lyapunov_switch_every: Some(5),
             dynamics: Schedule {
                 learning_rate: 1e-3,

@@ -126,29 +126,12 @@ fn run_on_this_thread(
 ) -> Result<RunOutcome, TrainError> {
     config.validate()?;
     let dir = &options.dir;
-    fs::create_dir_all(dir).map_err(TrainError::io("creating", dir))?;
-    let config_path = dir.join(CONFIG_FILE);
-    let toml = config.to_toml();
-    match fs::read_to_string(&config_path) {
-        Ok(existing) if existing != toml => {
-            return Err(TrainError::OtherRun { path: config_path });
-        }
-        Ok(_) => {
-            let model_dir = dir.join(MODEL_DIR);
-            if model_dir.is_dir() {
-                let model = TrainedModel::load(&model_dir, &device.clone().inner())?;
-                return Ok(RunOutcome {
-                    model,
-                    already_done: true,
-                });
-            }
-            if !options.resume && Trainer::latest_checkpoint(dir).is_some() {
-                return Err(TrainError::Unfinished { path: dir.clone() });
-            }
-        }
-        Err(_) => write_atomic(&config_path, toml.as_bytes())?,
+    if let Some(model) = claim_dir(config, options, &device)? {
+        return Ok(RunOutcome {
+            model,
+            already_done: true,
+        });
     }
-
     let mut trainer = Trainer::new(config.clone(), pool, beta, device.clone())?;
     let mut last_checkpoint = None;
     if options.resume
@@ -179,33 +162,9 @@ fn run_on_this_thread(
                 message: format!("stopped after {ran} steps as asked"),
             });
         }
-        let started = Instant::now();
-        let step = trainer.train_step().map_err(|err| match err {
-            TrainError::NonFinite {
-                step, what, value, ..
-            } => TrainError::NonFinite {
-                step,
-                what,
-                value,
-                checkpoint: last_checkpoint.clone(),
-            },
-            other => other,
-        })?;
+        let record = timed_step(&mut trainer, last_checkpoint.as_ref())?;
         ran += 1;
         let done = trainer.step_index();
-        let elapsed = started.elapsed().as_secs_f64();
-        let validation = if trainer.validation_due() {
-            let validation = trainer.validate()?;
-            trainer.observe_validation(&validation);
-            Some(validation)
-        } else {
-            None
-        };
-        let record = MetricsRecord {
-            step,
-            steps_per_s: 1.0 / elapsed.max(1e-9),
-            validation,
-        };
         let line = serde_json::to_string(&record).expect("always serialises");
         writeln!(metrics, "{line}").map_err(TrainError::io("writing", &metrics_path))?;
         observer(Event::Step(&record));
@@ -221,10 +180,89 @@ fn run_on_this_thread(
             last_checkpoint = Some(path);
         }
     }
+    Ok(RunOutcome {
+        model: save_model(&trainer, pool, beta, options)?,
+        already_done: false,
+    })
+}
 
+/// Claims `options.dir` for `config`: writes the configuration into a new directory, or
+/// checks that the one there is the same. The trained model when the run there has finished;
+/// an error when the directory holds another run, or an unfinished one that is not resumed.
+fn claim_dir(
+    config: &TrainConfig,
+    options: &RunOptions,
+    device: &Device,
+) -> Result<Option<TrainedModel>, TrainError> {
+    let dir = &options.dir;
+    fs::create_dir_all(dir).map_err(TrainError::io("creating", dir))?;
+    let config_path = dir.join(CONFIG_FILE);
+    let toml = config.to_toml();
+    match fs::read_to_string(&config_path) {
+        Ok(existing) if existing != toml => Err(TrainError::OtherRun { path: config_path }),
+        Ok(_) => {
+            let model_dir = dir.join(MODEL_DIR);
+            if model_dir.is_dir() {
+                return Ok(Some(TrainedModel::load(
+                    &model_dir,
+                    &device.clone().inner(),
+                )?));
+            }
+            if !options.resume && Trainer::latest_checkpoint(dir).is_some() {
+                return Err(TrainError::Unfinished { path: dir.clone() });
+            }
+            Ok(None)
+        }
+        Err(_) => {
+            write_atomic(&config_path, toml.as_bytes())?;
+            Ok(None)
+        }
+    }
+}
+
+/// One training step, its validation when due, and its time; a non-finite loss names the last
+/// checkpoint to resume from.
+fn timed_step(
+    trainer: &mut Trainer<'_>,
+    last_checkpoint: Option<&PathBuf>,
+) -> Result<MetricsRecord, TrainError> {
+    let started = Instant::now();
+    let step = trainer.train_step().map_err(|err| match err {
+        TrainError::NonFinite {
+            step, what, value, ..
+        } => TrainError::NonFinite {
+            step,
+            what,
+            value,
+            checkpoint: last_checkpoint.cloned(),
+        },
+        other => other,
+    })?;
+    let elapsed = started.elapsed().as_secs_f64();
+    let validation = if trainer.validation_due() {
+        let validation = trainer.validate()?;
+        trainer.observe_validation(&validation);
+        Some(validation)
+    } else {
+        None
+    };
+    Ok(MetricsRecord {
+        step,
+        steps_per_s: 1.0 / elapsed.max(1e-9),
+        validation,
+    })
+}
+
+/// The finished run's model, saved into `<dir>/model` (staged, then moved into place).
+fn save_model(
+    trainer: &Trainer<'_>,
+    pool: &TaskPool,
+    beta: f64,
+    options: &RunOptions,
+) -> Result<TrainedModel, TrainError> {
     let model = TrainedModel {
         info: TrainedInfo {
-            method: config.method,
+            method: trainer.config().method,
             system: pool.system().to_string(),
             beta,
             beta_source: options.beta_source.clone(),
@@ -234,14 +272,11 @@ fn run_on_this_thread(
         dynamics: trainer.dynamics().valid(),
         lyapunov: trainer.lyapunov().map(Module::valid),
     };
-    let staged = dir.join(".tmp-model");
+    let staged = options.dir.join(".tmp-model");
     let _ = fs::remove_dir_all(&staged);
     model.save(&staged)?;
-    replace_dir(&staged, &dir.join(MODEL_DIR))?;
-    Ok(RunOutcome {
-        model,
-        already_done: false,
-    })
+    replace_dir(&staged, &options.dir.join(MODEL_DIR))?;
+    Ok(model)
 }
 
 /// A fresh run's `G`: the seeded one, or, with a warm start, the `G` of the trained model in

@@ -568,8 +568,8 @@ impl StepModels<'_> {
                 // fork of G's tracked parameters leaves a node in the graph that only a
                 // backward pass through G frees; in the alternation the next G phase frees
                 // them, but over the fit's many V steps they pile up and slow every step.
-                // (The alternation keeps the tracked fork: the inner backend rounds some
-                // operations otherwise, and the alternation's numbers stay those they were.)
+                // The alternation keeps the tracked fork: the inner backend rounds some
+                // operations differently, and the alternation's numbers are fixed by its tests.
                 let predictions = frozen.forward(x.clone().inner(), y.clone().inner())?;
                 (None, Tensor::from_inner(predictions), lyapunov)
             }

@@ -2,7 +2,7 @@
 //!
 //! - [`phase_portraits`]: Figure 1, phase portraits of a two-dimensional system side by side
 //!   (for the pendulum: ICL, LILAD, ground truth), each with its vector field and rollouts, all
-//!   in one bounding box.
+//!   in one bounding box, then the methods' errors over time; a legend and a caption below.
 //! - [`heatmap_sequence`]: Figure 2, snapshots of a field on a square grid (the reaction-diffusion
 //!   surrogate), one row per method and one column per time step, in groups of rows that share
 //!   a colour scale (the fields on one, their errors on another).
@@ -162,6 +162,44 @@ pub struct PhasePanel {
     pub rollouts: Vec<Vec<[f64; 2]>>,
 }
 
+/// What Figure 1 shows besides its portraits: a legend, a caption, and the error of each
+/// method's rollouts over time in a panel of its own.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct PhaseAnnotations {
+    /// One legend entry per rollout index, beside a dot of its colour (its initial state).
+    pub rollout_labels: Vec<String>,
+    /// The legend entry of the grey arrows (what the vector field shows).
+    pub field_label: String,
+    /// The panel right of the portraits; none when `None`.
+    pub errors: Option<ErrorPanel>,
+    /// Lines of text under the legend.
+    pub caption: Vec<String>,
+}
+
+/// The error panel of Figure 1: one line per series over the steps, on a logarithmic axis.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ErrorPanel {
+    /// Title above the panel.
+    pub title: String,
+    /// Label of the vertical axis.
+    pub y_label: String,
+    /// Each series' name and its error at steps `0, 1, ..`; a value that is not finite and
+    /// positive leaves a gap.
+    pub series: Vec<(String, Vec<f64>)>,
+}
+
+/// Colours of Figure 1's error series, by series index: neutral, so that they do not read as
+/// the rollouts' colours.
+const SERIES_COLOURS: [RGBColor; 4] = [
+    RGBColor(0, 0, 0),
+    RGBColor(140, 140, 140),
+    RGBColor(190, 120, 0),
+    RGBColor(0, 120, 110),
+];
+
+/// Height of Figure 1's legend band and of each of its caption lines.
+const PHASE_BAND: u32 = 30;
+
 /// The common bounding box of every rollout of every panel, widened by `margin` (a fraction of
 /// each side, e.g. `0.1`); see [`Bounds::around`]. Pass only the ground-truth panel to get the
 /// paper's box, which a diverging rollout leaves (it is then cut at the edge of the box).
@@ -209,26 +247,38 @@ pub fn vector_field_grid(
 /// Rollouts are lines coloured by their index (the same initial state has the same colour in
 /// every panel) with a dot at the first state; parts outside the box are cut at its edge.
 ///
+/// `annotations` adds, right of the portraits, the error panel (one neutral colour per series,
+/// the legend inside it), and below them a legend band (each rollout's colour and label, the
+/// arrows' meaning) and the caption's lines.
+///
 /// Errors, before anything is written, on an empty panel list or an invalid box.
 pub fn phase_portraits(
     path_stem: &Path,
     panels: &[PhasePanel],
     bounds: Bounds,
     labels: [&str; 2],
+    annotations: &PhaseAnnotations,
 ) -> Result<Vec<PathBuf>> {
     ensure!(!panels.is_empty(), "phase portraits: no panels to draw");
     bounds.validate().context("phase portraits")?;
-    let width = u32::try_from(panels.len())
+    let columns = panels.len() + usize::from(annotations.errors.is_some());
+    let width = u32::try_from(columns)
         .ok()
         .and_then(|n| n.checked_mul(PANEL_SIZE.0))
         .context("phase portraits: too many panels")?;
+    let bands = 1 + u32::try_from(annotations.caption.len()).unwrap_or(u32::MAX);
+    let height = bands
+        .checked_mul(PHASE_BAND)
+        .and_then(|h| h.checked_add(PANEL_SIZE.1 + HEATMAP_EDGE))
+        .context("phase portraits: too many caption lines")?;
     save(
         path_stem,
         &PhaseFigure {
             panels,
             bounds,
             labels,
-            size: (width, PANEL_SIZE.1),
+            annotations,
+            size: (width, height),
         },
     )
 }
@@ -261,6 +311,8 @@ pub struct HeatmapGroup {
     pub rows: Vec<HeatmapRow>,
     /// How values become colours.
     pub scale: HeatmapScale,
+    /// What the colour bar measures (`state`, `|error|`), written above it.
+    pub bar_label: String,
 }
 
 /// Figure 2: a grid of heatmaps, one row per row of `groups`, one column per entry of `columns`
@@ -510,6 +562,7 @@ struct PhaseFigure<'a> {
     panels: &'a [PhasePanel],
     bounds: Bounds,
     labels: [&'a str; 2],
+    annotations: &'a PhaseAnnotations,
     size: (u32, u32),
 }
 
@@ -522,51 +575,189 @@ impl Figure for PhaseFigure<'_> {
     where
         DB::ErrorType: 'static,
     {
-        let b = self.bounds;
-        let areas = root.split_evenly((1, self.panels.len()));
+        let (top, bottom) = root.split_vertically(PANEL_SIZE.1);
+        let columns = self.panels.len() + usize::from(self.annotations.errors.is_some());
+        let areas = top.split_evenly((1, columns));
         for (area, panel) in areas.iter().zip(self.panels) {
-            let mut chart = ChartBuilder::on(area)
-                .caption(&panel.title, font(22))
-                .margin(12)
-                .x_label_area_size(44)
-                .y_label_area_size(56)
-                .build_cartesian_2d(b.x.0..b.x.1, b.y.0..b.y.1)?;
-            chart
-                .configure_mesh()
-                .disable_mesh()
-                .x_desc(self.labels[0])
-                .y_desc(self.labels[1])
-                .label_style(font(13))
-                .axis_desc_style(font(16))
-                .draw()?;
+            self.draw_portrait(area, panel)?;
+        }
+        if let (Some(errors), Some(area)) = (&self.annotations.errors, areas.last()) {
+            draw_error_panel(area, errors)?;
+        }
+        self.draw_legend(&bottom)?;
+        for (i, line) in self.annotations.caption.iter().enumerate() {
+            let y = ((i as u32 + 1) * PHASE_BAND + PHASE_BAND / 2) as i32;
+            bottom.draw(&Text::new(
+                line.clone(),
+                (16, y),
+                font(15).pos(Pos::new(HPos::Left, VPos::Center)),
+            ))?;
+        }
+        Ok(())
+    }
+}
 
-            let arrow_style = RGBColor(120, 120, 120).stroke_width(1);
-            let arrows: Vec<Vec<(f64, f64)>> = arrow_paths(&panel.field, b)
-                .iter()
-                .flat_map(|path| clip_polyline(path, b))
-                .collect();
-            chart.draw_series(
-                arrows
-                    .into_iter()
-                    .map(|path| PathElement::new(path, arrow_style)),
-            )?;
+impl PhaseFigure<'_> {
+    /// One portrait: the arrows of its field, then its rollouts.
+    fn draw_portrait<DB: DrawingBackend>(
+        &self,
+        area: &DrawingArea<DB, Shift>,
+        panel: &PhasePanel,
+    ) -> Result<()>
+    where
+        DB::ErrorType: 'static,
+    {
+        let b = self.bounds;
+        let mut chart = ChartBuilder::on(area)
+            .caption(&panel.title, font(22))
+            .margin(12)
+            .x_label_area_size(44)
+            .y_label_area_size(56)
+            .build_cartesian_2d(b.x.0..b.x.1, b.y.0..b.y.1)?;
+        chart
+            .configure_mesh()
+            .disable_mesh()
+            .x_desc(self.labels[0])
+            .y_desc(self.labels[1])
+            .label_style(font(13))
+            .axis_desc_style(font(16))
+            .draw()?;
 
-            for (k, rollout) in panel.rollouts.iter().enumerate() {
-                let colour = ROLLOUT_COLOURS[k % ROLLOUT_COLOURS.len()];
-                for piece in clip_polyline(rollout, b) {
-                    chart.draw_series(LineSeries::new(piece, colour.stroke_width(2)))?;
-                }
-                if let Some(&start) = rollout.first().filter(|&&p| b.contains(p)) {
-                    chart.draw_series(std::iter::once(Circle::new(
-                        (start[0], start[1]),
-                        5,
-                        colour.filled(),
-                    )))?;
-                }
+        let arrows: Vec<Vec<(f64, f64)>> = arrow_paths(&panel.field, b)
+            .iter()
+            .flat_map(|path| clip_polyline(path, b))
+            .collect();
+        chart.draw_series(
+            arrows
+                .into_iter()
+                .map(|path| PathElement::new(path, ARROW_COLOUR.stroke_width(1))),
+        )?;
+
+        for (k, rollout) in panel.rollouts.iter().enumerate() {
+            let colour = ROLLOUT_COLOURS[k % ROLLOUT_COLOURS.len()];
+            for piece in clip_polyline(rollout, b) {
+                chart.draw_series(LineSeries::new(piece, colour.stroke_width(2)))?;
+            }
+            if let Some(&start) = rollout.first().filter(|&&p| b.contains(p)) {
+                chart.draw_series(std::iter::once(Circle::new(
+                    (start[0], start[1]),
+                    5,
+                    colour.filled(),
+                )))?;
             }
         }
         Ok(())
     }
+
+    /// The legend band: a dot and a label per rollout colour, then a grey arrow and the field's
+    /// label, left to right at the widths of their text.
+    fn draw_legend<DB: DrawingBackend>(&self, band: &DrawingArea<DB, Shift>) -> Result<()>
+    where
+        DB::ErrorType: 'static,
+    {
+        let y = (PHASE_BAND / 2) as i32;
+        let style = font(15).pos(Pos::new(HPos::Left, VPos::Center));
+        let width = |text: &str| -> Result<i32> {
+            let (w, _) = font(15)
+                .font
+                .box_size(text)
+                .map_err(|err| anyhow::anyhow!("measuring `{text}`: {err:?}"))?;
+            Ok(w as i32)
+        };
+        let mut x = 24;
+        for (k, label) in self.annotations.rollout_labels.iter().enumerate() {
+            let colour = ROLLOUT_COLOURS[k % ROLLOUT_COLOURS.len()];
+            band.draw(&Circle::new((x, y), 5, colour.filled()))?;
+            band.draw(&Text::new(label.clone(), (x + 12, y), style.clone()))?;
+            x += 12 + width(label)? + 32;
+        }
+        if !self.annotations.field_label.is_empty() {
+            let arrow = ARROW_COLOUR.stroke_width(2);
+            band.draw(&PathElement::new(vec![(x - 6, y), (x + 22, y)], arrow))?;
+            band.draw(&PathElement::new(
+                vec![(x + 15, y - 5), (x + 22, y), (x + 15, y + 5)],
+                arrow,
+            ))?;
+            band.draw(&Text::new(
+                self.annotations.field_label.clone(),
+                (x + 30, y),
+                style,
+            ))?;
+        }
+        Ok(())
+    }
+}
+
+/// Colour of a vector field's arrows.
+const ARROW_COLOUR: RGBColor = RGBColor(120, 120, 120);
+
+/// Figure 1's error panel: each series over the steps on a logarithmic axis, a legend inside.
+fn draw_error_panel<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    errors: &ErrorPanel,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let steps = errors
+        .series
+        .iter()
+        .map(|(_, v)| v.len())
+        .max()
+        .unwrap_or(0);
+    let values = errors.series.iter().flat_map(|(_, v)| v.iter().copied());
+    let (lo, hi) = log_range(values);
+    let mut chart = ChartBuilder::on(area)
+        .caption(&errors.title, font(22))
+        .margin(12)
+        .x_label_area_size(44)
+        .y_label_area_size(64)
+        .build_cartesian_2d(0.0..(steps.max(2) - 1) as f64, (lo..hi).log_scale())?;
+    chart
+        .configure_mesh()
+        .x_desc("step")
+        .y_desc(errors.y_label.as_str())
+        .y_label_formatter(&|v: &f64| short_number(*v))
+        .label_style(font(13))
+        .axis_desc_style(font(16))
+        .light_line_style(RGBColor(235, 235, 235))
+        .draw()?;
+    for (k, (name, values)) in errors.series.iter().enumerate() {
+        let colour = SERIES_COLOURS[k % SERIES_COLOURS.len()];
+        let mut first = true;
+        for run in positive_runs(values) {
+            let series = chart.draw_series(LineSeries::new(run, colour.stroke_width(2)))?;
+            if std::mem::take(&mut first) {
+                series.label(name.clone()).legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 24, y)], colour.stroke_width(2))
+                });
+            }
+        }
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .label_font(font(15))
+        .background_style(WHITE.mix(0.85))
+        .border_style(RGBColor(180, 180, 180))
+        .draw()?;
+    Ok(())
+}
+
+/// Runs of `(step, value)` over the finite positive values, split where a value is not.
+fn positive_runs(values: &[f64]) -> Vec<Vec<(f64, f64)>> {
+    let mut runs = vec![Vec::new()];
+    for (i, &v) in values.iter().enumerate() {
+        if v.is_finite() && v > 0.0 {
+            runs.last_mut()
+                .expect("one run at least")
+                .push((i as f64, v));
+        } else if !runs.last().expect("one run at least").is_empty() {
+            runs.push(Vec::new());
+        }
+    }
+    runs.retain(|run| !run.is_empty());
+    runs
 }
 
 /// The arrows of a field as paths (shaft, then head), normalised as [`phase_portraits`] says.
@@ -714,8 +905,13 @@ impl HeatmapLayout {
                 tick_width = tick_width.max(text_width(&label, HEATMAP_TICK_FONT)?);
             }
         }
-        let bar_width =
-            HEATMAP_BAR_BEFORE + HEATMAP_STRIP + HEATMAP_BAR_GAP + tick_width + HEATMAP_BAR_AFTER;
+        let mut bar_label_width = 0;
+        for group in groups {
+            bar_label_width = bar_label_width.max(text_width(&group.bar_label, HEATMAP_TICK_FONT)?);
+        }
+        let bar_width = (HEATMAP_BAR_BEFORE + HEATMAP_STRIP + HEATMAP_BAR_GAP + tick_width)
+            .max(HEATMAP_BAR_BEFORE + bar_label_width)
+            + HEATMAP_BAR_AFTER;
         let title_lines = columns
             .iter()
             .map(|t| t.lines().count().max(1))
@@ -962,6 +1158,10 @@ impl HeatmapFigure<'_> {
             [(left, top), (right, bottom)],
             BLACK.stroke_width(1),
         ))?;
+        // The bar's title sits in the band above it: the column titles' band over the first
+        // group, the gap between groups (wider than the font) over the others.
+        let title = font(HEATMAP_TICK_FONT).pos(Pos::new(HPos::Left, VPos::Bottom));
+        root.draw(&Text::new(group.bar_label.clone(), (left, top - 4), title))?;
         let style = font(HEATMAP_TICK_FONT).pos(Pos::new(HPos::Left, VPos::Center));
         for (value, label) in colour_bar_ticks(group.scale, limit) {
             let y = y_of(value);
@@ -1140,7 +1340,28 @@ mod tests {
                 ..truth
             },
         ];
-        let files = phase_portraits(&stem, &panels, bounds, ["theta", "theta_dot"]).unwrap();
+        let errors = ErrorPanel {
+            title: "Error".into(),
+            y_label: "mean |x - x_true|".into(),
+            series: vec![
+                (
+                    "ICL".into(),
+                    (0..80).map(|t| 1e-3 * 1.05f64.powi(t)).collect(),
+                ),
+                (
+                    "LILAD".into(),
+                    (0..80).map(|t| 1e-3 * 0.95f64.powi(t)).collect(),
+                ),
+            ],
+        };
+        let annotations = PhaseAnnotations {
+            rollout_labels: vec!["x0 = (1, 0)".into(), "x0 = (-0.5, 0.8)".into()],
+            field_label: "one step, x_t+1 - x_t".into(),
+            errors: Some(errors),
+            caption: vec!["Figure 1. A stable and an unstable map.".into()],
+        };
+        let files =
+            phase_portraits(&stem, &panels, bounds, ["theta", "theta_dot"], &annotations).unwrap();
         let png = dir.path().join("figure1.pendulum.png");
         let svg = dir.path().join("figure1.pendulum.svg");
         assert_eq!(files, vec![png.clone(), svg.clone()]);
@@ -1149,12 +1370,17 @@ mod tests {
             ["figure1.pendulum.png", "figure1.pendulum.svg"]
         );
 
+        // Two portraits and the error panel; under them the legend band and one caption line.
+        let size = (
+            3 * PANEL_SIZE.0,
+            PANEL_SIZE.1 + HEATMAP_EDGE + 2 * PHASE_BAND,
+        );
         let bytes = fs::read(&png).unwrap();
-        assert_eq!(png_header_size(&bytes), (2 * PANEL_SIZE.0, PANEL_SIZE.1));
+        assert_eq!(png_header_size(&bytes), size);
         let image = image::load_from_memory(&bytes).unwrap().to_rgb8();
-        assert_eq!(image.dimensions(), (2 * PANEL_SIZE.0, PANEL_SIZE.1));
+        assert_eq!(image.dimensions(), size);
         // The titles are rendered: dark pixels in the caption band of each panel.
-        for panel in 0..2 {
+        for panel in 0..3 {
             let x0 = panel * PANEL_SIZE.0 + PANEL_SIZE.0 / 3;
             let dark = (x0..x0 + PANEL_SIZE.0 / 3)
                 .flat_map(|x| (0..36).map(move |y| (x, y)))
@@ -1165,12 +1391,71 @@ mod tests {
                 "panel {panel}: title not drawn ({dark} dark pixels)"
             );
         }
+        // The legend and the caption are rendered below the panels.
+        for band in 0..2 {
+            let y0 = PANEL_SIZE.1 + band * PHASE_BAND;
+            let dark = (0..PANEL_SIZE.0)
+                .flat_map(|x| (y0..y0 + PHASE_BAND).map(move |y| (x, y)))
+                .filter(|&(x, y)| is_dark(image.get_pixel(x, y)))
+                .count();
+            assert!(dark > 20, "band {band}: nothing drawn ({dark} dark pixels)");
+        }
+        // The rollouts' colours are in the legend: the first one's dot.
+        let blue = ROLLOUT_COLOURS[0];
+        let legend_dot = (0..60)
+            .flat_map(|x| (PANEL_SIZE.1..PANEL_SIZE.1 + PHASE_BAND).map(move |y| (x, y)))
+            .any(|(x, y)| image.get_pixel(x, y).0 == [blue.0, blue.1, blue.2]);
+        assert!(legend_dot, "the legend lacks the first rollout's colour");
 
         let text = fs::read_to_string(&svg).unwrap();
         assert!(text.starts_with("<svg"), "{}", &text[..40.min(text.len())]);
-        for needle in ["ICL", "Ground truth", "theta_dot", "</svg>"] {
+        for needle in [
+            "ICL",
+            "Ground truth",
+            "theta_dot",
+            "x0 = (-0.5, 0.8)",
+            "one step, x_t+1 - x_t",
+            "Figure 1. A stable and an unstable map.",
+            "mean |x - x_true|",
+            "LILAD",
+            "</svg>",
+        ] {
             assert!(text.contains(needle), "SVG lacks {needle}");
         }
+    }
+
+    #[test]
+    fn phase_portraits_without_annotations_are_the_portraits_and_a_blank_band() {
+        let dir = tempfile::tempdir().unwrap();
+        let stem = dir.path().join("plain");
+        let stable = linear([[0.9, 0.0], [0.0, 0.9]]);
+        let panel = PhasePanel {
+            title: "Ground truth".into(),
+            field: Vec::new(),
+            rollouts: vec![rollout(&stable, [1.0, 1.0], 20)],
+        };
+        let bounds = common_bounds(std::slice::from_ref(&panel), 0.1).unwrap();
+        let annotations = PhaseAnnotations::default();
+        phase_portraits(&stem, &[panel], bounds, ["x", "y"], &annotations).unwrap();
+        let bytes = fs::read(dir.path().join("plain.png")).unwrap();
+        let size = (PANEL_SIZE.0, PANEL_SIZE.1 + HEATMAP_EDGE + PHASE_BAND);
+        assert_eq!(png_header_size(&bytes), size);
+    }
+
+    #[test]
+    fn positive_runs_leave_gaps_at_values_a_log_axis_cannot_show() {
+        let values = [0.0, 1.0, 2.0, f64::NAN, 3.0, -1.0, f64::INFINITY, 4.0];
+        assert_eq!(
+            positive_runs(&values),
+            vec![
+                vec![(1.0, 1.0), (2.0, 2.0)],
+                vec![(4.0, 3.0)],
+                vec![(7.0, 4.0)]
+            ]
+        );
+        assert_eq!(log_range([0.0, f64::NAN].into_iter()), (1e-3, 1.0));
+        let (lo, hi) = log_range([0.01, 10.0, -5.0].into_iter());
+        assert!((lo - 0.01 / 1.5).abs() < 1e-15 && (hi - 15.0).abs() < 1e-12);
     }
 
     /// Ground truth, LILAD and ICL (which diverges: its last frame sets the field scale and
@@ -1196,6 +1481,7 @@ mod tests {
                     row("ICL", vec![frame(1.0), icl_last]),
                 ],
                 scale: HeatmapScale::Diverging,
+                bar_label: "state".into(),
             },
             HeatmapGroup {
                 rows: vec![
@@ -1203,6 +1489,7 @@ mod tests {
                     row("|ICL - truth|", vec![errors(0.0), errors(0.02)]),
                 ],
                 scale: HeatmapScale::Sequential,
+                bar_label: "|error|".into(),
             },
         ]
     }
@@ -1282,6 +1569,7 @@ mod tests {
             "LILAD",
             "ICL",
             "|ICL - truth|",
+            "|error|",
             "0.15",
             "0.30",
         ] {
@@ -1329,13 +1617,21 @@ mod tests {
             x: (-1.0, 1.0),
             y: (-1.0, 1.0),
         };
-        let err = phase_portraits(&stem, &[], bounds, ["x", "y"]).unwrap_err();
+        let err = phase_portraits(&stem, &[], bounds, ["x", "y"], &PhaseAnnotations::default())
+            .unwrap_err();
         assert!(err.to_string().contains("no panels"), "{err}");
         let flat = Bounds {
             x: (1.0, 1.0),
             y: (-1.0, 1.0),
         };
-        let err = phase_portraits(&stem, &[PhasePanel::default()], flat, ["x", "y"]).unwrap_err();
+        let err = phase_portraits(
+            &stem,
+            &[PhasePanel::default()],
+            flat,
+            ["x", "y"],
+            &PhaseAnnotations::default(),
+        )
+        .unwrap_err();
         assert!(format!("{err:#}").contains("x range"), "{err:#}");
 
         let row = |label: &str, frames: Vec<Vec<f64>>| HeatmapRow {
@@ -1345,6 +1641,7 @@ mod tests {
         let group = |rows: Vec<HeatmapRow>| HeatmapGroup {
             rows,
             scale: HeatmapScale::Diverging,
+            bar_label: "u".into(),
         };
         let columns =
             |titles: &[&str]| -> Vec<String> { titles.iter().map(|t| t.to_string()).collect() };
@@ -1391,6 +1688,7 @@ mod tests {
                 frames: vec![vec![1.0]],
             }],
             scale: HeatmapScale::Diverging,
+            bar_label: "u".into(),
         }];
         let columns = ["t = 0".to_string()];
         let err = heatmap_sequence(&dir.path().join("figure"), &groups, &columns, 1).unwrap_err();
@@ -1531,31 +1829,41 @@ impl Figure for LineFigure {
     }
 }
 
+/// The range of the finite positive `values` on a logarithmic axis, widened a little.
+fn log_range(values: impl Iterator<Item = f64>) -> (f64, f64) {
+    let (lo, hi) = values
+        .filter(|v| v.is_finite() && *v > 0.0)
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| {
+            (lo.min(v), hi.max(v))
+        });
+    if lo > hi {
+        return (1e-3, 1.0);
+    }
+    let (lo, hi) = if hi > lo {
+        (lo, hi)
+    } else {
+        (lo / 2.0, hi * 2.0)
+    };
+    (lo / 1.5, hi * 1.5)
+}
+
 /// The y range of a panel's finite (for a log axis, positive) values, widened a little.
 fn line_range(panel: &LinePanel) -> (f64, f64) {
     let values = panel.lines.iter().flatten().copied();
-    let values: Vec<f64> = values
-        .filter(|v| v.is_finite() && (!panel.log_y || *v > 0.0))
-        .collect();
+    if panel.log_y {
+        return log_range(values);
+    }
+    let values: Vec<f64> = values.filter(|v| v.is_finite()).collect();
     let (lo, hi) = values
         .iter()
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| {
             (lo.min(v), hi.max(v))
         });
     if values.is_empty() {
-        return if panel.log_y { (1e-3, 1.0) } else { (0.0, 1.0) };
+        return (0.0, 1.0);
     }
-    if panel.log_y {
-        let (lo, hi) = if hi > lo {
-            (lo, hi)
-        } else {
-            (lo / 2.0, hi * 2.0)
-        };
-        (lo / 1.5, hi * 1.5)
-    } else {
-        let span = if hi > lo { hi - lo } else { hi.abs().max(1.0) };
-        ((lo - 0.08 * span).min(0.0), hi + 0.08 * span)
-    }
+    let span = if hi > lo { hi - lo } else { hi.abs().max(1.0) };
+    ((lo - 0.08 * span).min(0.0), hi + 0.08 * span)
 }
 
 /// A tick label of at most three significant digits: `0.05`, `1.5e-4`, `2000`.

@@ -2,7 +2,8 @@
 //!
 //! - Figure 1 (pendulum): phase portraits of ICL, LILAD and the ground truth for test task 0,
 //!   each with its one-step vector field and the rollouts from the protocol's first two initial
-//!   states, all in one bounding box.
+//!   states, all in one bounding box; beside them each method's error against the truth over
+//!   the steps (the mean over the two rollouts), a legend and a caption below.
 //! - Figure 2 (PDE): heatmaps of the ground truth, LILAD and ICL at the steps where the ground
 //!   truth still moves (see `FIGURE2_LAST_SHARE`) of the rollout of test task 0 from the
 //!   first initial state, and below them the errors |LILAD - truth| and |ICL - truth| on a
@@ -18,8 +19,8 @@ use lilad_systems::SystemSpec;
 use lilad_trainer::TrainedModel;
 
 use crate::figures::{
-    HeatmapGroup, HeatmapRow, HeatmapScale, PhasePanel, common_bounds, heatmap_sequence,
-    phase_portraits, vector_field_grid,
+    ErrorPanel, HeatmapGroup, HeatmapRow, HeatmapScale, PhaseAnnotations, PhasePanel,
+    common_bounds, heatmap_sequence, phase_portraits, vector_field_grid,
 };
 use crate::method::MethodId;
 use crate::observer::Observer;
@@ -175,8 +176,56 @@ fn figure1(
         },
     ];
     let labels = [spec.state_names[0].as_str(), spec.state_names[1].as_str()];
-    let written = phase_portraits(stem, &panels, bounds, labels).context("drawing figure 1")?;
+    let truth_states: Vec<&[f64]> = (0..2).map(|s| protocol.ground_truth(task, s)).collect();
+    let annotations = PhaseAnnotations {
+        rollout_labels: starts
+            .chunks(2)
+            .map(|x| {
+                format!(
+                    "x0 = ({}, {}) = ({:.2}, {:.2})",
+                    labels[0], labels[1], x[0], x[1]
+                )
+            })
+            .collect(),
+        field_label: "one step of each map, x_t+1 - x_t (lengths scaled)".into(),
+        errors: Some(ErrorPanel {
+            title: "Error against the truth".into(),
+            y_label: "mean |x_t - x_t true| over the rollouts".into(),
+            series: vec![
+                ("ICL".into(), mean_error(&icl_rollouts, &truth_states)),
+                ("LILAD".into(), mean_error(&lilad_rollouts, &truth_states)),
+            ],
+        }),
+        caption: vec![format!(
+            "Figure 1. {}, test task 0: ICL and LILAD adapted in context from {} pairs, and the \
+             ground truth; rollouts of {steps} steps from the protocol's first two initial \
+             states. A rollout that leaves the box is cut at its edge.",
+            spec.title,
+            protocol.tasks[task].context_x.len() / protocol.dim,
+        )],
+    };
+    let written =
+        phase_portraits(stem, &panels, bounds, labels, &annotations).context("drawing figure 1")?;
     Ok(written.iter().map(|p| p.display().to_string()).collect())
+}
+
+/// The Euclidean distance of each step's state to the truth's, averaged over the rollouts (two
+/// coordinates a state); not finite from the first step a rollout diverges at.
+fn mean_error(rollouts: &[Vec<f64>], truth: &[&[f64]]) -> Vec<f64> {
+    let steps = rollouts.iter().map(|r| r.len() / 2).min().unwrap_or(0);
+    (0..steps)
+        .map(|t| {
+            let total: f64 = rollouts
+                .iter()
+                .zip(truth)
+                .map(|(r, x)| {
+                    let (dx, dy) = (r[2 * t] - x[2 * t], r[2 * t + 1] - x[2 * t + 1]);
+                    dx.hypot(dy)
+                })
+                .sum();
+            total / rollouts.len() as f64
+        })
+        .collect()
 }
 
 /// Frames of Figure 2: step 0 and the first steps at which the ground truth's root-mean-square
@@ -272,6 +321,7 @@ fn figure2(
                 row("ICL", frames(&icl_states)),
             ],
             scale: HeatmapScale::Diverging,
+            bar_label: "state".into(),
         },
         HeatmapGroup {
             rows: vec![
@@ -279,6 +329,7 @@ fn figure2(
                 row("|ICL - truth|", errors(&icl_states)),
             ],
             scale: HeatmapScale::Sequential,
+            bar_label: "|error|".into(),
         },
     ];
     let columns: Vec<String> = times
