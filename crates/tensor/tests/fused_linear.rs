@@ -42,11 +42,8 @@ fn pass<const D: usize>(
     let output = layer(x.clone(), weight.clone(), bias.clone());
     let mut out_shape = shape;
     out_shape[D - 1] = d_out;
-    let g = tensor_from_f32(
-        &values(seed ^ 3, len / d_in * d_out, 1.0),
-        out_shape,
-        device,
-    );
+    let rows: usize = shape[..D - 1].iter().product();
+    let g = tensor_from_f32(&values(seed ^ 3, rows * d_out, 1.0), out_shape, device);
     let grads = (output.clone() * g).sum().backward();
     Pass {
         output: bits(output),
@@ -64,7 +61,7 @@ fn reference<const D: usize>(
     with_bias: bool,
 ) -> Vec<f64> {
     let d_in = shape[D - 1];
-    let rows = shape.iter().product::<usize>() / d_in;
+    let rows: usize = shape[..D - 1].iter().product();
     let x = values(seed, rows * d_in, 2.0);
     let weight = values(seed ^ 1, d_in * d_out, 0.5);
     let bias = values(seed ^ 2, d_out, 0.5);
@@ -174,5 +171,117 @@ proptest! {
     ) {
         assert_same_as_burns(seed, [batch, rows, d_in], d_out);
         assert_same_as_burns(seed, [rows, d_in], d_out);
+    }
+}
+
+/// The output and the gradients at `x`, the weight's base tensor and the bias, as bits, of
+/// `sum(g * layer(x, view(base), bias))`.
+fn pass_through_view(
+    device: &Device,
+    seed: u64,
+    [batch, rows, d_in, d_out]: [usize; 4],
+    base_shape: [usize; 2],
+    view: &dyn Fn(Tensor<2>) -> Tensor<2>,
+    layer: impl Fn(Tensor<3>, Tensor<2>, Option<Tensor<1>>) -> Tensor<3>,
+) -> Pass {
+    let x = tensor_from_f32(
+        &values(seed, batch * rows * d_in, 2.0),
+        [batch, rows, d_in],
+        device,
+    )
+    .require_grad();
+    let base_len = base_shape[0] * base_shape[1];
+    let base = tensor_from_f32(&values(seed ^ 1, base_len, 0.5), base_shape, device).require_grad();
+    let bias = tensor_from_f32(&values(seed ^ 2, d_out, 0.5), [d_out], device).require_grad();
+    let output = layer(x.clone(), view(base.clone()), Some(bias.clone()));
+    let g = tensor_from_f32(
+        &values(seed ^ 3, batch * rows * d_out, 1.0),
+        [batch, rows, d_out],
+        device,
+    );
+    let grads = (output.clone() * g).sum().backward();
+    Pass {
+        output: bits(output),
+        d_x: bits(x.grad(&grads).expect("x is tracked")),
+        d_weight: bits(base.grad(&grads).expect("the base is tracked")),
+        d_bias: Some(bits(bias.grad(&grads).expect("the bias is tracked"))),
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 24, failure_persistence: None, ..ProptestConfig::default() })]
+
+    /// A transposed, a narrowed and an expanded weight, differentiated through the view to the
+    /// tensor under it: burn's values and gradients bit for bit.
+    #[test]
+    fn views_of_the_weight_match_burns_linear_with_their_gradients(
+        seed in any::<u64>(),
+        batch in 1usize..4,
+        rows in 1usize..20,
+        d_in in 1usize..20,
+        d_out in 1usize..20,
+        kind in 0usize..4,
+    ) {
+        let (base_shape, view): ([usize; 2], Box<dyn Fn(Tensor<2>) -> Tensor<2>>) = match kind {
+            0 => ([d_out, d_in], Box::new(|w: Tensor<2>| w.swap_dims(0, 1))),
+            1 => ([d_in + 3, d_out + 2], Box::new(move |w: Tensor<2>| w.narrow(0, 2, d_in).narrow(1, 1, d_out))),
+            2 => ([1, d_out], Box::new(move |w: Tensor<2>| w.expand([d_in, d_out]))),
+            _ => ([d_in, 1], Box::new(move |w: Tensor<2>| w.expand([d_in, d_out]))),
+        };
+        let sizes = [batch, rows, d_in, d_out];
+        for &backend in BackendKind::CPU {
+            let device = backend.autodiff_device();
+            let fused = pass_through_view(&device, seed, sizes, base_shape, &view, linear);
+            let burns = pass_through_view(&device, seed, sizes, base_shape, &view, burns_linear);
+            let what = format!("{backend:?}, view {kind}, {sizes:?}");
+            prop_assert!(fused.output == burns.output, "{}: the outputs differ", what);
+            prop_assert!(fused.d_x == burns.d_x, "{}: the gradients at x differ", what);
+            prop_assert!(fused.d_weight == burns.d_weight, "{}: the gradients at the weight differ", what);
+            prop_assert!(fused.d_bias == burns.d_bias, "{}: the gradients at the bias differ", what);
+        }
+    }
+
+    /// Zero-sized batches, rows, inputs and outputs on flex: the shapes and the values of
+    /// `x W + b` and of its gradients, computed on the host. (burn-flex 0.22's own product
+    /// takes a segmentation fault in `gemm` on some of these shapes, `[0, 0, 0] x [0, 0]` the
+    /// first, so it is not the reference here; burn-autodiff's `sum` of a tensor with an empty
+    /// leading dimension differentiates to a gradient of another shape, so the batch is not
+    /// empty.)
+    #[test]
+    fn zero_sized_dimensions_give_the_layer_and_its_gradients(
+        seed in any::<u64>(),
+        batch in 1usize..3,
+        rows in 0usize..4,
+        d_in in 0usize..4,
+        d_out in 0usize..4,
+    ) {
+        let device = BackendKind::Flex.autodiff_device();
+        let shape = [batch, rows, d_in];
+        let fused = pass(&device, seed, shape, d_out, true, linear);
+        let n = batch * rows;
+        let (x, w, g) = (
+            values(seed, n * d_in, 2.0),
+            values(seed ^ 1, d_in * d_out, 0.5),
+            values(seed ^ 3, n * d_out, 1.0),
+        );
+        let sum = |terms: &mut dyn Iterator<Item = f64>| terms.sum::<f64>();
+        let want = [
+            reference(seed, shape, d_out, true),
+            (0..n * d_in)
+                .map(|k| sum(&mut (0..d_out).map(|c| (g[k / d_in * d_out + c] * w[k % d_in * d_out + c]) as f64)))
+                .collect(),
+            (0..d_in * d_out)
+                .map(|k| sum(&mut (0..n).map(|r| (x[r * d_in + k / d_out] * g[r * d_out + k % d_out]) as f64)))
+                .collect(),
+            (0..d_out).map(|c| sum(&mut (0..n).map(|r| g[r * d_out + c] as f64))).collect(),
+        ];
+        let got = [&fused.output, &fused.d_x, &fused.d_weight, fused.d_bias.as_ref().expect("a bias")];
+        for (what, (got, want)) in ["output", "d_x", "d_weight", "d_bias"].iter().zip(got.iter().zip(&want)) {
+            prop_assert_eq!(got.len(), want.len(), "{} of x {:?}, d_out {}", what, shape, d_out);
+            for (g, w) in got.iter().zip(want) {
+                let g = f32::from_bits(*g) as f64;
+                prop_assert!((g - w).abs() <= 1e-5 * (1.0 + w.abs()), "{}: {} against {}", what, g, w);
+            }
+        }
     }
 }

@@ -289,3 +289,143 @@ fn masked_scores_get_zero_weight_and_zero_gradient() {
         );
     }
 }
+
+/// `got` and `want` agree within `tolerance`, or are both NaN, element by element.
+#[track_caller]
+fn assert_close_or_nan<const D: usize>(
+    what: &str,
+    got: Tensor<D>,
+    want: Tensor<D>,
+    tolerance: f32,
+) {
+    assert_eq!(got.dims(), want.dims(), "{what}: shapes differ");
+    for (i, (g, w)) in tensor_to_vec(got)
+        .iter()
+        .zip(tensor_to_vec(want))
+        .enumerate()
+    {
+        let agree = if w.is_nan() || g.is_nan() {
+            w.is_nan() && g.is_nan()
+        } else if w.is_infinite() || g.is_infinite() {
+            *g == w
+        } else {
+            (g - w).abs() <= tolerance * (1.0 + w.abs())
+        };
+        assert!(agree, "{what}[{i}]: {g} against burn's {w}");
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 16, failure_persistence: None, ..ProptestConfig::default() })]
+
+    /// Rows with `NaN`, `+inf` and `-inf` among their values: the softmax and its gradient are
+    /// burn's, `NaN` where burn's is.
+    #[test]
+    fn softmax_of_non_finite_values_matches_burns(
+        seed in any::<u64>(),
+        rows in 1usize..6,
+        cols in 1usize..12,
+        specials in proptest::collection::vec((any::<usize>(), 0usize..3), 0..6),
+    ) {
+        let shape = [1, rows, cols];
+        let mut x = values(seed, rows * cols, 4.0);
+        for (at, kind) in specials {
+            let at = at % x.len();
+            x[at] = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY][kind];
+        }
+        let weights = values(seed ^ 1, rows * cols, 1.0);
+        for &backend in BackendKind::CPU {
+            let device = backend.device();
+            let input = || tensor_from_f32(&x, shape, &device);
+            let name = backend.name();
+            assert_close_or_nan(&format!("{name} softmax"), softmax_last(input()), softmax(input(), 2), 1e-6);
+            let autodiff = backend.autodiff_device();
+            let fused = gradient_at(&autodiff, &x, shape, &weights, softmax_last);
+            let burns = gradient_at(&autodiff, &x, shape, &weights, |x| softmax(x, 2));
+            assert_close_or_nan(&format!("{name} softmax gradient"), fused, burns, 2e-6);
+        }
+    }
+
+    /// The GELU and its gradient past `|x| = 8`, up to `|x| = 1e4`: burn's within the fused
+    /// erf's `2e-7 |x|`.
+    #[test]
+    fn gelu_far_from_the_origin_matches_burns(
+        seed in any::<u64>(),
+        scale in prop_oneof![Just(8.0f32), Just(30.0), Just(1e4)],
+        len in 1usize..64,
+    ) {
+        let shape = [1, 1, len];
+        let x = values(seed, len, scale);
+        let weights = values(seed ^ 1, len, 1.0);
+        for &backend in BackendKind::CPU {
+            let device = backend.device();
+            let input = || tensor_from_f32(&x, shape, &device);
+            let name = backend.name();
+            assert_close(&format!("{name} gelu"), lilad_tensor::ops::gelu(input()), gelu(input()), 2e-6);
+            let autodiff = backend.autodiff_device();
+            let fused = gradient_at(&autodiff, &x, shape, &weights, lilad_tensor::ops::gelu);
+            let burns = gradient_at(&autodiff, &x, shape, &weights, gelu);
+            assert_close(&format!("{name} gelu gradient"), fused, burns, 2e-6);
+        }
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 3, failure_persistence: None, ..ProptestConfig::default() })]
+
+    /// More queries than a block of 64: the forward pass's blocks and the backward pass over
+    /// every query of a batch element, against burn's composition query by query.
+    #[test]
+    fn attention_past_one_block_of_queries_matches_burns(
+        seed in any::<u64>(),
+        queries in 65usize..140,
+        context in 0usize..80,
+        causal in any::<bool>(),
+    ) {
+        let (batch, n_head, head_dim) = (2, 2, 3);
+        let width = 3 * n_head * head_dim;
+        let context = if causal { queries } else { context };
+        let prefixes: Vec<usize> = if causal {
+            (0..queries).collect()
+        } else {
+            (0..queries).map(|i| (i * 7 + seed as usize % 5) % (context + 1)).collect()
+        };
+        let query_values = values(seed, batch * queries * width, 2.0);
+        let context_values = values(seed ^ 1, batch * context * width, 2.0);
+        let weights = values(seed ^ 2, batch * queries * width / 3, 1.0);
+        for &backend in BackendKind::CPU {
+            let device = backend.autodiff_device();
+            let query_qkv = tensor_from_f32(&query_values, [batch, queries, width], &device).require_grad();
+            let context_qkv = if causal {
+                query_qkv.clone()
+            } else {
+                tensor_from_f32(&context_values, [batch, context, width], &device).require_grad()
+            };
+            let fused = if causal {
+                causal_attention(query_qkv.clone(), n_head)
+            } else {
+                prefix_attention(query_qkv.clone(), context_qkv.clone(), &prefixes, n_head)
+            };
+            let burns = attention_query_by_query(query_qkv.clone(), context_qkv.clone(), &prefixes, n_head);
+            let name = backend.name();
+            assert_close(&format!("{name} attention"), fused.clone(), burns.clone(), 2e-6);
+            let w = tensor_from_f32(&weights, [batch, queries, width / 3], &device);
+            let fused_grads = (fused * w.clone()).sum().backward();
+            let burns_grads = (burns * w).sum().backward();
+            assert_close(
+                &format!("{name} attention gradient at the queries' projections"),
+                query_qkv.grad(&fused_grads).unwrap(),
+                query_qkv.grad(&burns_grads).unwrap(),
+                2e-5,
+            );
+            if let (false, Some(burns_at_context)) = (causal, context_qkv.grad(&burns_grads)) {
+                assert_close(
+                    &format!("{name} attention gradient at the context's projections"),
+                    context_qkv.grad(&fused_grads).unwrap(),
+                    burns_at_context,
+                    2e-5,
+                );
+            }
+        }
+    }
+}

@@ -11,7 +11,6 @@ use burn::backend::{Autodiff, Backend};
 
 use super::FusedOps;
 use super::composed::composed_linear;
-use super::fused_ops::linear_operands_fit;
 
 impl<B: Backend + FusedOps, C: CheckpointStrategy> FusedOps for Autodiff<B, C> {
     fn fused_linear_bias(
@@ -259,7 +258,8 @@ fn autodiff_linear<B: Backend + FusedOps, C: CheckpointStrategy>(
     bias: Option<FloatTensor<Autodiff<B, C>>>,
 ) -> FloatTensor<Autodiff<B, C>> {
     // Where the backend's products gain nothing: burn's operations, as burn records them.
-    if !(B::LINEAR_AS_ONE_NODE && linear_operands_fit(&x, &weight, bias.as_ref())) {
+    let bias_primitive = bias.as_ref().map(|b| b.primitive());
+    if !B::linear_as_one_node(x.primitive(), weight.primitive(), bias_primitive) {
         return composed_linear::<Autodiff<B, C>>(x, weight, bias);
     }
     #[derive(Debug)]

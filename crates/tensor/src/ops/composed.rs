@@ -113,6 +113,10 @@ pub(super) fn composed_layer_norm_backward<B: Backend>(
 ) -> (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>) {
     let shape = x.shape();
     let n = shape[shape.num_dims() - 1];
+    if n == 0 {
+        // Rows of no features (burn's LayerNorm takes them): every gradient is empty.
+        return (x, gamma.clone(), gamma);
+    }
     let rows = shape.num_elements() / n;
     let flat = |t: FloatTensor<B>| B::float_reshape(t, Shape::new([rows, n]));
     let (x, grad) = (flat(x), flat(grad)); // [rows, n]
@@ -171,7 +175,8 @@ pub(super) fn composed_attention<B: Backend>(
     let context = context_qkv.unwrap_or_else(|| query_qkv.clone());
     // Keys past the longest prefix are visible to no query: the products stop before them
     // (certification's queries at a short prefix of a long cached context, on wgpu).
-    let context_tokens = attention::visible_keys(prefixes).min(context.shape()[1]);
+    check_prefixes(prefixes, queries, context.shape()[1]);
+    let context_tokens = attention::visible_keys(prefixes);
     let context = if context_tokens < context.shape()[1] {
         let visible = Slice::new(0, Some(context_tokens as isize), 1);
         B::float_slice(context, &[Slice::full(), visible, Slice::full()])
@@ -240,4 +245,22 @@ pub(super) fn composed_attention_backward<B: Backend>(
     let d_query = or_zeros(&query, query_qkv);
     let d_context = context.map(|c| or_zeros(&c, context_qkv.expect("given with context")));
     (d_query, d_context)
+}
+
+/// Panics unless `prefixes` holds one prefix per query, none longer than the context: on
+/// every path, whether or not a context key is visible.
+#[track_caller]
+pub(super) fn check_prefixes(prefixes: &[usize], queries: usize, context: usize) {
+    assert_eq!(
+        prefixes.len(),
+        queries,
+        "attention: {} prefixes for {queries} queries",
+        prefixes.len()
+    );
+    if let Some(&longest) = prefixes.iter().max() {
+        assert!(
+            longest <= context,
+            "attention: a prefix of {longest} tokens in a context of {context}"
+        );
+    }
 }

@@ -12,7 +12,7 @@ use super::composed::{
     causal_prefixes, composed_adam_step, composed_attention, composed_attention_backward,
     composed_layer_norm_backward, composed_linear, composed_softmax_backward, with_last,
 };
-use super::fused_ops::linear_operands_fit;
+use super::fused_ops::LinearNode;
 use super::kernels::adam::AdamCoefficients;
 use super::kernels::linear::{Layout, Matrix};
 use super::kernels::{adam, attention, gelu, layer_norm, linear, softmax};
@@ -116,14 +116,19 @@ fn values_mut(tensor: &mut FlexTensor) -> &mut [f32] {
 }
 
 /// A 2-D `f32` flex tensor as a [`Matrix`] of its storage, strides as they are (burn hands
-/// `gemm` a strided view as it is), or `None` where it holds another type or its strides are
-/// negative.
+/// `gemm` a strided view as it is), or `None` where it holds another type, its strides are
+/// negative, or it is expanded.
 fn matrix(tensor: &FlexTensor) -> Option<Matrix<'_>> {
     if tensor.dtype() != DType::F32 {
         return None;
     }
     let shape = tensor.shape();
     let strides = tensor.layout().strides();
+    // An expanded view (a stride of 0 along a dimension longer than 1) repeats values that
+    // its storage holds once: burn's own operations take it, not the products.
+    if (0..2).any(|i| strides[i] == 0 && shape[i] > 1) {
+        return None;
+    }
     let (row_stride, col_stride) = (
         usize::try_from(strides[0]).ok()?,
         usize::try_from(strides[1]).ok()?,
@@ -138,10 +143,25 @@ fn matrix(tensor: &FlexTensor) -> Option<Matrix<'_>> {
     })
 }
 
-/// Whether flex runs the fused linear layer on these operands: they fit, and the weight's
-/// strides are non-negative.
+/// Whether the fused linear layer takes these operands: `f32`, an input of rows, a
+/// `[d_in, d_out]` weight, a `[d_out]` bias.
+fn linear_operands_fit(x: &FlexTensor, weight: &FlexTensor, bias: Option<&FlexTensor>) -> bool {
+    let (shape, weight_shape) = (x.shape(), weight.shape());
+    let dims = shape.num_dims();
+    dims >= 2
+        && weight_shape.num_dims() == 2
+        && weight_shape[0] == shape[dims - 1]
+        && bias.is_none_or(|b| b.shape() == Shape::new([weight_shape[1]]))
+        && [Some(x), Some(weight), bias]
+            .into_iter()
+            .flatten()
+            .all(|t| t.dtype() == DType::F32)
+}
+
+/// Whether flex runs the fused linear layer on these operands: they fit, and the weight is a
+/// [`matrix`] of its storage.
 fn linear_fits(x: &FlexTensor, weight: &FlexTensor, bias: Option<&FlexTensor>) -> bool {
-    linear_operands_fit(x, weight, bias) && weight.layout().strides().iter().all(|&s| s >= 0)
+    linear_operands_fit(x, weight, bias) && matrix(weight).is_some()
 }
 
 /// [`FusedOps::fused_linear_bias`] on flex, or without the bias [`FusedOps::fused_linear`].
@@ -182,9 +202,13 @@ fn sum_broadcast(tensor: FlexTensor, keep: usize, shape: Shape) -> FlexTensor {
     Flex::float_reshape(tensor, shape)
 }
 
-impl FusedOps for Flex {
-    const LINEAR_AS_ONE_NODE: bool = true;
+impl LinearNode for Flex {
+    fn linear_as_one_node(x: &FlexTensor, weight: &FlexTensor, bias: Option<&FlexTensor>) -> bool {
+        linear_fits(x, weight, bias)
+    }
+}
 
+impl FusedOps for Flex {
     fn fused_adam_step(
         param: FloatTensor<Self>,
         grad: FloatTensor<Self>,

@@ -7,7 +7,8 @@
 //! instead of one node per elementary operation (burn records its softmax as five and its
 //! LayerNorm as a dozen, and recomputes `exp` in the backward pass of its `exp`). The linear
 //! layer is the exception: burn's arithmetic exactly, recorded as burn records it unless the
-//! backend sets [`FusedOps::LINEAR_AS_ONE_NODE`], as flex does (the same values).
+//! backend's [`LinearNode::linear_as_one_node`] takes the operands, as flex's does for weights
+//! its products read in place (the same values).
 
 // ndarray is kept on purpose (see `BackendKind::Ndarray`), and the extension names it.
 #![allow(deprecated)]
@@ -16,7 +17,6 @@ use burn::backend::NdArray;
 use burn::backend::ops::ModuleOps;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Backend, TensorMetadata, backend_extension};
-use burn::tensor::{DType, Shape};
 
 use super::composed::{
     causal_prefixes, composed_adam_step, composed_attention, composed_attention_backward,
@@ -26,13 +26,7 @@ use super::kernels::adam::AdamCoefficients;
 
 /// The fused operations (see the module's documentation).
 #[backend_extension(Flex, NdArray, Cube: cfg(feature = "wgpu"), Autodiff)]
-pub trait FusedOps: Backend {
-    /// Whether the linear layer is recorded on an autodiff device over this backend as one
-    /// node whose backward pass calls [`FusedOps::fused_linear_x_backward`] and its siblings;
-    /// `false` keeps burn's own recording (its values are the same either way). Flex sets it:
-    /// its products write straight into their outputs (`kernels::linear`).
-    const LINEAR_AS_ONE_NODE: bool = false;
-
+pub trait FusedOps: Backend + LinearNode {
     /// The exact GELU, `x Phi(x)`.
     fn fused_gelu(x: FloatTensor<Self>) -> FloatTensor<Self> {
         Self::gelu(x)
@@ -197,17 +191,29 @@ impl FusedOps for NdArray {}
 #[cfg(feature = "wgpu")]
 impl FusedOps for burn::backend::Cube {}
 
-/// Whether the fused linear layer takes these operands: `f32`, an input of rows, a
-/// `[d_in, d_out]` weight, a `[d_out]` bias.
-pub(super) fn linear_operands_fit<T: TensorMetadata>(x: &T, weight: &T, bias: Option<&T>) -> bool {
-    let (shape, weight_shape) = (x.shape(), weight.shape());
-    let dims = shape.num_dims();
-    dims >= 2
-        && weight_shape.num_dims() == 2
-        && weight_shape[0] == shape[dims - 1]
-        && bias.is_none_or(|b| b.shape() == Shape::new([weight_shape[1]]))
-        && [Some(x), Some(weight), bias]
-            .into_iter()
-            .flatten()
-            .all(|t| t.dtype() == DType::F32)
+/// How a backend records the linear layer on an autodiff device: as burn records it, or as one
+/// node whose backward pass calls [`FusedOps::fused_linear_x_backward`] and its siblings. The
+/// values are the same either way; the node pays where the backend's products write straight
+/// into their outputs (flex's `kernels::linear`).
+pub trait LinearNode: Backend {
+    /// Whether the layer on these operands is one node; burn's recording by default.
+    fn linear_as_one_node(
+        _x: &FloatTensor<Self>,
+        _weight: &FloatTensor<Self>,
+        _bias: Option<&FloatTensor<Self>>,
+    ) -> bool {
+        false
+    }
+}
+
+impl LinearNode for NdArray {}
+
+#[cfg(feature = "wgpu")]
+impl LinearNode for burn::backend::Cube {}
+
+impl LinearNode for burn::backend::Dispatch {}
+
+impl<B: Backend, C: burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy> LinearNode
+    for burn::backend::Autodiff<B, C>
+{
 }

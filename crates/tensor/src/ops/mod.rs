@@ -69,7 +69,7 @@ mod kernels;
 use burn::backend::Dispatch;
 use burn::tensor::Tensor;
 
-pub use fused_ops::FusedOps;
+pub use fused_ops::{FusedOps, LinearNode};
 pub use kernels::adam::AdamCoefficients;
 
 /// The linear layer `x W + b`: burn's [`linear`](burn::tensor::module::linear), its values to

@@ -140,6 +140,7 @@ fn view_mut(values: &mut [f32], rows: usize, cols: usize, row_stride: usize) -> 
 }
 
 /// One batch element's projections and the sizes that locate a head's columns in them.
+#[derive(Clone, Copy)]
 struct Rows<'a> {
     query: &'a [f32],
     context: &'a [f32],
@@ -151,10 +152,35 @@ struct Rows<'a> {
     scale: f32,
 }
 
-impl Rows<'_> {
+impl<'a> Rows<'a> {
     /// `3 d`.
     fn row(&self) -> usize {
         3 * self.d
+    }
+
+    /// Whether the keys and values that some query does not see (those past the shortest
+    /// prefix, up to the longest) are all finite. A masked key's weight is zero, but zero
+    /// times a value that is not finite is NaN, which the products would carry into the
+    /// queries that do not see it.
+    fn masked_keys_finite(&self, prefixes: &[usize]) -> bool {
+        let shortest = prefixes.iter().copied().min().unwrap_or(0);
+        let row = self.row();
+        (shortest..self.visible).all(|k| {
+            self.context[k * row + self.d..(k + 1) * row]
+                .iter()
+                .all(|v| v.is_finite())
+        })
+    }
+
+    /// Query `i` alone, over the first `prefix` context tokens: no key it does not see.
+    fn one_query(&self, i: usize, prefix: usize) -> Rows<'a> {
+        let row = self.row();
+        Rows {
+            query: &self.query[i * row..][..row],
+            queries: 1,
+            visible: prefix,
+            ..*self
+        }
     }
 
     /// Part `part` (0 queries, 1 keys, 2 values) of head `h` of query token `i`.
@@ -254,12 +280,25 @@ pub(crate) fn forward(
                         hd,
                         scale: (hd as f32).sqrt().recip(),
                     };
-                    Arch::new().dispatch(ForwardBlock {
-                        rows: &rows,
-                        prefixes,
-                        n_head: shape.n_head,
-                        out,
-                    });
+                    if rows.masked_keys_finite(prefixes) {
+                        Arch::new().dispatch(ForwardBlock {
+                            rows: &rows,
+                            prefixes,
+                            n_head: shape.n_head,
+                            out,
+                        });
+                        return;
+                    }
+                    // A key that some query of the block does not see is not finite, and a
+                    // zero weight times it is NaN: each query on its own, over the keys it sees.
+                    for (i, out) in out.chunks_mut(d).enumerate() {
+                        Arch::new().dispatch(ForwardBlock {
+                            rows: &rows.one_query(i, prefixes[i]),
+                            prefixes: &prefixes[i..=i],
+                            n_head: shape.n_head,
+                            out,
+                        });
+                    }
                 });
         });
     out
@@ -347,15 +386,27 @@ pub(crate) fn backward(
                 scale: (hd as f32).sqrt().recip(),
             };
             let grad = &grad[b * queries * d..][..queries * d];
-            Arch::new().dispatch(BackwardElement {
-                rows: &rows,
-                prefixes,
-                n_head: shape.n_head,
-                grad,
-                causal,
-                d_query,
-                d_context,
-            });
+            if rows.masked_keys_finite(prefixes) {
+                Arch::new().dispatch(BackwardElement {
+                    rows: &rows,
+                    prefixes,
+                    n_head: shape.n_head,
+                    grad,
+                    causal,
+                    d_query,
+                    d_context,
+                });
+            } else {
+                backward_query_by_query(
+                    &rows,
+                    prefixes,
+                    shape.n_head,
+                    grad,
+                    causal,
+                    d_query,
+                    d_context,
+                );
+            }
         });
     if causal {
         d_context.clear();
@@ -363,6 +414,42 @@ pub(crate) fn backward(
         d_context.truncate(context_len);
     }
     (d_query, d_context)
+}
+
+/// [`BackwardElement`] one query at a time, each over the keys it sees only, its context
+/// gradients summed in the order of the queries: for a batch element whose masked keys are
+/// not all finite (see [`Rows::masked_keys_finite`]).
+fn backward_query_by_query(
+    rows: &Rows<'_>,
+    prefixes: &[usize],
+    n_head: usize,
+    grad: &[f32],
+    causal: bool,
+    d_query: &mut [f32],
+    d_context: &mut [f32],
+) {
+    let (row, d) = (rows.row(), rows.d);
+    let mut one = vec![0.0f32; d_context.len()];
+    for (i, &prefix) in prefixes.iter().enumerate() {
+        one.fill(0.0);
+        Arch::new().dispatch(BackwardElement {
+            rows: &rows.one_query(i, prefix),
+            prefixes: &prefixes[i..=i],
+            n_head,
+            grad: &grad[i * d..][..d],
+            causal: false,
+            d_query: &mut d_query[i * row..][..row],
+            d_context: &mut one,
+        });
+        for (sum, value) in d_context.iter_mut().zip(&one) {
+            *sum += value;
+        }
+    }
+    if causal {
+        for (q, c) in d_query.iter_mut().zip(d_context.iter()) {
+            *q += c;
+        }
+    }
 }
 
 simd_kernel! {

@@ -5,7 +5,8 @@
 //! gelu'(x) = Phi(x) + x phi(x),   phi(x) = exp(-x^2 / 2) / sqrt(2 pi)
 //! ```
 //!
-//! With `erf` and `exp` from `math`, `gelu(x)` is within `2e-7 |x|` of its `f64` value. burn's
+//! With `erf` and `exp` from `math`, `gelu(x)` is within `2e-7 |x|` of its `f64` value, and
+//! `gelu'(x)` within `2e-7 (1 + |x|)` of it on the whole line, its limits 1 and 0. burn's
 //! own `f32` GELU calls a scalar `erf` and `exp` per element, forward and backward.
 //!
 //! # Shapes
@@ -58,8 +59,13 @@ simd_kernel! {
     }
     {
         for ((out, &x), &grad) in out.iter_mut().zip(x).zip(grad) {
-            let pdf = FRAC_1_SQRT_2PI * exp(-0.5 * x * x);
-            *out = grad * (normal_cdf(x) + x * pdf);
+            let exponent = -0.5 * x * x;
+            let pdf = FRAC_1_SQRT_2PI * exp(exponent);
+            // Past `|x| = 13.2` the exponent is below `exp`'s clamp at -87 and `x phi(x)` is
+            // below `1e-36`: 0, as in burn's formula (which also gives `gelu'(+-inf) = 1, 0`);
+            // `x` times the clamped `exp(-87)` would grow without bound.
+            let tail = if exponent >= -87.0 { x * pdf } else { 0.0 };
+            *out = grad * (normal_cdf(x) + tail);
         }
     }
 }
@@ -67,6 +73,7 @@ simd_kernel! {
 #[cfg(test)]
 mod tests {
     use super::super::math::reference::{erf_reference, grid};
+    use super::super::math::{FRAC_1_SQRT_2PI, exp, normal_cdf};
     use super::*;
 
     #[test]
@@ -96,6 +103,31 @@ mod tests {
                 "gelu'({xi}) = {}, expected {want_derivative}",
                 derivative[i]
             );
+        }
+    }
+
+    #[test]
+    fn the_derivative_has_burns_limits_at_extreme_inputs() {
+        let x = [
+            1e37f32,
+            -1e37,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            1e30,
+            -1e30,
+            14.0,
+            -14.0,
+        ];
+        let mut derivative = [f32::NAN; 8];
+        backward(&x, &[1.0; 8], &mut derivative);
+        assert_eq!(derivative, [1.0, 0.0, 1.0, 0.0, 1.0, 0.0, 1.0, 0.0]);
+        // Within the clamp, the same bits as the formula without the cut.
+        let inside = [13.0f32, -13.0, 5.0, -5.0];
+        let mut got = [0.0; 4];
+        backward(&inside, &[1.0; 4], &mut got);
+        for (&x, &got) in inside.iter().zip(&got) {
+            let want = normal_cdf(x) + x * (FRAC_1_SQRT_2PI * exp(-0.5 * x * x));
+            assert_eq!(got.to_bits(), want.to_bits(), "gelu'({x})");
         }
     }
 }

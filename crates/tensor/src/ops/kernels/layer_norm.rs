@@ -33,6 +33,11 @@ pub(crate) fn backward(
     dbeta: &mut [f32],
 ) {
     let n = gamma.len();
+    if x.is_empty() && grad.is_empty() && dx.is_empty() {
+        // No rows, or rows of no features: nothing to differentiate, the parameter gradients
+        // stay zero.
+        return;
+    }
     assert!(
         n > 0 && x.len().is_multiple_of(n),
         "layer norm backward: {} values are not rows of {n}",

@@ -31,6 +31,8 @@
 
 use burn::tensor::Shape;
 use burn_std::{MatmulTransformAction, MatmulTransformAnalysis, MatmulTransformPolicy};
+use std::mem::MaybeUninit;
+
 use gemm::Parallelism;
 use rayon::prelude::*;
 
@@ -73,6 +75,20 @@ impl<'a> Matrix<'a> {
             row_stride: self.col_stride,
             col_stride: self.row_stride,
         }
+    }
+
+    /// The weight as burn's product reads it in a run of `run`: for a product per batch element
+    /// burn broadcasts it to `[1.., d_in, d_out]` first, a reshape, which lays a strided view
+    /// out in rows (into `copy`); the gradient at the input is taken from that same copy.
+    fn as_broadcast<'c>(self, run: Run, copy: &'c mut Vec<f32>) -> Matrix<'c>
+    where
+        'a: 'c,
+    {
+        if run == Run::Single || self.col_stride == 1 && self.row_stride == self.cols {
+            return self;
+        }
+        *copy = self.to_row_major();
+        Matrix::row_major(copy, self.rows, self.cols)
     }
 
     /// The same values laid out row-major (what flex's reshape of a strided view makes).
@@ -139,14 +155,21 @@ impl<'a> Operand<'a> {
     }
 
     /// Panics unless `batches` matrices of `rows x cols` lie within the values: what makes
-    /// `gemm`'s reads through [`Operand::at`] and the strides sound.
+    /// `gemm`'s reads through [`Operand::at`] and the strides sound. The offsets are computed
+    /// with checked arithmetic, so that no extent wraps around to a small number.
     #[track_caller]
     fn check(&self, batches: usize, rows: usize, cols: usize) {
-        let last = (batches - 1) * self.batch_stride
-            + (rows - 1) * self.row_stride
-            + (cols - 1) * self.col_stride;
+        let last = [
+            (batches - 1, self.batch_stride),
+            (rows - 1, self.row_stride),
+            (cols - 1, self.col_stride),
+        ]
+        .into_iter()
+        .try_fold(0usize, |last, (count, stride)| {
+            count.checked_mul(stride)?.checked_add(last)
+        });
         assert!(
-            last < self.values.len(),
+            last.is_some_and(|last| last < self.values.len()),
             "{batches} matrices of {rows} x {cols} at strides {}, {}, {} reach past {} values",
             self.batch_stride,
             self.row_stride,
@@ -166,6 +189,10 @@ enum Run {
 
 /// `out_b = lhs_b rhs_b` for `batches` products of `m x k` by `k x n`, into row-major
 /// `[batches, m, n]`, run as flex runs them.
+///
+/// Panics when the output's size overflows `usize` or an operand's matrices reach past its
+/// values, before anything is allocated or handed to `gemm`.
+#[track_caller]
 fn products(
     batches: usize,
     [m, k, n]: [usize; 3],
@@ -173,23 +200,28 @@ fn products(
     rhs: Operand<'_>,
     run: Run,
 ) -> Vec<f32> {
-    let len = batches * m * n;
+    let len = checked_len([batches, m, n]);
     if k == 0 || len == 0 {
         return vec![0.0; len];
     }
     lhs.check(batches, m, k);
     rhs.check(batches, k, n);
-    let per_matrix = m * n * k;
+    let per_matrix = m.saturating_mul(n).saturating_mul(k);
     let total = batches.saturating_mul(per_matrix);
-    let one = |b: usize, out: *mut f32, parallelism| {
-        // SAFETY: `out` is batch `b`'s `m n` values of the output's `batches m n`; the
-        // operands' batch `b` lies within their values (`Operand::check` above).
+    let one = |b: usize, out: &mut [MaybeUninit<f32>], parallelism| {
+        debug_assert_eq!(out.len(), m * n);
+        // SAFETY: `gemm::gemm` writes the `m x n` destination at `dst + i dst_rs + j dst_cs`
+        // (here row-major: `dst_cs = 1`, `dst_rs = n`), which is `out`, a chunk of `m n`
+        // values of the output that no other call touches; with `read_dst` false it never
+        // reads it, except that its vector path (`m <= 1` or `n <= 1`) makes a `&mut [f32]` of
+        // it, whose values the caller zeroed. It reads `lhs` and `rhs` at their strides within
+        // batch `b`'s matrices, which lie within their values (`Operand::check` above).
         unsafe {
             gemm::gemm(
                 m,
                 n,
                 k,
-                out,
+                out.as_mut_ptr().cast::<f32>(),
                 1,
                 n as isize,
                 false,
@@ -209,27 +241,42 @@ fn products(
         }
     };
     let mut out = Vec::with_capacity(len);
-    let out_ptr: *mut f32 = out.as_mut_ptr();
+    let buffer = &mut out.spare_capacity_mut()[..len];
+    if m <= 1 || n <= 1 {
+        buffer.fill(MaybeUninit::new(0.0));
+    }
+    // Batch `b`'s values are chunk `b` of `m n`: disjoint, whichever thread writes them.
+    let chunks = buffer.chunks_mut(m * n);
     let batch_parallel = batches >= 4 && total >= BATCH_PARALLEL_THRESHOLD;
     if run == Run::Single {
-        one(0, out_ptr, parallelism(m, n, k));
+        one(0, buffer, parallelism(m, n, k));
     } else if per_matrix >= PARALLEL_THRESHOLD && !batch_parallel {
-        (0..batches).for_each(|b| one(b, out_ptr.wrapping_add(b * m * n), Parallelism::Rayon(0)));
+        chunks
+            .enumerate()
+            .for_each(|(b, out)| one(b, out, Parallelism::Rayon(0)));
     } else if total >= BATCH_PARALLEL_THRESHOLD && batches > 1 {
-        let out_addr = out_ptr as usize;
-        (0..batches).into_par_iter().for_each(|b| {
-            one(
-                b,
-                (out_addr as *mut f32).wrapping_add(b * m * n),
-                Parallelism::None,
-            )
-        });
+        buffer
+            .par_chunks_mut(m * n)
+            .enumerate()
+            .for_each(|(b, out)| one(b, out, Parallelism::None));
     } else {
-        (0..batches).for_each(|b| one(b, out_ptr.wrapping_add(b * m * n), Parallelism::None));
+        chunks
+            .enumerate()
+            .for_each(|(b, out)| one(b, out, Parallelism::None));
     }
-    // SAFETY: `gemm` wrote every one of the `len` values (`read_dst` false: it read none).
+    // SAFETY: every one of the `len` values is initialised: `gemm` wrote each chunk (and
+    // the vector path's were zeroed before).
     unsafe { out.set_len(len) };
     out
+}
+
+/// The product of `dims`, which panics when it overflows `usize` (a view whose extent no
+/// storage backs: an expanded weight of `2^64 / 3` columns, say).
+#[track_caller]
+fn checked_len(dims: [usize; 3]) -> usize {
+    dims.iter()
+        .try_fold(1usize, |len, &d| len.checked_mul(d))
+        .unwrap_or_else(|| panic!("a linear layer's output of {dims:?} values overflows usize"))
 }
 
 /// How burn's `linear` runs a layer on an input of `x_shape` (`[.., rows, d_in]`) and
@@ -279,16 +326,13 @@ impl Layout {
 pub(crate) fn forward(x: &[f32], layout: Layout, weight: Matrix<'_>) -> Vec<f32> {
     let (d_in, d_out) = (weight.rows, weight.cols);
     let (batches, rows, run) = layout.products();
-    assert_eq!(x.len(), batches * rows * d_in, "the input's rows");
-    // For a product per batch element burn broadcasts the weight to `[1.., d_in, d_out]`
-    // first, a reshape, which lays a strided view out in rows.
-    let copied;
-    let weight = if run == Run::Single || weight.col_stride == 1 && weight.row_stride == d_out {
-        weight
-    } else {
-        copied = weight.to_row_major();
-        Matrix::row_major(&copied, d_in, d_out)
-    };
+    assert_eq!(
+        x.len(),
+        checked_len([batches, rows, d_in]),
+        "the input's rows"
+    );
+    let mut copy = Vec::new();
+    let weight = weight.as_broadcast(run, &mut copy);
     let x = Operand::rows(x, rows, d_in);
     products(
         batches,
@@ -307,9 +351,14 @@ pub(crate) fn forward(x: &[f32], layout: Layout, weight: Matrix<'_>) -> Vec<f32>
 #[track_caller]
 pub(crate) fn input_gradient(grad: &[f32], layout: Layout, weight: Matrix<'_>) -> Vec<f32> {
     let (d_in, d_out) = (weight.rows, weight.cols);
-    let transposed = Operand::shared(weight.t());
     let (batches, rows, run) = layout.products();
-    assert_eq!(grad.len(), batches * rows * d_out, "the gradient's rows");
+    let mut copy = Vec::new();
+    let transposed = Operand::shared(weight.as_broadcast(run, &mut copy).t());
+    assert_eq!(
+        grad.len(),
+        checked_len([batches, rows, d_out]),
+        "the gradient's rows"
+    );
     let grad = Operand::rows(grad, rows, d_out);
     products(batches, [rows, d_out, d_in], grad, transposed, run)
 }
@@ -328,10 +377,14 @@ pub(crate) fn weight_gradients(
     [d_in, d_out]: [usize; 2],
 ) -> Vec<f32> {
     let (batches, rows, run) = layout.products();
-    assert_eq!(x.len(), batches * rows * d_in, "x has rows of d_in");
+    assert_eq!(
+        x.len(),
+        checked_len([batches, rows, d_in]),
+        "x has rows of d_in"
+    );
     assert_eq!(
         grad.len(),
-        batches * rows * d_out,
+        checked_len([batches, rows, d_out]),
         "the gradient has x's rows of d_out"
     );
     let x_t = Operand::rows(x, rows, d_in).t(); // [d_in, rows] per batch
@@ -341,9 +394,72 @@ pub(crate) fn weight_gradients(
 
 /// `out[r, :] += bias` for every row `r` of a row-major `out` with `bias.len()` columns.
 pub(crate) fn add_bias(out: &mut [f32], bias: &[f32]) {
+    if bias.is_empty() {
+        return;
+    }
     for row in out.chunks_exact_mut(bias.len()) {
         for (value, b) in row.iter_mut().zip(bias) {
             *value += b;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The issue a stride-0 view raises: one stored value read as `2^64 / 3` columns, so that
+    /// three rows of them wrap `3 n` around to 2.
+    #[test]
+    #[should_panic(expected = "overflows usize")]
+    fn an_output_whose_size_overflows_is_refused_before_gemm() {
+        let n = usize::MAX / 3 + 1;
+        let x = [1.0f32; 3];
+        let weight = Operand {
+            values: &[1.0],
+            batch_stride: 0,
+            row_stride: 0,
+            col_stride: 0,
+        };
+        products(1, [3, 1, n], Operand::rows(&x, 3, 1), weight, Run::Single);
+    }
+
+    #[test]
+    #[should_panic(expected = "reach past")]
+    fn operands_whose_strides_wrap_are_refused() {
+        let lhs = Operand {
+            values: &[1.0; 4],
+            batch_stride: 0,
+            row_stride: usize::MAX / 2 + 1,
+            col_stride: 1,
+        };
+        products(1, [3, 1, 1], lhs, Operand::rows(&[1.0], 1, 1), Run::Single);
+    }
+
+    /// Single rows and columns take `gemm`'s vector path, whose output the products zero first.
+    #[test]
+    fn vector_products_are_the_sums_they_stand_for() {
+        let x: Vec<f32> = (0..6).map(|i| i as f32).collect();
+        let w: Vec<f32> = (0..6).map(|i| 1.0 - i as f32 * 0.5).collect();
+        // [1, 6] x [6, 1], [2, 3] x [3, 1] and [1, 3] x [3, 2].
+        for (m, k, n) in [(1, 6, 1), (2, 3, 1), (1, 3, 2)] {
+            let out = products(
+                1,
+                [m, k, n],
+                Operand::rows(&x[..m * k], m, k),
+                Operand::rows(&w[..k * n], k, n),
+                Run::Single,
+            );
+            for i in 0..m {
+                for j in 0..n {
+                    let want: f32 = (0..k).map(|l| x[i * k + l] * w[l * n + j]).sum();
+                    let got = out[i * n + j];
+                    assert!(
+                        (got - want).abs() <= 1e-5 * (1.0 + want.abs()),
+                        "{m} x {k} x {n} at ({i}, {j}): {got} against {want}"
+                    );
+                }
+            }
         }
     }
 }

@@ -19,6 +19,10 @@ pub(crate) fn backward(output: &[f32], grad: &[f32], out: &mut [f32], row_len: u
         "softmax backward: output and gradient lengths differ"
     );
     assert_eq!(output.len(), out.len(), "softmax backward: lengths differ");
+    if output.is_empty() {
+        // No rows, or rows of no values (burn's softmax takes a last dimension of 0).
+        return;
+    }
     assert!(
         row_len > 0 && output.len().is_multiple_of(row_len),
         "softmax backward: {} elements are not rows of {row_len}",
