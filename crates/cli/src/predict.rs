@@ -74,6 +74,13 @@ pub fn run(args: Args) -> Result<()> {
     let device = args.backend.device();
     let model = TrainedModel::load(&args.model, &device)
         .with_context(|| format!("--model {}", args.model.display()))?;
+    if !model.checked() {
+        eprintln!(
+            "warning: {}: {}",
+            args.model.display(),
+            lilad_experiments::evaluate::UNCHECKED
+        );
+    }
     let d = model.dim();
     let pairs = read_pairs(&args.context)?;
     anyhow::ensure!(

@@ -198,6 +198,10 @@ pub fn evaluate_pool(
     Ok(report)
 }
 
+/// What a model bundle without checksums is warned of.
+pub const UNCHECKED: &str =
+    "the bundle records no checksums (saved by an earlier version): its weights load unchecked";
+
 /// Loads every model directory and checks it against the pool (its state dimension; a note
 /// when it was trained on another system).
 fn load_models(
@@ -219,6 +223,9 @@ fn load_models(
                 options.pool.display(),
                 pool.dim()
             );
+            if !model.checked() {
+                observer.warn(&format!("{}: {UNCHECKED}", dir.display()));
+            }
             if model.info.system != pool.system() {
                 observer.note(&format!(
                     "note: {} was trained on `{}`, the pool is `{}`",

@@ -82,6 +82,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             beta_source: None,
             steps: 0,
             scale: StateScale::identity(STATE_DIM),
+            checksums: None,
         },
         dynamics: InContextTransformerConfig::new(STATE_DIM, STATE_DIM)
             .with_d_model(16)

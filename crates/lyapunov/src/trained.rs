@@ -1,20 +1,25 @@
 //! [`TrainedModel`]: a trained `G` (and `V` for LILAD) with its state scale, as a directory.
 //!
 //! ```text
-//! DIR/trained.json    method, system, beta, steps, state scale
+//! DIR/trained.json    method, system, beta, steps, state scale, checksums
 //! DIR/dynamics/       G (config.json + model.bpk)
 //! DIR/lyapunov/       V (LILAD only)
 //! ```
+//!
+//! `trained.json` records the CRC-32 of each of the other four (two for ICL) files, and
+//! loading checks them: a damaged weights file is an error naming it, not another model. The
+//! files read are those four, by fixed names under `DIR`: nothing in the JSON names a path.
 //!
 //! The bundle is what inference needs: the trainer writes it, certification and prediction read
 //! it, and neither of those depends on training. The models work in scaled coordinates
 //! `z = x / s`; [`TrainedModel::scale`] converts.
 
+use std::collections::BTreeMap;
 use std::fs;
 use std::path::Path;
 
 use lilad_dataset::StateScale;
-use lilad_icl_transformer::{InContextTransformer, ModelError};
+use lilad_icl_transformer::{CONFIG_FILE, InContextTransformer, ModelError, WEIGHTS_FILE};
 use lilad_tensor::Device;
 use serde::{Deserialize, Serialize};
 
@@ -78,6 +83,12 @@ pub struct TrainedInfo {
     pub steps: u64,
     /// Scale of the coordinates the models see.
     pub scale: StateScale,
+    /// The CRC-32 of each model file, as 8 hex digits, by its path under the bundle
+    /// (`dynamics/model.bpk`, ...): written by [`TrainedModel::save`], checked by
+    /// [`TrainedModel::load`]. `None` in a bundle saved before bundles carried them (it loads
+    /// unchecked; see [`TrainedModel::checked`]) and in a model not yet saved.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub checksums: Option<BTreeMap<String, String>>,
 }
 
 /// A trained `G` (and `V` for LILAD) with its state scale.
@@ -113,7 +124,14 @@ impl TrainedModel {
         &self.info.scale
     }
 
-    /// Saves into `dir` (created if missing).
+    /// Whether [`load`](Self::load) checked every model file against a checksum (false for a
+    /// bundle saved before bundles carried them, and for a model not loaded from disk).
+    pub fn checked(&self) -> bool {
+        self.info.checksums.is_some()
+    }
+
+    /// Saves into `dir` (created if missing), `trained.json` last, with the checksums of the
+    /// files written before it.
     pub fn save(&self, dir: &Path) -> Result<(), ModelError> {
         fs::create_dir_all(dir).map_err(|source| ModelError::Io {
             action: "creating",
@@ -124,8 +142,16 @@ impl TrainedModel {
         if let Some(lyapunov) = &self.lyapunov {
             lyapunov.save(dir.join(LYAPUNOV_DIR))?;
         }
+        let mut checksums = BTreeMap::new();
+        for file in model_files(self.info.method) {
+            checksums.insert(file.clone(), checksum(&dir.join(&file))?);
+        }
+        let info = TrainedInfo {
+            checksums: Some(checksums),
+            ..self.info.clone()
+        };
         let path = dir.join(TRAINED_FILE);
-        let json = serde_json::to_string_pretty(&self.info).expect("always serialises");
+        let json = serde_json::to_string_pretty(&info).expect("always serialises");
         fs::write(&path, json).map_err(|source| ModelError::Io {
             action: "writing",
             path,
@@ -146,6 +172,9 @@ impl TrainedModel {
                 path: path.clone(),
                 message: err.to_string(),
             })?;
+        if let Some(checksums) = &info.checksums {
+            verify(dir, info.method, checksums)?;
+        }
         let dynamics = InContextTransformer::load(dir.join(DYNAMICS_DIR), device)?;
         let lyapunov = match info.method {
             Method::Lilad => Some(LyapunovModel::load(dir.join(LYAPUNOV_DIR), device)?),
@@ -167,4 +196,54 @@ impl TrainedModel {
             lyapunov,
         })
     }
+}
+
+/// The model files of a bundle of `method`, as paths under it.
+fn model_files(method: Method) -> Vec<String> {
+    let dirs: &[&str] = match method {
+        Method::Icl => &[DYNAMICS_DIR],
+        Method::Lilad => &[DYNAMICS_DIR, LYAPUNOV_DIR],
+    };
+    dirs.iter()
+        .flat_map(|dir| [CONFIG_FILE, WEIGHTS_FILE].map(|file| format!("{dir}/{file}")))
+        .collect()
+}
+
+/// The CRC-32 of the file at `path`, as 8 hex digits.
+fn checksum(path: &Path) -> Result<String, ModelError> {
+    let bytes = fs::read(path).map_err(|source| ModelError::Io {
+        action: "reading",
+        path: path.to_owned(),
+        source,
+    })?;
+    Ok(format!("{:08x}", crc32fast::hash(&bytes)))
+}
+
+/// Checks every model file of the bundle in `dir` against `checksums` (from its
+/// `trained.json`): an error naming the first file that is missing from them or differs.
+fn verify(
+    dir: &Path,
+    method: Method,
+    checksums: &BTreeMap<String, String>,
+) -> Result<(), ModelError> {
+    for file in model_files(method) {
+        let path = dir.join(&file);
+        let Some(recorded) = checksums.get(&file) else {
+            return Err(ModelError::ConfigFile {
+                path: dir.join(TRAINED_FILE),
+                message: format!("no checksum of `{file}`; the file is damaged or was edited"),
+            });
+        };
+        let actual = checksum(&path)?;
+        if &actual != recorded {
+            return Err(ModelError::ConfigFile {
+                path,
+                message: format!(
+                    "its checksum is {actual}, trained.json records {recorded}: the file is \
+                     damaged (retrain, or copy the bundle again)"
+                ),
+            });
+        }
+    }
+    Ok(())
 }

@@ -268,6 +268,7 @@ fn save_model(
             beta_source: options.beta_source.clone(),
             steps: trainer.step_index(),
             scale: trainer.scale().clone(),
+            checksums: None,
         },
         dynamics: trainer.dynamics().valid(),
         lyapunov: trainer.lyapunov().map(Module::valid),
