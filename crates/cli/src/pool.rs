@@ -22,9 +22,10 @@ pub struct Args {
     /// the equilibrium (the method requires it).
     #[arg(long, allow_hyphen_values = true)]
     shift: Option<String>,
-    /// Tasks held out (kept whole) for `lilad evaluate`.
-    #[arg(long, default_value_t = 0)]
-    holdout: usize,
+    /// Tasks held out (kept whole) for `lilad evaluate` [default: a fifth of the tasks, at
+    /// least one, leaving two to train on].
+    #[arg(long)]
+    holdout: Option<usize>,
     /// Seed of the hold-out choice and of the pairs' shuffle.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -69,13 +70,14 @@ pub fn run(args: Args) -> Result<()> {
     }
     eprintln!("{}", read_summary(&args, &set));
     check_equilibrium(&args, &set)?;
+    let holdout = args.holdout.unwrap_or_else(|| set.default_holdout());
     let pool = set
-        .to_pool(&name, args.holdout, args.seed, args.pairs_per_task, args.dt)
+        .to_pool(&name, holdout, args.seed, args.pairs_per_task, args.dt)
         .with_context(|| {
             let pairs = args
                 .pairs_per_task
                 .map_or(String::new(), |n| format!(", --pairs-per-task {n}"));
-            format!("--holdout {}{pairs}", args.holdout)
+            format!("--holdout {holdout}{pairs}")
         })?;
     if let Some(dir) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;

@@ -308,8 +308,20 @@ fn bad_recorded_data_and_misuse_get_clear_errors() {
         &["no task directories"],
     );
 
-    // A pool without held-out tasks cannot be evaluated on.
+    // By default a pool holds one of the three tasks out, and can be evaluated on; one without
+    // held-out tasks cannot.
     ok(lilad(&["pool", "--from", data_s, "--out", pool_s]));
+    let pool = lilad_dataset::TaskPool::load(std::path::Path::new(pool_s)).unwrap();
+    assert_eq!(pool.held_out().len(), 1);
+    ok(lilad(&[
+        "pool",
+        "--from",
+        data_s,
+        "--out",
+        pool_s,
+        "--holdout",
+        "0",
+    ]));
     fails_with(
         lilad(&["evaluate", "--pool", pool_s, "--stable-linear"]),
         &["no held-out task", "--holdout K"],

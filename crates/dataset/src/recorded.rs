@@ -249,6 +249,14 @@ impl TrajectorySet {
         }
     }
 
+    /// The tasks a pool holds out for evaluation unless told otherwise: a fifth of them, at
+    /// least one, and never so many that fewer than the two the trainer needs remain (0 for a
+    /// set of two tasks or fewer).
+    pub fn default_holdout(&self) -> usize {
+        let count = self.tasks.len();
+        (count / 5).max(1).min(count.saturating_sub(2))
+    }
+
     /// The pool of the tasks not held out, and the `holdout` tasks held out (chosen with
     /// `seed`), as a [`TaskPool`] named `system`.
     ///
