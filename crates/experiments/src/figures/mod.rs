@@ -717,19 +717,22 @@ where
         .configure_mesh()
         .x_desc("step")
         .y_desc(errors.y_label.as_str())
+        .x_labels(6)
+        .x_label_formatter(&|v: &f64| format!("{v:.0}"))
         .y_label_formatter(&|v: &f64| short_number(*v))
         .label_style(font(13))
         .axis_desc_style(font(16))
-        .light_line_style(RGBColor(235, 235, 235))
+        .bold_line_style(RGBColor(225, 225, 225))
+        .light_line_style(TRANSPARENT)
         .draw()?;
     for (k, (name, values)) in errors.series.iter().enumerate() {
         let colour = SERIES_COLOURS[k % SERIES_COLOURS.len()];
         let mut first = true;
         for run in positive_runs(values) {
-            let series = chart.draw_series(LineSeries::new(run, colour.stroke_width(2)))?;
+            let series = chart.draw_series(LineSeries::new(run, colour.stroke_width(1)))?;
             if std::mem::take(&mut first) {
                 series.label(name.clone()).legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 24, y)], colour.stroke_width(2))
+                    PathElement::new(vec![(x, y), (x + 24, y)], colour.stroke_width(3))
                 });
             }
         }
