@@ -921,3 +921,62 @@ fn lilad_runs_from_a_directory_outside_the_workspace() {
     assert!(table.contains("(paper 0.018 ± 0.068)"), "{table}");
     assert!(dir.path().join("results/pools").is_dir());
 }
+
+/// Two runs started at once on one new results directory: both finish, each model is trained
+/// once (the other process waits for it and loads it), and the table is that of a run alone.
+#[test]
+fn two_runs_on_one_results_directory_both_finish_with_the_table_of_a_run_alone() {
+    let alone = tempfile::tempdir().unwrap();
+    let (table_alone, json_alone, _) = smoke_sp(alone.path(), &[]);
+
+    let shared = tempfile::tempdir().unwrap();
+    let args = [
+        "reproduce-table1",
+        "--profile",
+        "smoke",
+        "--systems",
+        "sp",
+        "--methods",
+        "icl,lilad,stable-linear",
+        "--out",
+        shared.path().to_str().unwrap(),
+        "--skip-stress",
+    ];
+    let spawn = || {
+        Command::new(env!("CARGO_BIN_EXE_lilad"))
+            .args(args)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .expect("lilad starts")
+    };
+    let (first, second) = (spawn(), spawn());
+    for out in [
+        first.wait_with_output().unwrap(),
+        second.wait_with_output().unwrap(),
+    ] {
+        let err = stderr(&out);
+        assert!(out.status.success(), "{err}");
+        assert!(
+            !err.contains("rejected"),
+            "a run took the other's model for torn: {err}"
+        );
+    }
+    let root = shared.path().join("smoke");
+    let table = std::fs::read_to_string(root.join("table1.md")).unwrap();
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("table1.json")).unwrap()).unwrap();
+    assert_eq!(table, table_alone);
+    assert_eq!(json, json_alone);
+    // No torn entry left behind: every model directory holds a finished model.
+    for entry in std::fs::read_dir(root.join("models")).unwrap() {
+        let path = entry.unwrap().path();
+        if path.is_dir() {
+            assert!(
+                path.join("model").is_dir() || path.join("config.json").is_file(),
+                "{}",
+                path.display()
+            );
+        }
+    }
+}

@@ -322,6 +322,13 @@ impl<'r> Reproduction<'r> {
     fn train_job(&self, job: &TrainingJob, runs: &[SystemRun]) -> Result<Done> {
         let run = &runs[job.system];
         let stage = job.stage();
+        // Another process on the same results directory trains this entry once, not beside it.
+        let _lock = crate::lock::lock_entry(&job.dir, || {
+            self.observer.note(&format!(
+                "waiting for another process to finish {}",
+                job.dir.display()
+            ));
+        })?;
         self.matrix.start(&run.spec.name, &stage);
         let t = Instant::now();
         let trained = match &job.what {
