@@ -152,6 +152,7 @@ fn untrained_bundle(beta: f64, device: &lilad_tensor::Device) -> TrainedModel {
             steps: 0,
             scale: StateScale::identity(2),
             checksums: None,
+            shift: None,
         },
         dynamics: sizes(2).init_seeded(1, device),
         lyapunov: Some(LyapunovConfig::with_quadratic(sizes(1), 2).init_seeded(1, device)),

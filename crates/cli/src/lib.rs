@@ -6,6 +6,7 @@
 //! stderr through [`report::Reporter`]: bars on a terminal, time-stamped lines in a log,
 //! nothing with `--quiet`.
 
+mod context;
 mod evaluate;
 mod fit_stable_linear;
 mod generate;
@@ -39,6 +40,8 @@ pub enum Command {
     FitStableLinear(fit_stable_linear::Args),
     /// Train ICL, LILAD, MAML or CVaR on a system's task pool (resumable, with checkpoints).
     Train(train::Args),
+    /// Cut a context file of state/next-state pairs from a recorded trajectory, for `predict`.
+    Context(context::Args),
     /// Adapt a trained ICL or LILAD model to your own pairs and roll it out (certified for LILAD).
     Predict(predict::Args),
     /// Score trained models on a recorded pool's held-out trajectories (one-step, open loop).
@@ -62,6 +65,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Beta(args) => pool::run_beta(args),
         Command::FitStableLinear(args) => fit_stable_linear::run(args),
         Command::Train(args) => train::run(args),
+        Command::Context(args) => context::run(args),
         Command::Predict(args) => predict::run(args),
         Command::Evaluate(args) => evaluate::run(args),
         Command::ReproduceTable1(args) => reproduce::run(args),

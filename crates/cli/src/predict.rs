@@ -2,6 +2,10 @@
 //!
 //! A LILAD model rolls out certified, `x_{k+1} = gamma(x_k) G(x_k | C)`, and reports `gamma`
 //! and `V` at every step with the rollout's certificate; an ICL model rolls out plainly.
+//!
+//! A model trained on a recorded pool made with `--shift x*` works in `x - x*`: the context,
+//! `--x0` and the states written are in the recorded coordinates `x`, and `V` and the
+//! certificate are about `x - x*`.
 
 use std::path::PathBuf;
 
@@ -66,6 +70,10 @@ struct Prediction {
     /// `V` at each state, in the model's (scaled) coordinates (LILAD).
     lyapunov: Option<Vec<f32>>,
     certificate: Option<lilad_certify::Certificate>,
+    /// The equilibrium `x*` the model's pool subtracted: `states` are in the recorded
+    /// coordinates, `lyapunov` and the certificate about `x - x*`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    shift: Option<Vec<f64>>,
 }
 
 /// `lilad predict`: loads the model, adapts it to the context pairs, rolls it out from
@@ -105,8 +113,25 @@ pub fn run(args: Args) -> Result<()> {
         );
     }
     let name = model.info.method.name();
-    let cx: Vec<f32> = pairs.states.iter().map(|&v| v as f32).collect();
-    let cy: Vec<f32> = pairs.next_states.iter().map(|&v| v as f32).collect();
+    let shift = model.info.shift.clone();
+    let x_star = shift.clone().unwrap_or_else(|| vec![0.0; d]);
+    if let Some(shift) = &shift {
+        eprintln!(
+            "note: the model works in x - x*, x* = ({}) (its pool's --shift): the context, --x0 \
+             and the states written are in the recorded coordinates, V and the certificate about \
+             x - x*",
+            crate::util::join_values(shift)
+        );
+    }
+    let shifted = |values: &[f64]| -> Vec<f32> {
+        values
+            .iter()
+            .zip(x_star.iter().cycle())
+            .map(|(v, s)| (v - s) as f32)
+            .collect()
+    };
+    let (cx, cy) = (shifted(&pairs.states), shifted(&pairs.next_states));
+    let x0: Vec<f64> = x0.iter().zip(&x_star).map(|(v, s)| v - s).collect();
     let certify = CertifyConfig {
         mode: args.gamma_mode,
         ..CertifyConfig::default()
@@ -121,13 +146,18 @@ pub fn run(args: Args) -> Result<()> {
     let prediction = Prediction {
         method: name,
         context_pairs: adapted.context_pairs(),
-        states: rollout.states.chunks(d).map(<[f64]>::to_vec).collect(),
+        states: rollout
+            .states
+            .chunks(d)
+            .map(|state| state.iter().zip(&x_star).map(|(v, s)| v + s).collect())
+            .collect(),
         gamma: rollout
             .certified
             .as_ref()
             .map_or_else(|| vec![1.0; args.steps], |c| c.gamma.clone()),
         lyapunov: rollout.certified.as_ref().map(|c| c.lyapunov.clone()),
         certificate: rollout.certified.map(|c| c.certificate),
+        shift,
     };
     write_prediction(&args, &prediction, d)?;
     if let Some(certificate) = &prediction.certificate {

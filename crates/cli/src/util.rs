@@ -118,3 +118,12 @@ pub fn write_json_atomically<T: Serialize>(option: &str, path: &Path, value: &T)
         )
     })
 }
+
+/// `values` as `a, b, c`, each in its shortest exact form.
+pub fn join_values(values: &[f64]) -> String {
+    values
+        .iter()
+        .map(f64::to_string)
+        .collect::<Vec<_>>()
+        .join(", ")
+}

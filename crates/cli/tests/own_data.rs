@@ -123,6 +123,8 @@ fn recorded_trajectories_go_from_pool_to_certified_prediction() {
         )
         .unwrap();
         assert_eq!(trained["system"], "oscillators");
+        // The pool's shift travels with the model.
+        assert_eq!(trained["shift"], serde_json::json!([2.0, 0.0]));
         assert_eq!(
             trained["beta"].as_f64().unwrap(),
             suggested,
@@ -198,8 +200,9 @@ fn recorded_trajectories_go_from_pool_to_certified_prediction() {
     assert_eq!(csv.lines().count(), 16, "{csv}");
     assert!(std::fs::read_to_string(results.join("evaluation.md")).unwrap() == table);
 
-    // predict from a .npy context into a .npy, with the largest-root gamma search.
-    let held_out = TaskPoolHeldOut::of(&pool);
+    // predict from a .npy context into a .npy, with the largest-root gamma search, in the
+    // recorded coordinates (the equilibrium at (2, 0)).
+    let held_out = TaskPoolHeldOut::of(&pool, [2.0, 0.0]);
     let context = dir.path().join("context.npy");
     lilad_dataset::recorded::write_npy_matrix(&context, 4, &held_out.pairs).unwrap();
     let prediction = dir.path().join("prediction.npy");
@@ -241,32 +244,129 @@ fn recorded_trajectories_go_from_pool_to_certified_prediction() {
         assert!(next <= suggested * v + 1e-9, "V {v} -> {next} at step {k}");
     }
     assert!(values[12 * 4 + 2].is_nan());
+    // The states are in the recorded coordinates: the rollout starts at --x0 and follows the
+    // recorded trajectory (which orbits (2, 0)) within the model's error.
+    let x0: Vec<f64> = held_out.x0.split(',').map(|v| v.parse().unwrap()).collect();
+    assert!((values[0] - x0[0]).abs() < 1e-12 && (values[1] - x0[1]).abs() < 1e-12);
+    let error: f64 = (0..13)
+        .map(|k| {
+            (values[k * 4] - held_out.truth[2 * k]).abs()
+                + (values[k * 4 + 1] - held_out.truth[2 * k + 1]).abs()
+        })
+        .sum::<f64>()
+        / 26.0;
+    assert!(
+        error < 0.5,
+        "mean error {error} against the recorded trajectory"
+    );
     fails_with(
         predict("3", "largest-root:1", &[]),
         &["largest-root:1", "K >= 2"],
     );
+
+    // `context` cuts a context from a recorded file as it is (a header, raw coordinates), and
+    // names the --x0 that continues it; predict takes both.
+    let recorded = data.join("condition-2").join("run-1.csv");
+    let cut = dir.path().join("cut.csv");
+    let out = ok(lilad(&[
+        "context",
+        "--from",
+        recorded.to_str().unwrap(),
+        "--pairs",
+        "8",
+        "--start",
+        "3",
+        "--out",
+        cut.to_str().unwrap(),
+    ]));
+    let said = stderr(&out);
+    let x0 = said
+        .split("--x0 ")
+        .nth(1)
+        .and_then(|rest| rest.split_whitespace().next())
+        .unwrap_or_else(|| panic!("no --x0 in: {said}"))
+        .to_string();
+    let text = std::fs::read_to_string(&cut).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines[0], "position,velocity,next_position,next_velocity");
+    assert_eq!(lines.len(), 9, "{text}");
+    let recorded_text = std::fs::read_to_string(&recorded).unwrap();
+    let rows: Vec<&str> = recorded_text.lines().skip(1).collect();
+    assert_eq!(lines[1], format!("{},{}", rows[3], rows[4]));
+    assert_eq!(x0, rows[11]);
+    let out = ok(lilad(&[
+        "predict",
+        "--model",
+        model.to_str().unwrap(),
+        "--context",
+        cut.to_str().unwrap(),
+        "--x0",
+        &x0,
+        "--steps",
+        "5",
+        "--format",
+        "json",
+    ]));
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(json["shift"], serde_json::json!([2.0, 0.0]));
+    assert_eq!(json["context_pairs"], 8);
+    let start: Vec<f64> = x0.split(',').map(|v| v.parse().unwrap()).collect();
+    let first = json["states"][0].as_array().unwrap();
+    // The model computes in f32: the first state is --x0 to f32 rounding.
+    assert!(
+        (first[0].as_f64().unwrap() - start[0]).abs() < 1e-6,
+        "{start:?}: {json}"
+    );
+    assert!(
+        stderr(&out).contains("V and the certificate about x - x*"),
+        "{}",
+        stderr(&out)
+    );
+    fails_with(
+        lilad(&[
+            "context",
+            "--from",
+            recorded.to_str().unwrap(),
+            "--pairs",
+            "40",
+            "--out",
+            cut.to_str().unwrap(),
+        ]),
+        &[
+            "run-1.csv",
+            "30 rows hold 29 pairs from row 0",
+            "lower --pairs",
+        ],
+    );
 }
 
-/// The first held-out trajectory of a pool as a `.npy` context (`[n, 4]` pairs) and its
-/// first state.
+/// The first held-out trajectory of a pool, back in the recorded coordinates (plus `shift`):
+/// a `.npy` context of its first 10 pairs (`[n, 4]`), the state after them as `--x0`, and the
+/// recorded states from there on.
 struct TaskPoolHeldOut {
     pairs: Vec<f64>,
     x0: String,
+    truth: Vec<f64>,
 }
 
 impl TaskPoolHeldOut {
-    fn of(pool: &Path) -> Self {
+    fn of(pool: &Path, shift: [f64; 2]) -> Self {
         let pool = lilad_dataset::TaskPool::load(pool).unwrap();
         let trajectory = &pool.held_out()[0].trajectories[0];
+        let raw = |t: usize| {
+            let s = trajectory.state(t);
+            [s[0] + shift[0], s[1] + shift[1]]
+        };
         let mut pairs = Vec::new();
         for t in 0..10 {
-            pairs.extend_from_slice(trajectory.state(t));
-            pairs.extend_from_slice(trajectory.state(t + 1));
+            pairs.extend_from_slice(&raw(t));
+            pairs.extend_from_slice(&raw(t + 1));
         }
-        let x0 = trajectory.state(10);
+        let x0 = raw(10);
         Self {
             pairs,
             x0: format!("{},{}", x0[0], x0[1]),
+            truth: (10..23).flat_map(raw).collect(),
         }
     }
 }

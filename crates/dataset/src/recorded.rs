@@ -48,6 +48,24 @@ impl Trajectory {
         self.states.len() / self.dim.max(1)
     }
 
+    /// The `pairs` pairs `[x_t, x_{t+1}]` for `t` in `start..start + pairs`, one a row of
+    /// `2 d` values (what a test-time context file holds); `None` when row `start + pairs` is
+    /// past the trajectory's end.
+    ///
+    /// # Shapes
+    /// - output: `[pairs, 2 d]`, row-major
+    pub fn context(&self, start: usize, pairs: usize) -> Option<Vec<f64>> {
+        let end = start.checked_add(pairs)?;
+        if end >= self.rows() {
+            return None;
+        }
+        Some(
+            (start..end)
+                .flat_map(|t| self.state(t).iter().chain(self.state(t + 1)).copied())
+                .collect(),
+        )
+    }
+
     /// Row `t`, `[d]`.
     pub fn state(&self, t: usize) -> &[f64] {
         &self.states[t * self.dim..(t + 1) * self.dim]

@@ -83,6 +83,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             steps: 0,
             scale: StateScale::identity(STATE_DIM),
             checksums: None,
+            shift: None,
         },
         dynamics: InContextTransformerConfig::new(STATE_DIM, STATE_DIM)
             .with_d_model(16)

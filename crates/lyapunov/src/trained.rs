@@ -83,6 +83,11 @@ pub struct TrainedInfo {
     pub steps: u64,
     /// Scale of the coordinates the models see.
     pub scale: StateScale,
+    /// The equilibrium subtracted from the recorded states of the pool trained on (its
+    /// `--shift`), `[d]`: the models work in `x - shift`, a user's data are in `x`. Absent for
+    /// the built-in systems and for recorded data used as they were.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shift: Option<Vec<f64>>,
     /// The CRC-32 of each model file, as 8 hex digits, by its path under the bundle
     /// (`dynamics/model.bpk`, ...): written by [`TrainedModel::save`], checked by
     /// [`TrainedModel::load`]. `None` in a bundle saved before bundles carried them (it loads
@@ -180,6 +185,20 @@ impl TrainedModel {
             Method::Lilad => Some(LyapunovModel::load(dir.join(LYAPUNOV_DIR), device)?),
             Method::Icl => None,
         };
+        if let Some(shift) = info
+            .shift
+            .as_ref()
+            .filter(|s| s.len() != dynamics.config().state_dim)
+        {
+            return Err(ModelError::ConfigFile {
+                path,
+                message: format!(
+                    "shift has {} coordinates but the model's states have {}",
+                    shift.len(),
+                    dynamics.config().state_dim
+                ),
+            });
+        }
         if info.scale.scale.len() != dynamics.config().state_dim {
             return Err(ModelError::ConfigFile {
                 path,

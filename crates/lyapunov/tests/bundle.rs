@@ -24,6 +24,7 @@ fn bundle(dir: &Path, device: &Device) {
             steps: 0,
             scale: StateScale::identity(2),
             checksums: None,
+            shift: None,
         },
         dynamics: InContextTransformerConfig::new(2, 2)
             .with_d_model(8)

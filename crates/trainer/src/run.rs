@@ -269,6 +269,10 @@ fn save_model(
             steps: trainer.step_index(),
             scale: trainer.scale().clone(),
             checksums: None,
+            shift: pool
+                .recorded()
+                .map(|r| r.shift.clone())
+                .filter(|shift| shift.iter().any(|&v| v != 0.0)),
         },
         dynamics: trainer.dynamics().valid(),
         lyapunov: trainer.lyapunov().map(Module::valid),
