@@ -719,10 +719,9 @@ fn a_corrupted_cached_model_is_named_and_trained_again() {
     assert!(ok && !text.contains("warning"), "{text}");
 }
 
-/// The tables of a smoke run of `sp` in `dir` with `extra` arguments: `table1.md`, `table1.json`
-/// and the manifest.
-fn smoke_sp(dir: &Path, extra: &[&str]) -> (String, serde_json::Value, serde_json::Value) {
-    let mut args = vec![
+/// A smoke run of ICL, LILAD and stable-linear on `sp` into `dir`, without the stress sweep.
+fn smoke_sp_args(dir: &Path) -> Vec<&str> {
+    vec![
         "reproduce-table1",
         "--profile",
         "smoke",
@@ -732,9 +731,15 @@ fn smoke_sp(dir: &Path, extra: &[&str]) -> (String, serde_json::Value, serde_jso
         "icl,lilad,stable-linear",
         "--out",
         dir.to_str().unwrap(),
-        "--quiet",
         "--skip-stress",
-    ];
+    ]
+}
+
+/// The tables of a smoke run of `sp` in `dir` with `extra` arguments: `table1.md`, `table1.json`
+/// and the manifest.
+fn smoke_sp(dir: &Path, extra: &[&str]) -> (String, serde_json::Value, serde_json::Value) {
+    let mut args = smoke_sp_args(dir);
+    args.push("--quiet");
     args.extend_from_slice(extra);
     let out = lilad(&args);
     assert!(out.status.success(), "{extra:?}: {}", stderr(&out));
@@ -930,21 +935,10 @@ fn two_runs_on_one_results_directory_both_finish_with_the_table_of_a_run_alone()
     let (table_alone, json_alone, _) = smoke_sp(alone.path(), &[]);
 
     let shared = tempfile::tempdir().unwrap();
-    let args = [
-        "reproduce-table1",
-        "--profile",
-        "smoke",
-        "--systems",
-        "sp",
-        "--methods",
-        "icl,lilad,stable-linear",
-        "--out",
-        shared.path().to_str().unwrap(),
-        "--skip-stress",
-    ];
+    let args = smoke_sp_args(shared.path());
     let spawn = || {
         Command::new(env!("CARGO_BIN_EXE_lilad"))
-            .args(args)
+            .args(&args)
             .stdout(std::process::Stdio::piped())
             .stderr(std::process::Stdio::piped())
             .spawn()

@@ -121,8 +121,26 @@ impl PoolHeader {
             .map_or(0, |r| r.held_out_values(self.dim))
     }
 
-    fn data_bytes(&self) -> u64 {
-        4 * ((self.tasks as u64) * (self.task_values() as u64) + self.held_out_values() as u64)
+    /// The data's size in bytes, `None` where a declared size overflows (a damaged or hostile
+    /// header): checked before any other size is computed from the header, so that those
+    /// cannot overflow.
+    fn data_bytes(&self) -> Option<u64> {
+        let task_values = 2usize
+            .checked_mul(self.pairs_per_task)?
+            .checked_mul(self.dim)?;
+        let values = self.tasks.checked_mul(task_values)?;
+        let held_out = match &self.recorded {
+            None => 0,
+            Some(recorded) => recorded
+                .held_out
+                .iter()
+                .flat_map(|task| task.trajectories.iter().map(|(_, rows)| *rows))
+                .try_fold(0usize, |sum, rows| sum.checked_add(rows))?
+                .checked_mul(self.dim)?,
+        };
+        u64::try_from(values.checked_add(held_out)?)
+            .ok()?
+            .checked_mul(4)
     }
 }
 
@@ -307,7 +325,12 @@ pub(crate) fn read(path: &Path) -> Result<PoolData, PoolError> {
     {
         return Err(corrupted("header sizes are inconsistent".into()));
     }
-    let expected = 16 + header_len as u64 + 4 + header.data_bytes() + 4;
+    let expected = header
+        .data_bytes()
+        .and_then(|data| data.checked_add(16 + header_len as u64 + 4 + 4));
+    let Some(expected) = expected else {
+        return Err(corrupted("header sizes overflow".into()));
+    };
     if expected != on_disk {
         return Err(PoolError::Length {
             path: path.to_path_buf(),

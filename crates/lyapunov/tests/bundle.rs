@@ -1,7 +1,11 @@
 //! A trained-model bundle's checksums: written with it, checked on loading, a damaged file an
-//! error naming it, and a bundle saved without them still loading, unchecked.
+//! error naming it, and a bundle saved without them still loading, unchecked. Then damaged
+//! copies of every file of a bundle (`trained.json` truncated at every byte, random flips of
+//! each file): an error naming a file of the bundle, or a load whose checksums held; no panic,
+//! and no file read outside the bundle, whatever the JSON names.
 
 use std::fs;
+use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::Path;
 
 use lilad_dataset::StateScale;
@@ -117,4 +121,97 @@ fn a_bundle_without_checksums_loads_unchecked_and_one_without_an_entry_is_refuse
         .unwrap_err()
         .to_string();
     assert!(err.contains("no checksum of `dynamics/model.bpk`"), "{err}");
+}
+
+/// A seeded stream of numbers (64-bit LCG, the high bits).
+struct Stream(u64);
+
+impl Stream {
+    fn below(&mut self, n: usize) -> usize {
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((self.0 >> 33) as usize) % n.max(1)
+    }
+}
+
+#[test]
+fn damaged_bundles_are_errors_naming_their_file_or_loads_whose_checksums_held() {
+    let device = BackendKind::Flex.device();
+    let dir = tempfile::tempdir().unwrap();
+    let bundle_dir = dir.path().join("bundle");
+    bundle(&bundle_dir, &device);
+    let bundle = bundle_dir;
+    let files = [
+        "trained.json",
+        "dynamics/config.json",
+        "dynamics/model.bpk",
+        "lyapunov/config.json",
+        "lyapunov/model.bpk",
+    ];
+    let mut stream = Stream(7);
+    let (mut tried, mut loaded) = (0, 0);
+    for file in files {
+        let path = bundle.join(file);
+        let original = std::fs::read(&path).unwrap();
+        // Every truncation of trained.json, a sample of the others', and flips of each.
+        let cuts: Vec<usize> = if file == "trained.json" {
+            (0..original.len()).collect()
+        } else {
+            (0..60).map(|_| stream.below(original.len())).collect()
+        };
+        let mut mutants: Vec<Vec<u8>> = cuts.iter().map(|&n| original[..n].to_vec()).collect();
+        for _ in 0..300 {
+            let mut copy = original.clone();
+            for _ in 0..1 + stream.below(3) {
+                let at = stream.below(copy.len());
+                copy[at] ^= 1 << stream.below(8);
+            }
+            mutants.push(copy);
+        }
+        for (i, bytes) in mutants.iter().enumerate() {
+            std::fs::write(&path, bytes).unwrap();
+            let result = catch_unwind(AssertUnwindSafe(|| TrainedModel::load(&bundle, &device)))
+                .unwrap_or_else(|_| panic!("{file} mutant {i} panicked"));
+            tried += 1;
+            match result {
+                Ok(model) => {
+                    // Only trained.json can change and still load (its checksums are the
+                    // others'); a load without checksums is a legacy bundle's.
+                    assert_eq!(file, "trained.json", "{file} mutant {i} loaded");
+                    loaded += 1;
+                    let _ = model.checked();
+                }
+                Err(err) => {
+                    let message = err.to_string();
+                    assert!(
+                        files
+                            .iter()
+                            .any(|f| message.contains(f.rsplit('/').next().unwrap())),
+                        "{file} mutant {i}: `{message}` names no file of the bundle"
+                    );
+                }
+            }
+        }
+        std::fs::write(&path, &original).unwrap();
+    }
+    // Paths in the JSON are never followed: a checksum map naming files outside the bundle
+    // (which exist, with matching checksums) does not stand in for the bundle's own files.
+    let outside = dir.path().join("outside.bpk");
+    std::fs::write(&outside, b"not a model").unwrap();
+    let json_path = bundle.join("trained.json");
+    let mut json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json_path).unwrap()).unwrap();
+    json["checksums"] = serde_json::json!({ "../outside.bpk": "00000000" });
+    std::fs::write(&json_path, json.to_string()).unwrap();
+    let err = TrainedModel::load(&bundle, &device)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("no checksum of `dynamics/config.json`"),
+        "{err}"
+    );
+    eprintln!("bundle: {tried} mutants tried, {loaded} loaded after the checks");
+    assert!(tried >= 2000, "only {tried} mutants");
 }

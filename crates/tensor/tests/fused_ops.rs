@@ -93,6 +93,69 @@ fn attention_query_by_query(
         .reshape([batch, queries, d])
 }
 
+/// The fused attention against [`attention_query_by_query`] on every CPU backend, in value and
+/// in the gradients at the queries' and the context's projections: `batch` elements, `n_head`
+/// heads of `head_dim`, a context of `context` tokens (the queries' own when `causal`), one
+/// query per prefix.
+fn attention_against_burns(
+    seed: u64,
+    [batch, n_head, head_dim, context]: [usize; 4],
+    prefixes: &[usize],
+    causal: bool,
+) {
+    let (queries, width) = (prefixes.len(), 3 * n_head * head_dim);
+    let query_values = values(seed, batch * queries * width, 2.0);
+    let context_values = values(seed ^ 1, batch * context * width, 2.0);
+    let weights = values(seed ^ 2, batch * queries * width / 3, 1.0);
+    for &backend in BackendKind::CPU {
+        let device = backend.autodiff_device();
+        let name = backend.name();
+        let query_qkv =
+            tensor_from_f32(&query_values, [batch, queries, width], &device).require_grad();
+        let context_qkv = if causal {
+            query_qkv.clone()
+        } else {
+            tensor_from_f32(&context_values, [batch, context, width], &device).require_grad()
+        };
+        let fused = if causal {
+            causal_attention(query_qkv.clone(), n_head)
+        } else {
+            prefix_attention(query_qkv.clone(), context_qkv.clone(), prefixes, n_head)
+        };
+        let burns =
+            attention_query_by_query(query_qkv.clone(), context_qkv.clone(), prefixes, n_head);
+        assert_close(
+            &format!("{name} attention"),
+            fused.clone(),
+            burns.clone(),
+            2e-6,
+        );
+        let w = tensor_from_f32(&weights, [batch, queries, width / 3], &device);
+        let fused_grads = (fused * w.clone()).sum().backward();
+        let burns_grads = (burns * w).sum().backward();
+        assert_close(
+            &format!("{name} attention gradient at the queries' projections"),
+            query_qkv.grad(&fused_grads).unwrap(),
+            query_qkv.grad(&burns_grads).unwrap(),
+            2e-5,
+        );
+        if causal {
+            continue;
+        }
+        let fused_at_context = context_qkv.grad(&fused_grads).unwrap();
+        match context_qkv.grad(&burns_grads) {
+            Some(burns_at_context) => assert_close(
+                &format!("{name} attention gradient at the context's projections"),
+                fused_at_context,
+                burns_at_context,
+                2e-5,
+            ),
+            // No query sees a context token.
+            None => assert!(tensor_to_vec(fused_at_context).iter().all(|&g| g == 0.0)),
+        }
+    }
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: 16, failure_persistence: None, ..ProptestConfig::default() })]
 
@@ -107,55 +170,13 @@ proptest! {
         prefix_seeds in proptest::collection::vec(any::<usize>(), 7),
         causal in any::<bool>(),
     ) {
-        let width = 3 * n_head * head_dim;
         let context = if causal { queries } else { context };
         let prefixes: Vec<usize> = if causal {
             (0..queries).collect()
         } else {
             prefix_seeds[..queries].iter().map(|p| p % (context + 1)).collect()
         };
-        let query_values = values(seed, batch * queries * width, 2.0);
-        let context_values = values(seed ^ 1, batch * context * width, 2.0);
-        let weights = values(seed ^ 2, batch * queries * width / 3, 1.0);
-        for &backend in BackendKind::CPU {
-            let device = backend.autodiff_device();
-            let query_qkv = tensor_from_f32(&query_values, [batch, queries, width], &device).require_grad();
-            let context_qkv = if causal {
-                query_qkv.clone()
-            } else {
-                tensor_from_f32(&context_values, [batch, context, width], &device).require_grad()
-            };
-            let fused = if causal {
-                causal_attention(query_qkv.clone(), n_head)
-            } else {
-                prefix_attention(query_qkv.clone(), context_qkv.clone(), &prefixes, n_head)
-            };
-            let burns = attention_query_by_query(query_qkv.clone(), context_qkv.clone(), &prefixes, n_head);
-            assert_close(&format!("{} attention", backend.name()), fused.clone(), burns.clone(), 2e-6);
-            let w = tensor_from_f32(&weights, [batch, queries, width / 3], &device);
-            let fused_grads = (fused * w.clone()).sum().backward();
-            let burns_grads = (burns * w).sum().backward();
-            assert_close(
-                &format!("{} attention gradient at the queries' projections", backend.name()),
-                query_qkv.grad(&fused_grads).unwrap(),
-                query_qkv.grad(&burns_grads).unwrap(),
-                2e-5,
-            );
-            if causal {
-                continue;
-            }
-            let fused_at_context = context_qkv.grad(&fused_grads).unwrap();
-            match context_qkv.grad(&burns_grads) {
-                Some(burns_at_context) => assert_close(
-                    &format!("{} attention gradient at the context's projections", backend.name()),
-                    fused_at_context,
-                    burns_at_context,
-                    2e-5,
-                ),
-                // No query sees a context token.
-                None => prop_assert!(tensor_to_vec(fused_at_context).iter().all(|&g| g == 0.0)),
-            }
-        }
+        attention_against_burns(seed, [batch, n_head, head_dim, context], &prefixes, causal);
     }
 
     #[test]
@@ -382,50 +403,12 @@ proptest! {
         context in 0usize..80,
         causal in any::<bool>(),
     ) {
-        let (batch, n_head, head_dim) = (2, 2, 3);
-        let width = 3 * n_head * head_dim;
         let context = if causal { queries } else { context };
         let prefixes: Vec<usize> = if causal {
             (0..queries).collect()
         } else {
             (0..queries).map(|i| (i * 7 + seed as usize % 5) % (context + 1)).collect()
         };
-        let query_values = values(seed, batch * queries * width, 2.0);
-        let context_values = values(seed ^ 1, batch * context * width, 2.0);
-        let weights = values(seed ^ 2, batch * queries * width / 3, 1.0);
-        for &backend in BackendKind::CPU {
-            let device = backend.autodiff_device();
-            let query_qkv = tensor_from_f32(&query_values, [batch, queries, width], &device).require_grad();
-            let context_qkv = if causal {
-                query_qkv.clone()
-            } else {
-                tensor_from_f32(&context_values, [batch, context, width], &device).require_grad()
-            };
-            let fused = if causal {
-                causal_attention(query_qkv.clone(), n_head)
-            } else {
-                prefix_attention(query_qkv.clone(), context_qkv.clone(), &prefixes, n_head)
-            };
-            let burns = attention_query_by_query(query_qkv.clone(), context_qkv.clone(), &prefixes, n_head);
-            let name = backend.name();
-            assert_close(&format!("{name} attention"), fused.clone(), burns.clone(), 2e-6);
-            let w = tensor_from_f32(&weights, [batch, queries, width / 3], &device);
-            let fused_grads = (fused * w.clone()).sum().backward();
-            let burns_grads = (burns * w).sum().backward();
-            assert_close(
-                &format!("{name} attention gradient at the queries' projections"),
-                query_qkv.grad(&fused_grads).unwrap(),
-                query_qkv.grad(&burns_grads).unwrap(),
-                2e-5,
-            );
-            if let (false, Some(burns_at_context)) = (causal, context_qkv.grad(&burns_grads)) {
-                assert_close(
-                    &format!("{name} attention gradient at the context's projections"),
-                    context_qkv.grad(&fused_grads).unwrap(),
-                    burns_at_context,
-                    2e-5,
-                );
-            }
-        }
+        attention_against_burns(seed, [2, 2, 3, context], &prefixes, causal);
     }
 }
