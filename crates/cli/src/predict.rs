@@ -113,25 +113,11 @@ pub fn run(args: Args) -> Result<()> {
         );
     }
     let name = model.info.method.name();
-    let shift = model.info.shift.clone();
-    let x_star = shift.clone().unwrap_or_else(|| vec![0.0; d]);
-    if let Some(shift) = &shift {
-        eprintln!(
-            "note: the model works in x - x*, x* = ({}) (its pool's --shift): the context, --x0 \
-             and the states written are in the recorded coordinates, V and the certificate about \
-             x - x*",
-            crate::util::join_values(shift)
-        );
-    }
-    let shifted = |values: &[f64]| -> Vec<f32> {
-        values
-            .iter()
-            .zip(x_star.iter().cycle())
-            .map(|(v, s)| (v - s) as f32)
-            .collect()
-    };
-    let (cx, cy) = (shifted(&pairs.states), shifted(&pairs.next_states));
-    let x0: Vec<f64> = x0.iter().zip(&x_star).map(|(v, s)| v - s).collect();
+    let shift = Shift::of(&model);
+    let to_f32 = |values: Vec<f64>| -> Vec<f32> { values.iter().map(|&v| v as f32).collect() };
+    let cx = to_f32(shift.to_model(&pairs.states));
+    let cy = to_f32(shift.to_model(&pairs.next_states));
+    let x0 = shift.to_model(&x0);
     let certify = CertifyConfig {
         mode: args.gamma_mode,
         ..CertifyConfig::default()
@@ -149,7 +135,7 @@ pub fn run(args: Args) -> Result<()> {
         states: rollout
             .states
             .chunks(d)
-            .map(|state| state.iter().zip(&x_star).map(|(v, s)| v + s).collect())
+            .map(|state| shift.to_recorded(state))
             .collect(),
         gamma: rollout
             .certified
@@ -157,13 +143,46 @@ pub fn run(args: Args) -> Result<()> {
             .map_or_else(|| vec![1.0; args.steps], |c| c.gamma.clone()),
         lyapunov: rollout.certified.as_ref().map(|c| c.lyapunov.clone()),
         certificate: rollout.certified.map(|c| c.certificate),
-        shift,
+        shift: model.info.shift.clone(),
     };
     write_prediction(&args, &prediction, d)?;
     if let Some(certificate) = &prediction.certificate {
         eprintln!("{}", certificate_line(certificate));
     }
     Ok(())
+}
+
+/// The coordinates of a model trained on a shifted pool, `x - x*` (`x* = 0` for any other).
+struct Shift(Vec<f64>);
+
+impl Shift {
+    /// The model's `x*`; a note on stderr of what that means for the inputs and outputs.
+    fn of(model: &TrainedModel) -> Self {
+        let Some(shift) = &model.info.shift else {
+            return Self(vec![0.0; model.dim()]);
+        };
+        eprintln!(
+            "note: the model works in x - x*, x* = ({}) (its pool's --shift): the context, --x0 \
+             and the states written are in the recorded coordinates, V and the certificate about \
+             x - x*",
+            crate::util::join_values(shift)
+        );
+        Self(shift.clone())
+    }
+
+    /// Recorded states (one or more, `d` values each) in the model's coordinates.
+    fn to_model(&self, values: &[f64]) -> Vec<f64> {
+        values
+            .iter()
+            .zip(self.0.iter().cycle())
+            .map(|(v, s)| v - s)
+            .collect()
+    }
+
+    /// One state of the model back in the recorded coordinates.
+    fn to_recorded(&self, state: &[f64]) -> Vec<f64> {
+        state.iter().zip(&self.0).map(|(v, s)| v + s).collect()
+    }
 }
 
 /// Writes the prediction in `--format` (by default from `--out`'s extension: `.npy`, else
