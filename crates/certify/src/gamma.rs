@@ -276,12 +276,11 @@ impl<'a> CertifiedModel<'a> {
         if n == 0 {
             return Ok(Vec::new());
         }
-        let x = tensor_from_f32(states, [1, n, self.dim()], &self.device());
-        Ok(tensor_to_vec(self.dynamics.query(
-            &context.dynamics,
-            x,
-            context.prefix,
-        )?))
+        let (queries, rows) = as_queried(states, n);
+        let x = tensor_from_f32(&queries, [1, rows, self.dim()], &self.device());
+        let mut out = tensor_to_vec(self.dynamics.query(&context.dynamics, x, context.prefix)?);
+        out.truncate(n * self.dim());
+        Ok(out)
     }
 
     /// `V(x | C)` for states `[n, d]`, in one batched query.
@@ -294,12 +293,11 @@ impl<'a> CertifiedModel<'a> {
         if n == 0 {
             return Ok(Vec::new());
         }
-        let x: Tensor<3> = tensor_from_f32(states, [1, n, self.dim()], &self.device());
-        Ok(tensor_to_vec(self.lyapunov.values(
-            &context.lyapunov,
-            x,
-            context.prefix,
-        )?))
+        let (queries, rows) = as_queried(states, n);
+        let x: Tensor<3> = tensor_from_f32(&queries, [1, rows, self.dim()], &self.device());
+        let mut out = tensor_to_vec(self.lyapunov.values(&context.lyapunov, x, context.prefix)?);
+        out.truncate(n);
+        Ok(out)
     }
 
     /// `V(g_i * p_i)` for a list of (scale, prediction index) pairs, in one batched query.
@@ -502,6 +500,23 @@ impl<'a> CertifiedModel<'a> {
                 }
             })
             .collect())
+    }
+}
+
+/// `n` states `[n, d]` as they are queried, and the number of rows of the query: a single
+/// state is queried as two copies of itself, and the caller keeps the first row's outputs.
+///
+/// Why: `gemm` computes a product of one row on its vector path, whose sums run in another
+/// order than those of a product of several rows, so a state alone would come out different
+/// in the last bits from the same state in a batch. Two rows take the path of any batch, and
+/// every other operation of a query is row by row, so a state's `G` and `V` are the same bit
+/// for bit whatever batch it is queried in (tests/batch.rs): a batch rollout is each state
+/// rolled out alone.
+pub(crate) fn as_queried(states: &[f32], n: usize) -> (std::borrow::Cow<'_, [f32]>, usize) {
+    if n == 1 {
+        (states.repeat(2).into(), 2)
+    } else {
+        (states.into(), n)
     }
 }
 

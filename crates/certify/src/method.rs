@@ -17,7 +17,9 @@ use lilad_icl_transformer::ContextCache;
 use lilad_lyapunov::TrainedModel;
 use lilad_tensor::{tensor_from_f32, tensor_to_vec};
 
-use crate::gamma::{CertifiedModel, CertifyConfig, EncodedContext};
+use rayon::prelude::*;
+
+use crate::gamma::{CertifiedModel, CertifyConfig, EncodedContext, GAMMA_CHUNK, as_queried};
 use crate::rollout::CertifiedRollout;
 
 /// A trained in-context model (ICL or LILAD) as a comparison method.
@@ -213,8 +215,8 @@ impl AdaptedInContext<'_> {
     ) -> Result<Vec<InContextRollout>, EvaluationError> {
         let method = self.method;
         let x0 = scaled_initial_states(method, initial_states);
-        match &self.encoded {
-            Encoded::Lilad { certified, encoded } => Ok(certified
+        let rollouts = match &self.encoded {
+            Encoded::Lilad { certified, encoded } => certified
                 .rollout(encoded, &x0, steps)
                 .map_err(|e| method.error(e))?
                 .into_iter()
@@ -222,33 +224,83 @@ impl AdaptedInContext<'_> {
                     states: unscaled(method, r.states.clone()),
                     certified: Some(r),
                 })
-                .collect()),
-            Encoded::Icl { cache } => {
-                let d = method.model.dim();
-                let s = x0.len() / d;
-                let g = &method.model.dynamics;
-                let device = g.device();
-                let mut trajectories: Vec<Vec<f32>> = x0.chunks(d).map(<[f32]>::to_vec).collect();
-                let mut state = x0;
-                for _ in 0..steps {
-                    let queries = tensor_from_f32(&state, [1, s, d], &device);
-                    let next = g
+                .collect(),
+            Encoded::Icl { cache } => self
+                .plain_rollouts(cache, x0, steps)?
+                .into_iter()
+                .map(|t| InContextRollout {
+                    states: unscaled(method, t),
+                    certified: None,
+                })
+                .collect(),
+        };
+        Ok(rollouts)
+    }
+
+    /// [`rollouts`](Self::rollouts) of any number of initial states `[S, d]`, `chunk` states
+    /// at a time: each chunk's rollouts go to `sink` with the index of its first state, in
+    /// order, before the next chunk starts, so memory holds one chunk's rollouts whatever `S`
+    /// is. The rollouts are the same, bit for bit, for any `chunk` and as each state rolled
+    /// out alone. An error of `sink` stops the rollouts and is returned.
+    ///
+    /// See [`CertifiedModel::rollout_chunks`] for an example on untrained models.
+    pub fn rollout_chunks<E: From<EvaluationError>>(
+        &self,
+        initial_states: &[f64],
+        steps: usize,
+        chunk: usize,
+        mut sink: impl FnMut(usize, Vec<InContextRollout>) -> Result<(), E>,
+    ) -> Result<(), E> {
+        let d = self.method.model.dim();
+        if chunk == 0 || !initial_states.len().is_multiple_of(d) {
+            return Err(self
+                .method
+                .error(format!(
+                    "rollouts need a chunk of at least one state and whole {d}-vectors (chunk {chunk}, {} values)",
+                    initial_states.len()
+                ))
+                .into());
+        }
+        for (k, states) in initial_states.chunks(chunk * d).enumerate() {
+            sink(k * chunk, self.rollouts(states, steps)?)?;
+        }
+        Ok(())
+    }
+
+    /// ICL's plain rollouts in the model's coordinates, `[steps + 1, d]` each: one query of
+    /// `G` per step and chunk of [`GAMMA_CHUNK`] states, the chunks on the rayon pool.
+    fn plain_rollouts(
+        &self,
+        cache: &ContextCache,
+        x0: Vec<f32>,
+        steps: usize,
+    ) -> Result<Vec<Vec<f32>>, EvaluationError> {
+        let method = self.method;
+        let d = method.model.dim();
+        let g = &method.model.dynamics;
+        let device = g.device();
+        let mut trajectories: Vec<Vec<f32>> = x0.chunks(d).map(<[f32]>::to_vec).collect();
+        let mut state = x0;
+        for _ in 0..steps {
+            state = state
+                .par_chunks(GAMMA_CHUNK * d)
+                .map(|chunk| {
+                    let (queries, rows) = as_queried(chunk, chunk.len() / d);
+                    let queries = tensor_from_f32(&queries, [1, rows, d], &device);
+                    let mut next = g
                         .query(cache, queries, self.context_pairs)
+                        .map(tensor_to_vec)
                         .map_err(|e| method.error(e))?;
-                    state = tensor_to_vec(next);
-                    for (trajectory, x) in trajectories.iter_mut().zip(state.chunks(d)) {
-                        trajectory.extend_from_slice(x);
-                    }
-                }
-                Ok(trajectories
-                    .into_iter()
-                    .map(|t| InContextRollout {
-                        states: unscaled(method, t),
-                        certified: None,
-                    })
-                    .collect())
+                    next.truncate(chunk.len());
+                    Ok(next)
+                })
+                .collect::<Result<Vec<_>, _>>()?
+                .concat();
+            for (trajectory, x) in trajectories.iter_mut().zip(state.chunks(d)) {
+                trajectory.extend_from_slice(x);
             }
         }
+        Ok(trajectories)
     }
 }
 

@@ -13,7 +13,9 @@
 use serde::Serialize;
 
 use crate::error::CertifyError;
-use crate::gamma::{CertifiedModel, EncodedContext, check_states};
+use rayon::prelude::*;
+
+use crate::gamma::{CertifiedModel, EncodedContext, GAMMA_CHUNK, check_states};
 
 /// Relative slack of the exponential-bound check for `f32` rounding.
 const BOUND_SLACK: f64 = 1e-5;
@@ -82,6 +84,10 @@ pub struct CertifiedRollout {
 
 impl CertifiedModel<'_> {
     /// Certified rollouts of `steps` steps from initial states `[S, d]`, advanced together.
+    ///
+    /// Each rollout is the same, bit for bit, as that state rolled out alone: every step of a
+    /// batch is one query per chunk of [`GAMMA_CHUNK`] states, and each state's result does
+    /// not depend on the others in its query.
     pub fn rollout(
         &self,
         context: &EncodedContext,
@@ -106,23 +112,89 @@ impl CertifiedModel<'_> {
             }
             current = batch.next_states;
         }
-        trajectories
+        // V afresh at every state of every trajectory, in chunks of queries on the pool.
+        let all: Vec<f32> = trajectories.concat();
+        let lyapunov = all
+            .par_chunks(GAMMA_CHUNK * d)
+            .map(|chunk| self.lyapunov_values(context, chunk))
+            .collect::<Result<Vec<_>, _>>()?
+            .concat();
+        let per_rollout = steps + 1;
+        Ok(trajectories
             .into_iter()
             .zip(gammas)
             .zip(attenuated)
             .zip(fallbacks)
-            .map(|(((states, gamma), attenuated), fallback_steps)| {
-                let lyapunov = self.lyapunov_values(context, &states)?;
-                let certificate = self.certificate(&states, &lyapunov, &gamma, fallback_steps);
-                Ok(CertifiedRollout {
-                    states,
-                    gamma,
-                    attenuated,
-                    lyapunov,
-                    certificate,
-                })
-            })
-            .collect()
+            .zip(lyapunov.chunks(per_rollout))
+            .map(
+                |((((states, gamma), attenuated), fallback_steps), lyapunov)| {
+                    let certificate = self.certificate(&states, lyapunov, &gamma, fallback_steps);
+                    CertifiedRollout {
+                        states,
+                        gamma,
+                        attenuated,
+                        lyapunov: lyapunov.to_vec(),
+                        certificate,
+                    }
+                },
+            )
+            .collect())
+    }
+
+    /// [`rollout`](Self::rollout) for any number of initial states `[S, d]`, `chunk` states at
+    /// a time: each chunk's rollouts are handed to `sink` with the index of the chunk's first
+    /// state, in order, before the next chunk starts, so memory holds one chunk's rollouts
+    /// whatever `S` is. The rollouts are those of [`rollout`](Self::rollout), bit for bit, for
+    /// any `chunk`. An error of `sink` stops the rollouts and is returned.
+    ///
+    /// ```
+    /// use lilad_certify::{CertifiedModel, CertifyConfig, CertifyError};
+    /// use lilad_icl_transformer::InContextTransformerConfig;
+    /// use lilad_lyapunov::LyapunovConfig;
+    /// use lilad_tensor::BackendKind;
+    ///
+    /// let device = BackendKind::default().device();
+    /// let sizes = |output_dim| {
+    ///     InContextTransformerConfig::new(2, output_dim)
+    ///         .with_d_model(16)
+    ///         .with_n_layer(1)
+    ///         .with_n_head(2)
+    ///         .with_max_context(8)
+    /// };
+    /// let g = sizes(2).init_seeded(1, &device);
+    /// let v = LyapunovConfig::new(sizes(1)).init_seeded(1, &device);
+    /// let certified = CertifiedModel::new(&g, &v, 0.9, CertifyConfig::default()).unwrap();
+    /// let context = certified
+    ///     .encode(&[1.0, 0.0, 0.0, 1.0], &[0.9, 0.0, 0.0, 0.9])
+    ///     .unwrap();
+    /// // Five initial states, two at a time: chunks of 2, 2 and 1 rollouts.
+    /// let x0 = [0.5, -0.5, 2.0, 1.0, -1.0, 0.0, 0.1, 0.1, 3.0, -2.0];
+    /// let mut held = Vec::new();
+    /// certified.rollout_chunks(&context, &x0, 10, 2, |first, rollouts| {
+    ///     assert_eq!(first, held.len());
+    ///     held.extend(rollouts.iter().map(|r| r.certificate.holds()));
+    ///     Ok::<(), CertifyError>(())
+    /// })?;
+    /// assert_eq!(held, [true; 5]);
+    /// # Ok::<(), CertifyError>(())
+    /// ```
+    pub fn rollout_chunks<E: From<CertifyError>>(
+        &self,
+        context: &EncodedContext,
+        initial_states: &[f32],
+        steps: usize,
+        chunk: usize,
+        mut sink: impl FnMut(usize, Vec<CertifiedRollout>) -> Result<(), E>,
+    ) -> Result<(), E> {
+        let d = self.dim();
+        check_states("initial states", initial_states, d)?;
+        if chunk == 0 {
+            return Err(CertifyError::Config("a chunk needs at least one state".into()).into());
+        }
+        for (k, states) in initial_states.chunks(chunk * d).enumerate() {
+            sink(k * chunk, self.rollout(context, states, steps)?)?;
+        }
+        Ok(())
     }
 
     /// Plain rollouts `x_{k+1} = G(x_k | C)` from initial states `[S, d]`: `[S, steps + 1, d]`.

@@ -6,6 +6,7 @@
 //! stderr through [`report::Reporter`]: bars on a terminal, time-stamped lines in a log,
 //! nothing with `--quiet`.
 
+mod batch;
 mod context;
 mod evaluate;
 mod fit_stable_linear;

@@ -41,8 +41,23 @@ pub struct Args {
     #[arg(long)]
     context: PathBuf,
     /// Initial state, comma separated.
-    #[arg(long, allow_hyphen_values = true)]
-    x0: String,
+    #[arg(long, allow_hyphen_values = true, required_unless_present = "x0_file")]
+    x0: Option<String>,
+    /// Initial states, one a row, as CSV or a `.npy` array `[states, d]`: every one rolled
+    /// out under the context, written to --out as a float64 `.npy` `[states, steps + 1, d]`,
+    /// the certificates summarised in JSON on stdout.
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["x0", "format"])]
+    x0_file: Option<PathBuf>,
+    /// With --x0-file: also write `gamma` of each step, float64 `[states, steps]` (LILAD).
+    #[arg(long, value_name = "FILE.npy", requires = "x0_file")]
+    gamma_out: Option<PathBuf>,
+    /// With --x0-file: also write `V` at each state, float64 `[states, steps + 1]`, in the
+    /// model's coordinates (LILAD).
+    #[arg(long, value_name = "FILE.npy", requires = "x0_file")]
+    lyapunov_out: Option<PathBuf>,
+    /// With --x0-file: states rolled out and written at a time (memory holds one chunk).
+    #[arg(long, default_value_t = 8192, requires = "x0_file", value_parser = clap::value_parser!(u64).range(1..))]
+    chunk: u64,
     /// Steps to roll out.
     #[arg(long)]
     steps: usize,
@@ -77,7 +92,7 @@ struct Prediction {
 }
 
 /// `lilad predict`: loads the model, adapts it to the context pairs, rolls it out from
-/// `--x0` and writes the prediction.
+/// `--x0` (or every state of `--x0-file`) and writes the prediction.
 pub fn run(args: Args) -> Result<()> {
     let device = args.backend.device();
     let model = TrainedModel::load(&args.model, &device)
@@ -99,12 +114,20 @@ pub fn run(args: Args) -> Result<()> {
         args.model.display(),
         2 * d
     );
-    let x0 = parse_vector("--x0", &args.x0)?;
-    anyhow::ensure!(
-        x0.len() == d,
-        "--x0 has {} values, the model's states have {d}",
-        x0.len()
-    );
+    // Read before the context is encoded, so a bad file is reported at once.
+    let x0 = match (&args.x0, &args.x0_file) {
+        (_, Some(path)) => crate::batch::read_initial_states(path, d)?,
+        (Some(text), None) => {
+            let x0 = parse_vector("--x0", text)?;
+            anyhow::ensure!(
+                x0.len() == d,
+                "--x0 has {} values, the model's states have {d}",
+                x0.len()
+            );
+            x0
+        }
+        (None, None) => anyhow::bail!("give the initial state with --x0 or --x0-file"),
+    };
     let max_context = model.dynamics.config().max_context;
     let n = pairs.states.len() / d;
     if n > max_context {
@@ -128,9 +151,25 @@ pub fn run(args: Args) -> Result<()> {
         y: &cy,
         dim: d,
     })?;
-    let rollout = adapted.rollouts(&x0, args.steps)?.remove(0);
+    if args.x0_file.is_some() {
+        run_batch(&args, &model, &adapted, &shift, &x0)
+    } else {
+        run_single(&args, &model, &adapted, &shift, &x0)
+    }
+}
+
+/// `predict --x0`: one rollout, written in `--format`, its certificate's line on stderr.
+fn run_single(
+    args: &Args,
+    model: &TrainedModel,
+    adapted: &lilad_certify::AdaptedInContext<'_>,
+    shift: &Shift,
+    x0: &[f64],
+) -> Result<()> {
+    let d = model.dim();
+    let rollout = adapted.rollouts(x0, args.steps)?.remove(0);
     let prediction = Prediction {
-        method: name,
+        method: model.info.method.name(),
         context_pairs: adapted.context_pairs(),
         states: rollout
             .states
@@ -145,10 +184,82 @@ pub fn run(args: Args) -> Result<()> {
         certificate: rollout.certified.map(|c| c.certificate),
         shift: model.info.shift.clone(),
     };
-    write_prediction(&args, &prediction, d)?;
+    write_prediction(args, &prediction, d)?;
     if let Some(certificate) = &prediction.certificate {
         eprintln!("{}", certificate_line(certificate));
     }
+    Ok(())
+}
+
+/// The JSON of `predict --x0-file`.
+#[derive(Serialize)]
+struct BatchPrediction<'a> {
+    method: &'static str,
+    context_pairs: usize,
+    states: usize,
+    steps: usize,
+    dim: usize,
+    out: &'a std::path::Path,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    gamma_out: Option<&'a std::path::Path>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    lyapunov_out: Option<&'a std::path::Path>,
+    /// The certificates of the rollouts (LILAD).
+    certificates: Option<crate::batch::CertificateSummary>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    shift: Option<Vec<f64>>,
+}
+
+/// `predict --x0-file`: every initial state rolled out, the arrays written, the JSON summary
+/// on stdout and the certificates' line on stderr.
+fn run_batch(
+    args: &Args,
+    model: &TrainedModel,
+    adapted: &lilad_certify::AdaptedInContext<'_>,
+    shift: &Shift,
+    x0: &[f64],
+) -> Result<()> {
+    let d = model.dim();
+    let out = args.out.as_deref().context(
+        "--x0-file writes a float64 .npy array [states, steps + 1, d]: give it with --out FILE.npy",
+    )?;
+    let output = crate::batch::BatchOutput {
+        out,
+        gamma: args.gamma_out.as_deref(),
+        lyapunov: args.lyapunov_out.as_deref(),
+        chunk: usize::try_from(args.chunk).unwrap_or(usize::MAX),
+    };
+    let certified = model.lyapunov.is_some();
+    let certificates = crate::batch::roll_out(
+        adapted,
+        x0,
+        d,
+        args.steps,
+        &output,
+        |state| shift.to_recorded(state),
+        certified,
+    )?;
+    if let Some(summary) = &certificates {
+        eprintln!(
+            "certificates: {} of {} rollouts hold; {:.1}% of steps attenuated on average",
+            summary.held,
+            summary.held + summary.failed,
+            100.0 * summary.mean_attenuated_fraction
+        );
+    }
+    let prediction = BatchPrediction {
+        method: model.info.method.name(),
+        context_pairs: adapted.context_pairs(),
+        states: x0.len() / d,
+        steps: args.steps,
+        dim: d,
+        out,
+        gamma_out: output.gamma,
+        lyapunov_out: output.lyapunov,
+        certificates,
+        shift: model.info.shift.clone(),
+    };
+    println!("{}", serde_json::to_string_pretty(&prediction)?);
     Ok(())
 }
 

@@ -312,6 +312,167 @@ fn a_trained_model_predicts_from_a_users_pairs_and_rejects_a_wrong_dimension() {
         !out.status.success() && message.contains("line 1, column 4"),
         "{message}"
     );
+
+    batch_predictions_are_single_ones_and_bad_batch_files_are_named(&model, &context, &prediction);
+}
+
+/// `predict --x0-file`: every rollout is the one `--x0` gives, in any chunks, and a bad file
+/// of initial states is an error naming the file, the row and the column.
+fn batch_predictions_are_single_ones_and_bad_batch_files_are_named(
+    model: &Path,
+    context: &Path,
+    single: &serde_json::Value,
+) {
+    use ndarray::{Array1, Array2, Array3};
+    let dir = tempfile::tempdir().unwrap();
+    let file = |name: &str| dir.path().join(name);
+    let path = |name: &str| file(name).to_str().unwrap().to_owned();
+    // Five initial states, the single prediction's (0.5, -0.2) third.
+    let x0 = [[0.1, 0.0], [-0.4, 0.3], [0.5, -0.2], [1.0, 1.0], [0.0, 0.0]];
+    let mut csv = String::from("theta,theta_dot\n");
+    for x in &x0 {
+        csv.push_str(&format!("{},{}\n", x[0], x[1]));
+    }
+    std::fs::write(file("x0.csv"), csv).unwrap();
+    let npy = Array2::from_shape_fn((5, 2), |(i, j)| x0[i][j]);
+    ndarray_npy::write_npy(file("x0.npy"), &npy).unwrap();
+    let batch = |x0_file: &str, rest: &[&str]| {
+        let mut args = vec![
+            "predict",
+            "--model",
+            model.to_str().unwrap(),
+            "--context",
+            context.to_str().unwrap(),
+            "--x0-file",
+            x0_file,
+            "--steps",
+            "30",
+        ];
+        args.extend_from_slice(rest);
+        lilad(&args)
+    };
+    let (out, gamma, lyapunov) = (path("out.npy"), path("gamma.npy"), path("v.npy"));
+    let run = batch(
+        &path("x0.csv"),
+        &[
+            "--out",
+            &out,
+            "--gamma-out",
+            &gamma,
+            "--lyapunov-out",
+            &lyapunov,
+            "--chunk",
+            "2",
+        ],
+    );
+    assert!(run.status.success(), "{}", stderr(&run));
+    let summary: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    assert_eq!(summary["states"], 5);
+    assert_eq!(summary["certificates"]["held"], 5);
+    assert_eq!(summary["certificates"]["failed"], 0);
+    let states: Array3<f64> = ndarray_npy::read_npy(&out).unwrap();
+    let gammas: Array2<f64> = ndarray_npy::read_npy(&gamma).unwrap();
+    let values: Array2<f64> = ndarray_npy::read_npy(&lyapunov).unwrap();
+    assert_eq!(states.shape(), [5, 31, 2]);
+    assert_eq!(gammas.shape(), [5, 30]);
+    assert_eq!(values.shape(), [5, 31]);
+    // The third rollout is the single prediction's, bit for bit.
+    let column = |key: &str| -> Array1<f64> {
+        single[key]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect()
+    };
+    let single_states: Vec<f64> = single["states"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|s| s.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()))
+        .collect();
+    assert_eq!(
+        states
+            .slice(ndarray::s![2, .., ..])
+            .iter()
+            .copied()
+            .collect::<Vec<_>>(),
+        single_states
+    );
+    assert_eq!(gammas.row(2), column("gamma"));
+    // V is f32, written to the JSON in its shortest f32 form.
+    assert_eq!(
+        values.row(2).mapv(|v| v as f32),
+        column("lyapunov").mapv(|v| v as f32)
+    );
+    // The origin stays put.
+    assert!(
+        states
+            .slice(ndarray::s![4, .., ..])
+            .iter()
+            .all(|&v| v == 0.0)
+    );
+    // Another chunk size and the .npy file give the same arrays.
+    let again = batch(
+        &path("x0.npy"),
+        &["--out", &path("again.npy"), "--chunk", "5"],
+    );
+    assert!(again.status.success(), "{}", stderr(&again));
+    assert_eq!(
+        std::fs::read(&out).unwrap(),
+        std::fs::read(file("again.npy")).unwrap()
+    );
+
+    // Bad files: each an error naming the file and what is wrong, never a panic.
+    let refused = |name: &str, contents: Option<&str>, rest: &[&str], expected: &[&str]| {
+        if let Some(contents) = contents {
+            std::fs::write(file(name), contents).unwrap();
+        }
+        let out = batch(&path(name), rest);
+        let message = stderr(&out);
+        assert!(!out.status.success(), "{name} was accepted");
+        assert!(!message.contains("panicked"), "{message}");
+        for part in expected {
+            assert!(message.contains(part), "{name}: `{part}` not in: {message}");
+        }
+    };
+    let to = ["--out", &path("never.npy")];
+    refused(
+        "wide.csv",
+        Some("1,2,3\n4,5,6\n"),
+        &to,
+        &["wide.csv", "3 columns", "have 2"],
+    );
+    refused(
+        "nan.csv",
+        Some("0.1,0.2\n0.3,NaN\n"),
+        &to,
+        &["nan.csv", "line 2, column 2"],
+    );
+    refused(
+        "empty.csv",
+        Some(""),
+        &to,
+        &["empty.csv", "no initial states"],
+    );
+    refused(
+        "ragged.csv",
+        Some("0.1,0.2\n0.3\n"),
+        &to,
+        &["ragged.csv", "line 2"],
+    );
+    ndarray_npy::write_npy(file("cube.npy"), &Array3::<f64>::zeros((2, 2, 2))).unwrap();
+    refused(
+        "cube.npy",
+        None,
+        &to,
+        &["cube.npy", "3-dimensional array", "[states, 2]"],
+    );
+    let nan = Array2::from_shape_vec((2, 2), vec![0.1, 0.2, f64::NAN, 0.0]).unwrap();
+    ndarray_npy::write_npy(file("nan.npy"), &nan).unwrap();
+    refused("nan.npy", None, &to, &["nan.npy", "row 1", "column 0"]);
+    refused("x0.csv", None, &[], &["--out FILE.npy"]);
+    assert!(!file("never.npy").exists());
 }
 
 #[test]

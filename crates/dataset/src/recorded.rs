@@ -531,15 +531,24 @@ fn csv_error(path: &Path, err: csv::Error) -> RecordedError {
 
 /// A `.npy` matrix `[T, d]` of float32 or float64: `(d, rows row-major)`.
 pub fn read_npy_matrix(path: &Path) -> Result<(usize, Vec<f64>), RecordedError> {
+    read_npy_rows(
+        path,
+        "a trajectory is a 2-dimensional [T, d] array (one row per sample; reshape a single \
+         state series with x.reshape(-1, 1))",
+    )
+}
+
+/// A `.npy` matrix of float32 or float64, `(columns, rows row-major)`, with `shape` (what the
+/// rows are, the shape and the fix) in the error for an array of another dimension.
+pub fn read_npy_rows(path: &Path, shape: &str) -> Result<(usize, Vec<f64>), RecordedError> {
     let npy = |detail: String| RecordedError::Npy {
         path: path.to_owned(),
         detail,
     };
     let explain = |err: ReadNpyError| match err {
-        ReadNpyError::WrongNdim(_, found) => npy(format!(
-            "holds a {found}-dimensional array; a trajectory is a 2-dimensional [T, d] array \
-             (one row per sample; reshape a single state series with x.reshape(-1, 1))"
-        )),
+        ReadNpyError::WrongNdim(_, found) => {
+            npy(format!("holds a {found}-dimensional array; {shape}"))
+        }
         ReadNpyError::WrongDescriptor(descr) => npy(format!(
             "holds elements of type {descr}; lilad reads float32 or float64 (save with \
              np.save(path, x.astype(np.float64)))"
@@ -561,9 +570,7 @@ pub fn read_npy_matrix(path: &Path) -> Result<(usize, Vec<f64>), RecordedError> 
     };
     let dim = array.ncols();
     if dim == 0 {
-        return Err(npy(
-            "has no columns: a trajectory is a [T, d] array with d >= 1".into(),
-        ));
+        return Err(npy(format!("has no columns; {shape}")));
     }
     // `iter` walks the logical (row-major) order whatever the file's memory order.
     let values: Vec<f64> = array.iter().copied().collect();

@@ -283,8 +283,26 @@ impl InContextTransformer {
     ///
     /// - features: `[batch, tokens, d_model]`
     /// - output: `[batch, tokens, columns]`
+    ///
+    /// A token's outputs do not depend on the other tokens of the batch, bit for bit: a
+    /// product of one column takes another path in `gemm` (one whose sums change order with
+    /// the number of rows, past 64 of them), so one column is computed as the first of two.
     fn head_columns(&self, features: Tensor<3>, columns: usize) -> Tensor<3> {
-        if columns == self.config.head_width() {
+        let width = self.config.head_width();
+        if columns == 1 {
+            let weight = self.head.weight.val(); // [d, width]
+            let bias = self.head.bias.as_ref().map(|b| b.val());
+            let (weight, bias) = if width >= 2 {
+                (weight.narrow(1, 0, 2), bias.map(|b| b.narrow(0, 0, 2)))
+            } else {
+                (
+                    Tensor::cat(vec![weight.clone(), weight], 1),
+                    bias.map(|b| Tensor::cat(vec![b.clone(), b], 0)),
+                )
+            };
+            return linear(features, weight, bias).narrow(2, 0, 1);
+        }
+        if columns == width {
             return linear_layer(&self.head, features);
         }
         let weight = self.head.weight.val().narrow(1, 0, columns); // [d, columns]
