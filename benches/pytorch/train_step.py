@@ -67,8 +67,8 @@ def buffer(seed, length):
     ]
 
 
-def build_model(torch, size):
-    """The in-context transformer at `size` (a SIZES entry)."""
+def build_model(torch, size, output_dim=STATE_DIM):
+    """The in-context transformer at `size` (a SIZES entry) with `output_dim` outputs."""
     nn = torch.nn
     functional = torch.nn.functional
     d_model, n_layer, n_head = size["d_model"], size["n_layer"], size["n_head"]
@@ -136,7 +136,7 @@ def build_model(torch, size):
             self.embedding = Embedding()
             self.h = nn.ModuleList(Block(attention) for _ in range(n_layer))
             self.ln_f = nn.LayerNorm(d_model, eps=LAYER_NORM_EPS)
-            self.head = nn.Linear(d_model, STATE_DIM)
+            self.head = nn.Linear(d_model, output_dim)
 
         def forward(self, x, y):
             pairs = x.shape[1]

@@ -56,14 +56,24 @@ pub struct Args {
     sizes: String,
     /// Also write the results as JSON to FILE (atomically).
     #[arg(long, value_name = "FILE")]
-    json: Option<PathBuf>,
+    pub(crate) json: Option<PathBuf>,
     /// The Python interpreter that has torch.
     #[arg(long, value_name = "PATH", default_value = "python3")]
-    python: PathBuf,
+    pub(crate) python: PathBuf,
     /// PyTorch's attention: math (the same operations as ours) or sdpa (torch's fused
     /// scaled_dot_product_attention).
     #[arg(long, default_value = "math", value_parser = ["math", "sdpa"])]
     attention: String,
+    /// Time certified rollouts instead of the training step: ours, PyTorch's plain form and
+    /// its form with cached keys and values, at 1, 64, 1024 and 8192 initial states.
+    #[arg(long)]
+    pub(crate) rollouts: bool,
+    /// With --rollouts: steps of each rollout (fewer where a case would pass --budget).
+    #[arg(long, default_value_t = 100, requires = "rollouts")]
+    pub(crate) rollout_steps: usize,
+    /// With --rollouts: about the seconds one case of one implementation may take.
+    #[arg(long, default_value_t = 20.0, requires = "rollouts")]
+    pub(crate) budget: f64,
 }
 
 pub fn run(args: Args) -> Result<()> {
@@ -72,6 +82,9 @@ pub fn run(args: Args) -> Result<()> {
     let cores = std::thread::available_parallelism().map_or(1, usize::from);
     let threads = args.threads.unwrap_or(cores);
     ensure!(threads >= 1, "--threads must be at least 1");
+    if args.rollouts {
+        return crate::compare_rollouts::run(&args, &sizes, threads);
+    }
     let torch_version = check_torch(&args.python)?;
     eprintln!(
         "PyTorch {torch_version} ({}), then ours",
@@ -128,7 +141,7 @@ fn parse_sizes(text: &str) -> Result<Vec<StepSize>> {
 }
 
 /// torch's version, or how to install it when `python` cannot import it.
-fn check_torch(python: &Path) -> Result<String> {
+pub(crate) fn check_torch(python: &Path) -> Result<String> {
     let output = Command::new(python)
         .args([
             "-c",
@@ -154,8 +167,21 @@ fn check_torch(python: &Path) -> Result<String> {
     Ok(String::from_utf8_lossy(&output.stdout).trim().to_owned())
 }
 
+/// An error unless the PyTorch script `script` exited with 0 (its messages went to stderr).
+pub(crate) fn script_succeeded(
+    python: &Path,
+    script: &str,
+    status: std::process::ExitStatus,
+) -> Result<()> {
+    match status.code() {
+        Some(0) => Ok(()),
+        Some(EXIT_NO_TORCH) => bail!("{}", torch_missing(python, "see above")),
+        _ => bail!("{script} failed ({status}); its messages are above"),
+    }
+}
+
 /// Why torch is unusable, and the command that installs it.
-fn torch_missing(python: &Path, why: &str) -> String {
+pub(crate) fn torch_missing(python: &Path, why: &str) -> String {
     format!(
         "`{python}` cannot import torch ({why}); install it with\n  \
          {python} -m pip install -r {REQUIREMENTS}\n(see benches/pytorch/README.md), or name \
@@ -185,14 +211,7 @@ fn run_python(args: &Args, sizes: &[StepSize], threads: usize) -> Result<PythonR
         .stderr(Stdio::inherit())
         .output()
         .with_context(|| format!("cannot run `{}`", args.python.display()))?;
-    match output.status.code() {
-        Some(0) => {}
-        Some(EXIT_NO_TORCH) => bail!("{}", torch_missing(&args.python, "see above")),
-        _ => bail!(
-            "{SCRIPT} failed ({}); its messages are above",
-            output.status
-        ),
-    }
+    script_succeeded(&args.python, SCRIPT, output.status)?;
     let text = String::from_utf8(output.stdout)
         .with_context(|| format!("{SCRIPT} printed output that is not UTF-8"))?;
     parse_python_report(&text)
@@ -201,7 +220,16 @@ fn run_python(args: &Args, sizes: &[StepSize], threads: usize) -> Result<PythonR
 /// Writes the initial weights of our model at `size` for the script's `--weights-dir`.
 fn write_weights(path: &Path, size: StepSize) -> Result<()> {
     let bench = TrainStepBench::new(size, BACKEND, 1);
-    let tensors = named_parameters(bench.model())
+    write_tensors(path, size.key, named_parameters(bench.model()))
+}
+
+/// Writes named parameters as the scripts' `load_weights` reads them.
+pub(crate) fn write_tensors(
+    path: &Path,
+    size: &str,
+    parameters: Vec<lilad_benches::NamedParameter>,
+) -> Result<()> {
+    let tensors = parameters
         .into_iter()
         .map(|p| {
             let stored = StoredTensor {
@@ -213,7 +241,7 @@ fn write_weights(path: &Path, size: StepSize) -> Result<()> {
         .collect();
     let file = WeightsFile {
         layout: "x W + b with W [d_in, d_out]; LayerNorm gamma, beta",
-        size: size.key,
+        size,
         tensors,
     };
     let mut out = BufWriter::new(
@@ -225,10 +253,10 @@ fn write_weights(path: &Path, size: StepSize) -> Result<()> {
 }
 
 /// A folder of its own under the system's temporary directory, removed on drop.
-struct TempDir(PathBuf);
+pub(crate) struct TempDir(pub(crate) PathBuf);
 
 impl TempDir {
-    fn new() -> Result<Self> {
+    pub(crate) fn new() -> Result<Self> {
         let path =
             std::env::temp_dir().join(format!("lilad-compare-pytorch-{}", std::process::id()));
         fs::create_dir_all(&path).with_context(|| format!("cannot create {}", path.display()))?;

@@ -3,10 +3,12 @@
 //! - `cargo xtask <command>`: `lilad <command>` ([`lilad_cli`]), built from this checkout:
 //!   `reproduce-table1`, `stress`, `train`, `predict`, `evaluate`, `pool`, `beta`,
 //!   `systems`, `simulate`, `generate`, `fit-stable-linear`.
-//! - `cargo xtask compare-pytorch`: the training step of `G` timed beside PyTorch's.
+//! - `cargo xtask compare-pytorch`: the training step of `G` timed beside PyTorch's, and with
+//!   `--rollouts` the certified rollouts.
 //! - `cargo xtask throughput`: training steps/s and certified states/s on one backend.
 
 mod compare_pytorch;
+mod compare_rollouts;
 mod throughput;
 
 use std::process::ExitCode;
