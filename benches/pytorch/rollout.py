@@ -47,12 +47,10 @@ class Models:
 
     def __init__(self, torch, key, weights_dir, query_batch):
         self.torch = torch
-        size = train_step.SIZES[key]
         setup = read_json(f"{weights_dir}/{key}-rollout.json")
         self.setup = setup
         self.dim = setup["state_dim"]
-        if self.dim != train_step.STATE_DIM:
-            raise SystemExit(f"error: {key}-rollout.json: states of {self.dim} dimensions")
+        size = {**setup["model"], "state_dim": self.dim}
         self.g = train_step.build_model(torch, size)("math")
         train_step.load_weights(torch, self.g, f"{weights_dir}/{key}-dynamics.json")
         self.v = train_step.build_model(torch, size, output_dim=1)("math")
@@ -227,7 +225,9 @@ def run_case(torch, models, case, args):
 def parse_args(argv):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--weights-dir", required=True, help="written by compare-pytorch")
-    parser.add_argument("--sizes", default="small,paper", help="comma-separated: small, paper")
+    parser.add_argument(
+        "--sizes", default="small,paper", help="comma-separated keys of DIR/<key>-rollout.json"
+    )
     parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads (2)")
     parser.add_argument("--budget", type=float, default=20.0, help="seconds a case may take")
     parser.add_argument("--forms", default="plain,cached", help="comma-separated: plain, cached")
@@ -241,8 +241,8 @@ def parse_args(argv):
     args = parser.parse_args(argv)
     args.sizes = [key.strip() for key in args.sizes.split(",") if key.strip()]
     args.forms = [form.strip() for form in args.forms.split(",") if form.strip()]
-    if any(key not in train_step.SIZES for key in args.sizes) or not args.sizes:
-        parser.error(f"--sizes: choose from {', '.join(train_step.SIZES)}")
+    if not args.sizes:
+        parser.error("--sizes: name at least one")
     if any(form not in ("plain", "cached") for form in args.forms) or not args.forms:
         parser.error("--forms: choose from plain, cached")
     if min(args.threads, args.keep, args.query_batch, args.plain_states) < 1 or args.budget <= 0:

@@ -67,11 +67,14 @@ def buffer(seed, length):
     ]
 
 
-def build_model(torch, size, output_dim=STATE_DIM):
-    """The in-context transformer at `size` (a SIZES entry) with `output_dim` outputs."""
+def build_model(torch, size, output_dim=None):
+    """The in-context transformer at `size` (a SIZES entry, with `state_dim` if not 2) with
+    `output_dim` outputs (the state's dimension by default)."""
     nn = torch.nn
     functional = torch.nn.functional
     d_model, n_layer, n_head = size["d_model"], size["n_layer"], size["n_head"]
+    state_dim = size.get("state_dim", STATE_DIM)
+    output_dim = state_dim if output_dim is None else output_dim
     head_dim = d_model // n_head
 
     class SelfAttention(nn.Module):
@@ -120,13 +123,13 @@ def build_model(torch, size, output_dim=STATE_DIM):
     class Embedding(nn.Module):
         def __init__(self):
             super().__init__()
-            self.wte = nn.Linear(3 * STATE_DIM, d_model)
+            self.wte = nn.Linear(3 * state_dim, d_model)
             self.wpe = nn.Parameter(torch.zeros(size["context"] + 1, d_model))
 
         def forward(self, x, y):
             # Token j reads the pair before it (zeros for j = 0) and the query x_j.
             batch, pairs, _ = x.shape
-            zero_pair = x.new_zeros(batch, 1, 2 * STATE_DIM)
+            zero_pair = x.new_zeros(batch, 1, 2 * state_dim)
             previous = torch.cat([zero_pair, torch.cat([x, y], dim=2)], dim=1)[:, :pairs]
             return self.wte(torch.cat([previous, x], dim=2)) + self.wpe[:pairs]
 
@@ -213,7 +216,7 @@ def time_size(torch, key, args):
     else:
         gpt2_init(torch, model, size["n_layer"])
     model.train()
-    shape = (BATCH, size["context"] + 1, STATE_DIM)
+    shape = (BATCH, size["context"] + 1, size.get("state_dim", STATE_DIM))
     count = math.prod(shape)
     x, y = (torch.tensor(buffer(seed, count), dtype=torch.float32).reshape(shape)
             for seed in INPUT_SEEDS)
@@ -242,7 +245,7 @@ def time_size(torch, key, args):
         "size": key,
         **size,
         "batch": BATCH,
-        "state_dim": STATE_DIM,
+        "state_dim": size.get("state_dim", STATE_DIM),
         "ms_per_step_median": median,
         "ms_per_step": times,
         "loss_step0": loss_step0,
@@ -260,6 +263,10 @@ def parse_args(argv):
     parser.add_argument("--sizes", default="small,paper", help="comma-separated: small, paper")
     parser.add_argument("--weights-dir", help="initial weights DIR/<size>.json from Rust")
     parser.add_argument(
+        "--custom-sizes",
+        help="a JSON file of more sizes: {key: {d_model, n_layer, n_head, context, state_dim}}",
+    )
+    parser.add_argument(
         "--attention",
         choices=("math", "sdpa"),
         default="math",
@@ -267,6 +274,12 @@ def parse_args(argv):
         "torch's fused scaled_dot_product_attention",
     )
     args = parser.parse_args(argv)
+    if args.custom_sizes:
+        try:
+            with open(args.custom_sizes, encoding="utf-8") as file:
+                SIZES.update(json.load(file))
+        except (OSError, ValueError) as err:
+            parser.error(f"--custom-sizes {args.custom_sizes}: cannot read it ({err})")
     args.sizes = [key.strip() for key in args.sizes.split(",") if key.strip()]
     unknown = [key for key in args.sizes if key not in SIZES]
     if unknown or not args.sizes:

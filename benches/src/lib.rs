@@ -146,6 +146,11 @@ pub const STEP_SIZES: [StepSize; 2] = [
 ];
 
 impl StepSize {
+    /// This size with a context of `context` pairs (its key and name stay).
+    pub fn with_context(self, context: usize) -> Self {
+        Self { context, ..self }
+    }
+
     /// The size whose [`key`](Self::key) is `key`.
     pub fn by_key(key: &str) -> Option<StepSize> {
         STEP_SIZES.into_iter().find(|size| size.key == key)
@@ -201,12 +206,26 @@ impl TrainStepBench {
     /// [`INPUT_SEEDS`] and a fresh Adam, on `backend` with autodiff; the batch cut into
     /// `shards` shards.
     pub fn new(size: StepSize, backend: BackendKind, shards: usize) -> Self {
+        Self::with_state_dim(size, STATE_DIM, backend, shards)
+    }
+
+    /// [`new`](Self::new) for `state_dim`-dimensional states: the inputs are
+    /// `buffer(seed, BATCH (context + 1) state_dim)` for the same seeds.
+    pub fn with_state_dim(
+        size: StepSize,
+        state_dim: usize,
+        backend: BackendKind,
+        shards: usize,
+    ) -> Self {
         let device = backend.seeded_device(0, true);
-        let [x, y] = size
-            .inputs()
-            .map(|values| tensor_from_f32(&values, size.input_shape(), &device));
+        let shape = [BATCH, size.pairs(), state_dim];
+        let [x, y] = INPUT_SEEDS
+            .map(|seed| tensor_from_f32(&buffer(seed, shape.iter().product()), shape, &device));
         Self {
-            model: Some(size.config().init_seeded(WEIGHT_SEED, &device)),
+            model: Some(
+                size.config_for(state_dim, state_dim)
+                    .init_seeded(WEIGHT_SEED, &device),
+            ),
             optimizer: AdamConfig::new().init(),
             shards: batch_shards(BATCH, shards),
             device,

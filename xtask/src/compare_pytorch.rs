@@ -74,6 +74,16 @@ pub struct Args {
     /// With --rollouts: about the seconds one case of one implementation may take.
     #[arg(long, default_value_t = 20.0, requires = "rollouts")]
     pub(crate) budget: f64,
+    /// Time the training step and the certified rollout against the context length and the
+    /// state dimension at the paper's model size, beside PyTorch.
+    #[arg(long, conflicts_with = "rollouts")]
+    pub(crate) curves: bool,
+    /// With --curves: timed training steps, and rollout steps, at each point.
+    #[arg(long, default_value_t = 5, requires = "curves")]
+    pub(crate) curve_steps: usize,
+    /// With --curves: draw a PNG (and SVG) per curve into DIR.
+    #[arg(long, value_name = "DIR", requires = "curves")]
+    pub(crate) plot: Option<PathBuf>,
 }
 
 pub fn run(args: Args) -> Result<()> {
@@ -84,6 +94,9 @@ pub fn run(args: Args) -> Result<()> {
     ensure!(threads >= 1, "--threads must be at least 1");
     if args.rollouts {
         return crate::compare_rollouts::run(&args, &sizes, threads);
+    }
+    if args.curves {
+        return crate::cost_curves::run(&args, threads);
     }
     let torch_version = check_torch(&args.python)?;
     eprintln!(
@@ -383,7 +396,7 @@ fn time_ours(size: StepSize, steps: usize, warmup: usize) -> Vec<OursTiming> {
 }
 
 /// The median of `values` (the mean of the middle two for an even count).
-fn median(mut values: Vec<f64>) -> f64 {
+pub(crate) fn median(mut values: Vec<f64>) -> f64 {
     values.sort_by(f64::total_cmp);
     let n = values.len();
     match n {

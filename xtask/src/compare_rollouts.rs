@@ -95,40 +95,41 @@ struct Report {
 
 /// What `rollout.py` prints.
 #[derive(Debug, Deserialize)]
-struct PythonReport {
-    torch_version: String,
-    sizes: Vec<PythonSize>,
+pub(crate) struct PythonReport {
+    pub(crate) torch_version: String,
+    pub(crate) sizes: Vec<PythonSize>,
 }
 
 #[derive(Debug, Deserialize)]
-struct PythonSize {
-    size: String,
-    cases: Vec<PythonCase>,
+pub(crate) struct PythonSize {
+    pub(crate) size: String,
+    pub(crate) cases: Vec<PythonCase>,
 }
 
 #[derive(Debug, Deserialize)]
-struct PythonCase {
-    states: usize,
-    forms: std::collections::BTreeMap<String, PythonForm>,
+pub(crate) struct PythonCase {
+    pub(crate) states: usize,
+    pub(crate) forms: std::collections::BTreeMap<String, PythonForm>,
 }
 
 #[derive(Debug, Deserialize)]
-struct PythonForm {
-    states_run: usize,
-    steps: usize,
-    seconds: f64,
-    trajectories: Vec<f32>,
+pub(crate) struct PythonForm {
+    pub(crate) states_run: usize,
+    pub(crate) steps: usize,
+    pub(crate) seconds: f64,
+    pub(crate) trajectories: Vec<f32>,
 }
 
 /// Our side of one case: the steps and the time.
-struct Ours {
-    steps: usize,
-    seconds: f64,
+pub(crate) struct Ours {
+    pub(crate) steps: usize,
+    pub(crate) seconds: f64,
 }
 
-/// The setup of one size for the script (`<size>-rollout.json`).
+/// The setup of one model for the script (`<key>-rollout.json`).
 #[derive(Serialize)]
 struct Setup {
+    model: ModelShape,
     state_dim: usize,
     pairs: usize,
     context_x: Vec<f32>,
@@ -141,6 +142,14 @@ struct Setup {
 }
 
 #[derive(Serialize)]
+struct ModelShape {
+    d_model: usize,
+    n_layer: usize,
+    n_head: usize,
+    context: usize,
+}
+
+#[derive(Serialize)]
 struct Warp {
     c: f64,
     delta: f64,
@@ -148,8 +157,8 @@ struct Warp {
 }
 
 #[derive(Serialize)]
-struct SetupCase {
-    states: usize,
+pub(crate) struct SetupCase {
+    pub(crate) states: usize,
     steps: usize,
     x0: Vec<f32>,
 }
@@ -161,25 +170,18 @@ pub fn run(args: &Args, sizes: &[StepSize], threads: usize) -> Result<()> {
         "--rollout-steps must be at least 1"
     );
     ensure!(args.budget > 0.0, "--budget must be above 0 seconds");
-    let torch_version = check_torch(&args.python)?;
-    eprintln!(
-        "ours, then PyTorch {torch_version} ({})",
-        args.python.display()
-    );
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()
-        .context("cannot start the thread pool of ours")?;
-    let dir = TempDir::new()?;
+    let (pool, dir) = start(args, threads)?;
     let (mut benches, mut ours) = (Vec::new(), Vec::new());
     for &size in sizes {
         let bench = GammaBench::new(size, BackendKind::Flex);
-        let cases = pool.install(|| time_ours(&bench, size, args))?;
-        write_setup(&dir.0, size, &bench, &cases)?;
+        let cases =
+            pool.install(|| time_ours(&bench, size.key, &CASES, args.budget, args.rollout_steps))?;
+        write_setup(&dir.0, size.key, &bench, &cases)?;
         benches.push(bench);
         ours.push(cases);
     }
-    let python = run_python(args, &dir.0, sizes, threads)?;
+    let keys: Vec<&str> = sizes.iter().map(|size| size.key).collect();
+    let python = run_python(args, &dir.0, &keys, threads, "plain,cached")?;
     let mut reports = Vec::new();
     for (((&size, bench), ours), theirs) in sizes.iter().zip(&benches).zip(ours).zip(&python.sizes)
     {
@@ -206,42 +208,61 @@ pub fn run(args: &Args, sizes: &[StepSize], threads: usize) -> Result<()> {
     Ok(())
 }
 
-/// Our rollouts of every case of `size`, each with its initial states and steps.
-fn time_ours(bench: &GammaBench, size: StepSize, args: &Args) -> Result<Vec<(SetupCase, Ours)>> {
+/// Checks torch, says which, and makes our thread pool and the folder for the scripts' inputs.
+pub(crate) fn start(args: &Args, threads: usize) -> Result<(rayon::ThreadPool, TempDir)> {
+    let torch_version = check_torch(&args.python)?;
+    eprintln!(
+        "ours, then PyTorch {torch_version} ({})",
+        args.python.display()
+    );
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .context("cannot start the thread pool of ours")?;
+    Ok((pool, TempDir::new()?))
+}
+
+/// Our rollouts of `bench` from each count of initial states in `cases`, with their initial
+/// states and steps: `max_steps`, fewer where one step shows they would pass `budget` seconds.
+pub(crate) fn time_ours(
+    bench: &GammaBench,
+    key: &str,
+    cases: &[usize],
+    budget: f64,
+    max_steps: usize,
+) -> Result<Vec<(SetupCase, Ours)>> {
     let model = bench.certified()?;
     let context = bench.encode(&model)?;
     let d = bench.dynamics().config().state_dim;
-    let mut cases = Vec::new();
-    for &states in &CASES {
+    let mut timed = Vec::new();
+    for &states in cases {
         let x0 = bench.states(states);
         // One step first: how many fit in the budget (and a warm-up).
         let start = Instant::now();
         model.rollout(&context, &x0, 1)?;
         let one = start.elapsed().as_secs_f64();
-        let steps = ((args.budget / one.max(1e-9)) as usize).clamp(1, args.rollout_steps);
+        let steps = ((budget / one.max(1e-9)) as usize).clamp(1, max_steps);
         let start = Instant::now();
         let rollouts = model.rollout(&context, &x0, steps)?;
         let seconds = start.elapsed().as_secs_f64();
         ensure!(
             rollouts.iter().all(|r| r.certificate.holds()),
-            "a certificate of ours failed at {} with {states} states",
-            size.key
+            "a certificate of ours failed at {key} with {states} states"
         );
         eprintln!(
-            "ours {}: {states} states x {steps} steps in {seconds:.2} s ({:.0} state-steps/s)",
-            size.key,
+            "ours {key}: {states} states x {steps} steps in {seconds:.2} s ({:.0} state-steps/s)",
             (states * steps) as f64 / seconds
         );
         debug_assert_eq!(x0.len(), states * d);
-        cases.push((SetupCase { states, steps, x0 }, Ours { steps, seconds }));
+        timed.push((SetupCase { states, steps, x0 }, Ours { steps, seconds }));
     }
-    Ok(cases)
+    Ok(timed)
 }
 
-/// Writes `<size>-dynamics.json`, `<size>-lyapunov.json` and `<size>-rollout.json`.
-fn write_setup(
+/// Writes `<key>-dynamics.json`, `<key>-lyapunov.json` and `<key>-rollout.json`.
+pub(crate) fn write_setup(
     dir: &Path,
-    size: StepSize,
+    key: &str,
     bench: &GammaBench,
     cases: &[(SetupCase, Ours)],
 ) -> Result<()> {
@@ -251,19 +272,27 @@ fn write_setup(
         "the PyTorch reference has V without a quadratic part"
     );
     write_tensors(
-        &dir.join(format!("{}-dynamics.json", size.key)),
-        size.key,
+        &dir.join(format!("{key}-dynamics.json")),
+        key,
         named_parameters(bench.dynamics()),
     )?;
     write_tensors(
-        &dir.join(format!("{}-lyapunov.json", size.key)),
-        size.key,
+        &dir.join(format!("{key}-lyapunov.json")),
+        key,
         named_parameters(&lyapunov.net),
     )?;
+    let config = bench.dynamics().config();
+    let model = ModelShape {
+        d_model: config.d_model,
+        n_layer: config.n_layer,
+        n_head: config.n_head,
+        context: config.max_context,
+    };
     let config = CertifyConfig::default();
     let warp = lyapunov.warp();
     let (context_x, context_y) = bench.context();
     let setup = Setup {
+        model,
         state_dim: bench.dynamics().config().state_dim,
         pairs: bench.pairs(),
         context_x: context_x.to_vec(),
@@ -285,7 +314,7 @@ fn write_setup(
             })
             .collect(),
     };
-    let path = dir.join(format!("{}-rollout.json", size.key));
+    let path = dir.join(format!("{key}-rollout.json"));
     std::fs::write(&path, serde_json::to_vec(&setup)?)
         .with_context(|| format!("cannot write {}", path.display()))
 }
@@ -295,9 +324,14 @@ fn halvings(config: &CertifyConfig) -> usize {
     ((1.0 / config.tolerance).log2().ceil() as usize).min(config.max_iterations)
 }
 
-/// Runs the script and parses what it prints.
-fn run_python(args: &Args, dir: &Path, sizes: &[StepSize], threads: usize) -> Result<PythonReport> {
-    let keys: Vec<&str> = sizes.iter().map(|size| size.key).collect();
+/// Runs the script on the setups `keys` in `dir` in `forms` and parses what it prints.
+pub(crate) fn run_python(
+    args: &Args,
+    dir: &Path,
+    keys: &[&str],
+    threads: usize,
+    forms: &str,
+) -> Result<PythonReport> {
     let output = Command::new(&args.python)
         .arg(workspace_root().join(SCRIPT))
         .arg("--weights-dir")
@@ -306,6 +340,7 @@ fn run_python(args: &Args, dir: &Path, sizes: &[StepSize], threads: usize) -> Re
         .args(["--threads", &threads.to_string()])
         .args(["--budget", &args.budget.to_string()])
         .args(["--keep", &KEEP.to_string()])
+        .args(["--forms", forms])
         .stdin(Stdio::null())
         .stderr(Stdio::inherit())
         .output()

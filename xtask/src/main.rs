@@ -4,11 +4,12 @@
 //!   `reproduce-table1`, `stress`, `train`, `predict`, `evaluate`, `pool`, `beta`,
 //!   `systems`, `simulate`, `generate`, `fit-stable-linear`.
 //! - `cargo xtask compare-pytorch`: the training step of `G` timed beside PyTorch's, and with
-//!   `--rollouts` the certified rollouts.
+//!   `--rollouts` the certified rollouts, with `--curves` both against context and state size.
 //! - `cargo xtask throughput`: training steps/s and certified states/s on one backend.
 
 mod compare_pytorch;
 mod compare_rollouts;
+mod cost_curves;
 mod throughput;
 
 use std::process::ExitCode;
