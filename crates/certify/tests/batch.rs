@@ -11,6 +11,9 @@ use lilad_lyapunov::{LyapunovConfig, LyapunovModel, Method, TrainedInfo, Trained
 use lilad_tensor::BackendKind;
 use proptest::prelude::*;
 
+mod common;
+use common::values;
+
 const D: usize = 2;
 const BETA: f64 = 0.9;
 
@@ -32,23 +35,8 @@ fn models(seed: u64) -> (InContextTransformer, LyapunovModel) {
     )
 }
 
-/// Values uniform in `[-scale, scale)` from a seeded linear congruential generator.
-fn values(seed: u64, n: usize, scale: f32) -> Vec<f32> {
-    let mut s = seed | 1;
-    (0..n)
-        .map(|_| {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0) * scale
-        })
-        .collect()
-}
-
 fn context(seed: u64, pairs: usize) -> (Vec<f32>, Vec<f32>) {
-    let x = values(seed, pairs * D, 1.0);
-    let y = x.iter().map(|v| 0.8 * v).collect();
-    (x, y)
+    common::context(seed, pairs, D)
 }
 
 fn pool(threads: usize) -> rayon::ThreadPool {
