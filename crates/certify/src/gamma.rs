@@ -44,8 +44,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::CertifyError;
 
-/// The most states one batched query of [`CertifiedModel::gamma`] takes; larger batches are
-/// cut into chunks of this many, certified in parallel.
+/// The most states one batched query takes ([`CertifiedModel::gamma`], `predict`,
+/// `lyapunov_values`); larger batches are cut into chunks of this many, run in parallel.
 pub const GAMMA_CHUNK: usize = 1024;
 
 /// How `gamma` is searched for.
@@ -266,7 +266,7 @@ impl<'a> CertifiedModel<'a> {
         })
     }
 
-    /// `G(x | C)` for states `[n, d]`.
+    /// `G(x | C)` for states `[n, d]`, in batched queries ([`GAMMA_CHUNK`] states each).
     pub fn predict(
         &self,
         context: &EncodedContext,
@@ -276,14 +276,18 @@ impl<'a> CertifiedModel<'a> {
         if n == 0 {
             return Ok(Vec::new());
         }
-        let (queries, rows) = as_queried(states, n);
-        let x = tensor_from_f32(&queries, [1, rows, self.dim()], &self.device());
-        let mut out = tensor_to_vec(self.dynamics.query(&context.dynamics, x, context.prefix)?);
-        out.truncate(n * self.dim());
-        Ok(out)
+        let (d, device) = (self.dim(), self.device());
+        batched_queries(states, d, d, |queries, rows| {
+            let x = tensor_from_f32(queries, [1, rows, d], &device);
+            Ok(tensor_to_vec(self.dynamics.query(
+                &context.dynamics,
+                x,
+                context.prefix,
+            )?))
+        })
     }
 
-    /// `V(x | C)` for states `[n, d]`, in one batched query.
+    /// `V(x | C)` for states `[n, d]`, in batched queries ([`GAMMA_CHUNK`] states each).
     pub fn lyapunov_values(
         &self,
         context: &EncodedContext,
@@ -293,11 +297,15 @@ impl<'a> CertifiedModel<'a> {
         if n == 0 {
             return Ok(Vec::new());
         }
-        let (queries, rows) = as_queried(states, n);
-        let x: Tensor<3> = tensor_from_f32(&queries, [1, rows, self.dim()], &self.device());
-        let mut out = tensor_to_vec(self.lyapunov.values(&context.lyapunov, x, context.prefix)?);
-        out.truncate(n);
-        Ok(out)
+        let (d, device) = (self.dim(), self.device());
+        batched_queries(states, d, 1, |queries, rows| {
+            let x: Tensor<3> = tensor_from_f32(queries, [1, rows, d], &device);
+            Ok(tensor_to_vec(self.lyapunov.values(
+                &context.lyapunov,
+                x,
+                context.prefix,
+            )?))
+        })
     }
 
     /// `V(g_i * p_i)` for a list of (scale, prediction index) pairs, in one batched query.
@@ -503,20 +511,42 @@ impl<'a> CertifiedModel<'a> {
     }
 }
 
-/// `n` states `[n, d]` as they are queried, and the number of rows of the query: a single
-/// state is queried as two copies of itself, and the caller keeps the first row's outputs.
+/// `query(rows, count)` over `states` `[n, d]`, `outputs` values a state, concatenated: in
+/// queries of at most [`GAMMA_CHUNK`] states, in parallel on the rayon pool beyond one, and a
+/// single state queried as two copies of itself, of which the first row's outputs are kept.
 ///
-/// Why: `gemm` computes a product of one row on its vector path, whose sums run in another
-/// order than those of a product of several rows, so a state alone would come out different
-/// in the last bits from the same state in a batch. Two rows take the path of any batch, and
-/// every other operation of a query is row by row, so a state's `G` and `V` are the same bit
-/// for bit whatever batch it is queried in (tests/batch.rs): a batch rollout is each state
-/// rolled out alone.
-pub(crate) fn as_queried(states: &[f32], n: usize) -> (std::borrow::Cow<'_, [f32]>, usize) {
-    if n == 1 {
-        (states.repeat(2).into(), 2)
+/// Why the copy: `gemm` computes a product of one row on its vector path, whose sums run in
+/// another order than those of a product of several rows, so a state alone would come out
+/// different in the last bits from the same state in a batch. Two rows take the path of any
+/// batch, and every other operation of a query is row by row, so a state's `G` and `V` are
+/// the same bit for bit whatever batch or chunk it is queried in (tests/batch.rs): a batch
+/// rollout is each state rolled out alone.
+pub(crate) fn batched_queries<E: Send>(
+    states: &[f32],
+    d: usize,
+    outputs: usize,
+    query: impl Fn(&[f32], usize) -> Result<Vec<f32>, E> + Sync,
+) -> Result<Vec<f32>, E> {
+    let one = |chunk: &[f32]| {
+        let n = chunk.len() / d;
+        let mut out = if n == 1 {
+            query(&chunk.repeat(2), 2)?
+        } else {
+            query(chunk, n)?
+        };
+        out.truncate(n * outputs);
+        Ok(out)
+    };
+    if states.is_empty() {
+        Ok(Vec::new())
+    } else if states.len() <= GAMMA_CHUNK * d {
+        one(states)
     } else {
-        (states.into(), n)
+        Ok(states
+            .par_chunks(GAMMA_CHUNK * d)
+            .map(one)
+            .collect::<Result<Vec<_>, E>>()?
+            .concat())
     }
 }
 

@@ -17,9 +17,7 @@ use lilad_icl_transformer::ContextCache;
 use lilad_lyapunov::TrainedModel;
 use lilad_tensor::{tensor_from_f32, tensor_to_vec};
 
-use rayon::prelude::*;
-
-use crate::gamma::{CertifiedModel, CertifyConfig, EncodedContext, GAMMA_CHUNK, as_queried};
+use crate::gamma::{CertifiedModel, CertifyConfig, EncodedContext, batched_queries};
 use crate::rollout::CertifiedRollout;
 
 /// A trained in-context model (ICL or LILAD) as a comparison method.
@@ -268,7 +266,7 @@ impl AdaptedInContext<'_> {
     }
 
     /// ICL's plain rollouts in the model's coordinates, `[steps + 1, d]` each: one query of
-    /// `G` per step and chunk of [`GAMMA_CHUNK`] states, the chunks on the rayon pool.
+    /// `G` per step and chunk of [`GAMMA_CHUNK`](crate::GAMMA_CHUNK) states, the chunks on the rayon pool.
     fn plain_rollouts(
         &self,
         cache: &ContextCache,
@@ -282,20 +280,12 @@ impl AdaptedInContext<'_> {
         let mut trajectories: Vec<Vec<f32>> = x0.chunks(d).map(<[f32]>::to_vec).collect();
         let mut state = x0;
         for _ in 0..steps {
-            state = state
-                .par_chunks(GAMMA_CHUNK * d)
-                .map(|chunk| {
-                    let (queries, rows) = as_queried(chunk, chunk.len() / d);
-                    let queries = tensor_from_f32(&queries, [1, rows, d], &device);
-                    let mut next = g
-                        .query(cache, queries, self.context_pairs)
-                        .map(tensor_to_vec)
-                        .map_err(|e| method.error(e))?;
-                    next.truncate(chunk.len());
-                    Ok(next)
-                })
-                .collect::<Result<Vec<_>, _>>()?
-                .concat();
+            state = batched_queries(&state, d, d, |queries, rows| {
+                let queries = tensor_from_f32(queries, [1, rows, d], &device);
+                g.query(cache, queries, self.context_pairs)
+                    .map(tensor_to_vec)
+                    .map_err(|e| method.error(e))
+            })?;
             for (trajectory, x) in trajectories.iter_mut().zip(state.chunks(d)) {
                 trajectory.extend_from_slice(x);
             }

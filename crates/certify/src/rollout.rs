@@ -13,9 +13,7 @@
 use serde::Serialize;
 
 use crate::error::CertifyError;
-use rayon::prelude::*;
-
-use crate::gamma::{CertifiedModel, EncodedContext, GAMMA_CHUNK, check_states};
+use crate::gamma::{CertifiedModel, EncodedContext, check_states};
 
 /// Relative slack of the exponential-bound check for `f32` rounding.
 const BOUND_SLACK: f64 = 1e-5;
@@ -86,7 +84,7 @@ impl CertifiedModel<'_> {
     /// Certified rollouts of `steps` steps from initial states `[S, d]`, advanced together.
     ///
     /// Each rollout is the same, bit for bit, as that state rolled out alone: every step of a
-    /// batch is one query per chunk of [`GAMMA_CHUNK`] states, and each state's result does
+    /// batch is one query per chunk of [`GAMMA_CHUNK`](crate::GAMMA_CHUNK) states, and each state's result does
     /// not depend on the others in its query.
     pub fn rollout(
         &self,
@@ -113,12 +111,7 @@ impl CertifiedModel<'_> {
             current = batch.next_states;
         }
         // V afresh at every state of every trajectory, in chunks of queries on the pool.
-        let all: Vec<f32> = trajectories.concat();
-        let lyapunov = all
-            .par_chunks(GAMMA_CHUNK * d)
-            .map(|chunk| self.lyapunov_values(context, chunk))
-            .collect::<Result<Vec<_>, _>>()?
-            .concat();
+        let lyapunov = self.lyapunov_values(context, &trajectories.concat())?;
         let per_rollout = steps + 1;
         Ok(trajectories
             .into_iter()
