@@ -40,9 +40,8 @@ pub const CASES: [usize; 4] = [1, 64, 1024, 8192];
 const KEEP: usize = 64;
 /// A coordinate of two next states further apart than this, relative to the largest
 /// coordinate, makes them apart. `f32` rounding moves `V` by about `1e-7` of its size, and
-/// where `V` is nearly flat along `g G(x)` that moves the root `gamma` much more: between the
-/// plain form and ours, 7% of the steps of one run differed by `1e-4` to `1.6e-4`. A weight
-/// off by `1e-3` puts every state apart.
+/// where `V` is nearly flat along `g G(x)` that moves the root `gamma` much more
+/// (docs/notes/2026-12-22-batch-rollouts.md). A weight off by `1e-3` puts every state apart.
 pub const AGREEMENT: f64 = 1e-3;
 /// The share of steps whose next states may be apart: where `V(g G(x))` lies within rounding
 /// of the target at a midpoint, the two implementations halve the other way and `gamma`
