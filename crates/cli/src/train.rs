@@ -257,6 +257,7 @@ fn train_and_report(
     .map_err(|err| {
         let hint = match &err {
             TrainError::OtherRun { .. } => Some("choose another --out"),
+            TrainError::Busy { .. } => Some("wait for it, or choose another --out"),
             TrainError::Unfinished { .. } => Some("pass --resume to continue it"),
             TrainError::NonFinite { .. } => Some("rerun with --resume"),
             _ => None,

@@ -49,6 +49,16 @@ pub enum TrainError {
         /// The run's configuration file.
         path: PathBuf,
     },
+    /// Another run is training in the run directory (it holds the directory's lock).
+    #[error(
+        "{}: another run is training in this directory; wait for it to finish, or train in \
+         another directory",
+        path.display()
+    )]
+    Busy {
+        /// The run directory.
+        path: PathBuf,
+    },
     /// The run directory holds an unfinished run of this configuration, and the run was not
     /// asked to resume it.
     #[error(

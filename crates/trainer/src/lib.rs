@@ -56,7 +56,7 @@ pub use lilad_icl_transformer::MatrixLayout;
 pub use lilad_lyapunov::{DYNAMICS_DIR, LYAPUNOV_DIR, TRAINED_FILE, TrainedInfo, TrainedModel};
 pub use loss::{data_loss, violation_loss};
 pub use run::{
-    CONFIG_FILE, Event, METRICS_FILE, MODEL_DIR, MetricsRecord, RunOptions, RunOutcome,
+    CONFIG_FILE, Event, LOCK_FILE, METRICS_FILE, MODEL_DIR, MetricsRecord, RunOptions, RunOutcome,
     read_metrics, run,
 };
 pub use trainer::{LyapunovDiagnostics, Phase, StepMetrics, Trainer, ValidationMetrics};

@@ -5,9 +5,15 @@
 //! DIR/metrics.jsonl    one JSON object per step (validation fields on validation steps)
 //! DIR/checkpoints/     see [`crate::checkpoint`]
 //! DIR/model/           the trained model (see [`TrainedModel`]), written when the run ends
+//! DIR/.lock            locked while a run trains here
 //! ```
+//!
+//! One run at a time: a second process asked to train into a directory a run holds fails at
+//! once with [`TrainError::Busy`] (the operating system's advisory lock on `DIR/.lock`,
+//! released however its holder exits), since two runs would interleave their checkpoints and
+//! metrics.
 
-use std::fs::{self, OpenOptions};
+use std::fs::{self, File, OpenOptions, TryLockError};
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -29,6 +35,8 @@ pub const CONFIG_FILE: &str = "config.toml";
 pub const METRICS_FILE: &str = "metrics.jsonl";
 /// The trained model inside a run directory.
 pub const MODEL_DIR: &str = "model";
+/// The lock file of a run directory, held while a run trains there.
+pub const LOCK_FILE: &str = ".lock";
 
 /// One line of `metrics.jsonl`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -126,6 +134,7 @@ fn run_on_this_thread(
 ) -> Result<RunOutcome, TrainError> {
     config.validate()?;
     let dir = &options.dir;
+    let _lock = lock_dir(dir)?;
     if let Some(model) = claim_dir(config, options, &device)? {
         return Ok(RunOutcome {
             model,
@@ -184,6 +193,26 @@ fn run_on_this_thread(
         model: save_model(&trainer, pool, beta, options)?,
         already_done: false,
     })
+}
+
+/// Locks the run directory `dir` (creating it) for this run, or fails with
+/// [`TrainError::Busy`] if another run holds it. The lock lasts as long as the file.
+fn lock_dir(dir: &Path) -> Result<File, TrainError> {
+    fs::create_dir_all(dir).map_err(TrainError::io("creating", dir))?;
+    let path = dir.join(LOCK_FILE);
+    let file = OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .map_err(TrainError::io("opening", &path))?;
+    match file.try_lock() {
+        Ok(()) => Ok(file),
+        Err(TryLockError::WouldBlock) => Err(TrainError::Busy {
+            path: dir.to_owned(),
+        }),
+        Err(TryLockError::Error(err)) => Err(TrainError::io("locking", &path)(err)),
+    }
 }
 
 /// Claims `options.dir` for `config`: writes the configuration into a new directory, or

@@ -9,9 +9,9 @@ use lilad_dataset::{PoolConfig, PrefixLength, PromptSampler, StateScale, TaskPoo
 use lilad_systems::SystemSpec;
 use lilad_tensor::{BackendKind, Tensor, tensor_from_f32, tensor_to_vec};
 use lilad_trainer::{
-    Event, LyapunovFit, LyapunovLossConfig, MatrixLayout, Method, MetricsRecord, Phase, Profile,
-    RunOptions, TrainConfig, TrainError, TrainedModel, Trainer, ViolationForm, data_loss,
-    read_metrics, run, violation_loss,
+    CONFIG_FILE, Event, LOCK_FILE, LyapunovFit, LyapunovLossConfig, MatrixLayout, Method,
+    MetricsRecord, Phase, Profile, RunOptions, TrainConfig, TrainError, TrainedModel, Trainer,
+    ViolationForm, data_loss, read_metrics, run, violation_loss,
 };
 
 /// Every float parameter of a module, in visiting order.
@@ -296,6 +296,57 @@ fn options(dir: &Path, resume: bool, stop_after: Option<u64>) -> RunOptions {
         beta_source: None,
         initial_dynamics: None,
     }
+}
+
+#[test]
+fn a_directory_another_run_holds_is_refused_and_free_once_it_ends() {
+    let (pool, beta) = pendulum_pool(12, 100);
+    let config = tiny(Method::Icl, 6);
+    let root = tempfile::tempdir().unwrap();
+    let dir = root.path().join("run");
+    std::fs::create_dir_all(&dir).unwrap();
+    // Another process's run, as the operating system sees it: the directory's lock is held.
+    let other = std::fs::File::create(dir.join(LOCK_FILE)).unwrap();
+    other.lock().unwrap();
+    let err = run(
+        &config,
+        &pool,
+        beta,
+        device(),
+        &options(&dir, false, None),
+        &mut |_| {},
+    )
+    .unwrap_err();
+    assert!(matches!(err, TrainError::Busy { .. }), "{err}");
+    let text = err.to_string();
+    assert!(
+        text.contains("another run is training") && text.contains(&dir.display().to_string()),
+        "{text}"
+    );
+    // Nothing was written for the refused run.
+    assert!(!dir.join(CONFIG_FILE).exists());
+    drop(other);
+    let outcome = run(
+        &config,
+        &pool,
+        beta,
+        device(),
+        &options(&dir, false, None),
+        &mut |_| {},
+    )
+    .unwrap();
+    assert!(!outcome.already_done);
+    // A finished run releases the lock: the same directory is reused at once.
+    let again = run(
+        &config,
+        &pool,
+        beta,
+        device(),
+        &options(&dir, false, None),
+        &mut |_| {},
+    )
+    .unwrap();
+    assert!(again.already_done);
 }
 
 #[test]
