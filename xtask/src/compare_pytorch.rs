@@ -496,7 +496,11 @@ fn render(report: &Report) -> String {
     let mut out = format!(
         "machine: {}, {} cores; {} threads each; {} timed steps after {} warm-up, PyTorch \
          first, then ours, in one run\n",
-        report.machine.cpu, report.machine.threads, report.threads, report.steps, report.warmup
+        report.machine.summary(),
+        report.machine.threads,
+        report.threads,
+        report.steps,
+        report.warmup
     );
     for size in &report.sizes {
         out.push_str(&render_size(report, size));
@@ -629,6 +633,7 @@ mod tests {
                 threads: 2,
                 memory_gib: 24.0,
                 os: "linux".into(),
+                vector: "AVX2+FMA".into(),
             },
             threads: 2,
             steps: 5,
@@ -639,7 +644,10 @@ mod tests {
             sizes,
         };
         let text = render(&report);
-        assert!(text.contains("machine: Test CPU, 2 cores"), "{text}");
+        assert!(
+            text.contains("machine: Test CPU (AVX2+FMA), 2 cores"),
+            "{text}"
+        );
         assert!(
             text.contains("| ours, flex, one graph | 60.0 | 1.50 |"),
             "{text}"
@@ -731,6 +739,7 @@ mod tests {
                 threads: 2,
                 memory_gib: 24.0,
                 os: "linux".into(),
+                vector: "AVX2+FMA".into(),
             },
             threads: 2,
             steps: 1,

@@ -503,7 +503,10 @@ pub fn check_agreement(
 fn render(report: &Report) -> String {
     let mut out = format!(
         "Certified rollouts, state-steps per second ({} threads, {} backend, torch {}); {}\n",
-        report.threads, report.backend, report.torch_version, report.machine.cpu
+        report.threads,
+        report.backend,
+        report.torch_version,
+        report.machine.summary()
     );
     for size in &report.sizes {
         out += &format!(

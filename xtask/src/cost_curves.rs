@@ -275,7 +275,9 @@ fn render(report: &Report) -> String {
          | axis | context | state dim | PyTorch step | ours step (shards) | ours / PyTorch | \
          ours rollout | cached rollout | ours / cached |\n\
          |---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
-        report.threads, report.torch_version, report.machine.cpu
+        report.threads,
+        report.torch_version,
+        report.machine.summary()
     );
     for p in &report.points {
         out += &format!(

@@ -370,7 +370,7 @@ fn render(report: &Throughput) -> String {
         report.profile,
         report.backend,
         report.device,
-        report.machine.cpu,
+        report.machine.summary(),
         report.machine.threads,
         m.d_model,
         m.n_layer,

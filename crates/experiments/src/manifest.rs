@@ -86,6 +86,10 @@ pub struct Machine {
     pub memory_gib: f64,
     /// The operating system.
     pub os: String,
+    /// The widest vector instructions the CPU offers among those the matrix kernels use
+    /// (`AVX-512`, `AVX2+FMA`, `SSE2` on x86-64; `NEON` on aarch64). On x86-64 it sets the
+    /// products' peak, and two libraries on one CPU need not use the same.
+    pub vector: String,
 }
 
 impl Machine {
@@ -104,8 +108,35 @@ impl Machine {
             threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
             memory_gib: memory_kib / (1024.0 * 1024.0),
             os: std::env::consts::OS.to_string(),
+            vector: vector_extension().to_owned(),
         }
     }
+
+    /// The CPU and its vector instructions, as a report's heading names them.
+    pub fn summary(&self) -> String {
+        format!("{} ({})", self.cpu, self.vector)
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+fn vector_extension() -> &'static str {
+    if is_x86_feature_detected!("avx512f") {
+        "AVX-512"
+    } else if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+        "AVX2+FMA"
+    } else {
+        "SSE2"
+    }
+}
+
+#[cfg(target_arch = "aarch64")]
+fn vector_extension() -> &'static str {
+    "NEON"
+}
+
+#[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+fn vector_extension() -> &'static str {
+    "unknown"
 }
 
 /// The first `model name` of a `/proc/cpuinfo`.
