@@ -14,12 +14,12 @@
 //! in: an interrupted run leaves the old file or none, never part of one. The certificates of
 //! the rollouts are summarised in the JSON written on stdout.
 
-use std::fs::{File, OpenOptions};
 use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail, ensure};
 use lilad_certify::{AdaptedInContext, Certificate, InContextRollout};
+use lilad_dataset::atomic::{NamedTempFile, temporary_beside};
 use serde::Serialize;
 
 /// Initial states `[S, d]` from `path`: a `.npy` array `[S, d]` (float32 or float64) or CSV,
@@ -62,11 +62,11 @@ pub fn read_initial_states(path: &Path, d: usize) -> Result<Vec<f64>> {
 }
 
 /// A float64 `.npy` array of a shape known up front, filled in row blocks in any order and
-/// renamed into place by [`finish`](Self::finish).
+/// renamed into place by [`finish`](Self::finish); dropped before that, the temporary file is
+/// removed.
 struct NpyStream {
     path: PathBuf,
-    temporary: PathBuf,
-    file: BufWriter<File>,
+    file: BufWriter<NamedTempFile>,
     /// Byte offset of element 0 (after the header).
     data: u64,
     /// Values of one row of the leading axis.
@@ -76,28 +76,18 @@ struct NpyStream {
 impl NpyStream {
     /// A temporary file beside `path` holding zeros of `shape`.
     fn create(option: &str, path: &Path, shape: &[usize]) -> Result<Self> {
-        let name = path
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let temporary = path.with_file_name(format!(".{name}.partial-{}", std::process::id()));
         let cannot = || {
             format!(
                 "{option}: cannot write {} (does its folder exist?)",
                 path.display()
             )
         };
-        let file = File::create(&temporary).with_context(cannot)?;
-        ndarray_npy::write_zeroed_npy::<f64, _>(&file, shape).with_context(cannot)?;
+        let file = temporary_beside(path).with_context(cannot)?;
+        ndarray_npy::write_zeroed_npy::<f64, _>(file.as_file(), shape).with_context(cannot)?;
         let elements: u64 = shape.iter().map(|&n| n as u64).product();
-        let length = file.metadata().with_context(cannot)?.len();
-        let file = OpenOptions::new()
-            .write(true)
-            .open(&temporary)
-            .with_context(cannot)?;
+        let length = file.as_file().metadata().with_context(cannot)?.len();
         Ok(Self {
             path: path.to_owned(),
-            temporary,
             file: BufWriter::new(file),
             data: length - 8 * elements,
             row: shape[1..].iter().product(),
@@ -115,18 +105,18 @@ impl NpyStream {
     }
 
     /// Flushes and renames the file into place.
-    fn finish(mut self) -> Result<()> {
-        self.file.flush()?;
-        self.file.get_ref().sync_all()?;
-        std::fs::rename(&self.temporary, &self.path)
-            .with_context(|| format!("cannot move {} into place", self.path.display()))
-    }
-}
-
-impl Drop for NpyStream {
-    fn drop(&mut self) {
-        // After `finish` the temporary is gone and this fails quietly.
-        let _ = std::fs::remove_file(&self.temporary);
+    fn finish(self) -> Result<()> {
+        let cannot = || format!("cannot move {} into place", self.path.display());
+        let file = self
+            .file
+            .into_inner()
+            .map_err(|e| e.into_error())
+            .with_context(cannot)?;
+        file.as_file().sync_all().with_context(cannot)?;
+        file.persist(&self.path)
+            .map_err(|e| e.error)
+            .with_context(cannot)?;
+        Ok(())
     }
 }
 

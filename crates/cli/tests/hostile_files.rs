@@ -16,6 +16,9 @@ use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::Path;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
 /// The system allocator, counting the bytes live and the most live since the last reset.
 struct Counting;
 
@@ -43,18 +46,6 @@ unsafe impl GlobalAlloc for Counting {
 static ALLOCATOR: Counting = Counting;
 
 /// A seeded stream of numbers (64-bit LCG, the high bits).
-struct Stream(u64);
-
-impl Stream {
-    fn below(&mut self, n: usize) -> usize {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((self.0 >> 33) as usize) % n.max(1)
-    }
-}
-
 /// Mutants of `bytes`: a truncation at every offset in `cuts`, then `flips` copies with one
 /// to three random bytes changed.
 fn mutants(
@@ -67,12 +58,12 @@ fn mutants(
         .into_iter()
         .map(|n| bytes[..n.min(bytes.len())].to_vec())
         .collect();
-    let mut stream = Stream(seed);
+    let mut stream = ChaCha8Rng::seed_from_u64(seed);
     for _ in 0..flips {
         let mut copy = bytes.to_vec();
-        for _ in 0..1 + stream.below(3) {
-            let at = stream.below(copy.len());
-            copy[at] ^= 1 << stream.below(8);
+        for _ in 0..1 + stream.random_range(0..3) {
+            let at = stream.random_range(0..copy.len());
+            copy[at] ^= 1 << stream.random_range(0..8);
         }
         out.push(copy);
     }

@@ -24,6 +24,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::atomic::{NamedTempFile, temporary_beside};
 use crate::error::PoolError;
 
 pub(crate) const MAGIC: &[u8; 8] = b"LILADPL\0";
@@ -155,7 +156,8 @@ fn io(path: &Path) -> impl Fn(std::io::Error) -> PoolError + '_ {
 pub(crate) struct PoolWriter {
     path: PathBuf,
     temporary: PathBuf,
-    out: Option<BufWriter<File>>,
+    /// Removed on drop unless renamed into place by `finish`.
+    out: BufWriter<NamedTempFile>,
     crc: crc32fast::Hasher,
     bytes: Vec<u8>,
     tasks_left: usize,
@@ -165,13 +167,9 @@ pub(crate) struct PoolWriter {
 
 impl PoolWriter {
     pub(crate) fn create(path: &Path, header: &PoolHeader) -> Result<Self, PoolError> {
-        let name = path
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let temporary = path.with_file_name(format!(".{name}.partial-{}", std::process::id()));
-        let mut out =
-            BufWriter::with_capacity(CHUNK, File::create(&temporary).map_err(io(&temporary))?);
+        let file = temporary_beside(path).map_err(io(path))?;
+        let temporary = file.path().to_path_buf();
+        let mut out = BufWriter::with_capacity(CHUNK, file);
         let json = serde_json::to_vec(header).expect("a pool header serialises");
         let mut preamble = Vec::with_capacity(json.len() + 20);
         preamble.extend_from_slice(MAGIC);
@@ -183,7 +181,7 @@ impl PoolWriter {
         Ok(Self {
             path: path.to_path_buf(),
             temporary,
-            out: Some(out),
+            out,
             crc: crc32fast::Hasher::new(),
             bytes: Vec::with_capacity(CHUNK),
             tasks_left: header.tasks,
@@ -227,13 +225,14 @@ impl PoolWriter {
     }
 
     fn write_values(&mut self, values: &[f32]) -> Result<(), PoolError> {
-        let out = self.out.as_mut().expect("writer is open");
         for chunk in values.chunks(CHUNK / 4) {
             self.bytes.clear();
             self.bytes
                 .extend(chunk.iter().flat_map(|v| v.to_le_bytes()));
             self.crc.update(&self.bytes);
-            out.write_all(&self.bytes).map_err(io(&self.temporary))?;
+            self.out
+                .write_all(&self.bytes)
+                .map_err(io(&self.temporary))?;
         }
         Ok(())
     }
@@ -245,25 +244,20 @@ impl PoolWriter {
             (0, 0),
             "fewer tasks or held-out rows written than the header announces"
         );
-        let mut out = self.out.take().expect("writer is open");
         let crc = std::mem::take(&mut self.crc).finalize();
-        out.write_all(&crc.to_le_bytes())
+        self.out
+            .write_all(&crc.to_le_bytes())
             .map_err(io(&self.temporary))?;
-        let file = out
+        let file = self
+            .out
             .into_inner()
             .map_err(|e| io(&self.temporary)(e.into_error()))?;
-        file.sync_all().map_err(io(&self.temporary))?;
-        std::fs::rename(&self.temporary, &self.path).map_err(io(&self.path))?;
+        file.as_file().sync_all().map_err(io(&self.temporary))?;
+        // An unfinished pool never replaces anything: dropped before this, the temporary
+        // file is removed.
+        file.persist(&self.path)
+            .map_err(|e| io(&self.path)(e.error))?;
         Ok(())
-    }
-}
-
-impl Drop for PoolWriter {
-    fn drop(&mut self) {
-        // An unfinished pool never replaces anything: remove the partial file.
-        if self.out.take().is_some() {
-            let _ = std::fs::remove_file(&self.temporary);
-        }
     }
 }
 

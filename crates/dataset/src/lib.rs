@@ -19,6 +19,7 @@
 //!   per task).
 //! - [`recorded`]: pools from a user's own recorded trajectories (one directory per task,
 //!   CSV or `.npy` files), with held-out tasks kept whole for evaluation.
+//! - [`atomic`]: files written under a temporary name and renamed into place when complete.
 //! - [`StateScale`]: optional per-coordinate scaling for learning. Scale only, never shift: the
 //!   origin must stay the equilibrium.
 //!
@@ -47,6 +48,7 @@
 //! `cargo run --release -p lilad-dataset --example duffing_trajectories -- OUT_DIR` records
 //! trajectories of a damped Duffing oscillator in the layout [`TrajectorySet::read_dir`] reads.
 
+pub mod atomic;
 pub mod beta;
 pub mod comparison;
 mod error;

@@ -21,7 +21,7 @@ use std::path::{Path, PathBuf};
 
 use lilad_systems::rng::{Purpose, stream};
 use ndarray::Array2;
-use ndarray_npy::ReadNpyError;
+use ndarray_npy::{ReadDataError, ReadNpyError, ReadableElement};
 use rand::seq::SliceRandom;
 
 use crate::error::RecordedError;
@@ -555,11 +555,9 @@ pub fn read_npy_rows(path: &Path, shape: &str) -> Result<(usize, Vec<f64>), Reco
         )),
         other => npy(other.to_string()),
     };
-    let array: Array2<f64> = match ndarray_npy::read_npy::<_, Array2<f64>>(path) {
+    check_npy_header_length(path)?;
+    let array: Array2<Float> = match ndarray_npy::read_npy::<_, Array2<Float>>(path) {
         Ok(array) => array,
-        Err(ReadNpyError::WrongDescriptor(_)) => ndarray_npy::read_npy::<_, Array2<f32>>(path)
-            .map_err(explain)?
-            .mapv(f64::from),
         Err(ReadNpyError::Io(source)) => {
             return Err(RecordedError::Io {
                 path: path.to_owned(),
@@ -573,7 +571,7 @@ pub fn read_npy_rows(path: &Path, shape: &str) -> Result<(usize, Vec<f64>), Reco
         return Err(npy(format!("has no columns; {shape}")));
     }
     // `iter` walks the logical (row-major) order whatever the file's memory order.
-    let values: Vec<f64> = array.iter().copied().collect();
+    let values: Vec<f64> = array.iter().map(|v| v.0).collect();
     if let Some(at) = values.iter().position(|v| !v.is_finite()) {
         return Err(RecordedError::NonFinite {
             path: path.to_owned(),
@@ -583,6 +581,73 @@ pub fn read_npy_rows(path: &Path, shape: &str) -> Result<(usize, Vec<f64>), Reco
         });
     }
     Ok((dim, values))
+}
+
+/// Refuses a `.npy` file whose header runs past the file's end: ndarray-npy allocates the
+/// header length the file declares before it reads the header (up to 4 GiB in a version 2 or
+/// 3 file). The format fixes the preamble: 6 bytes of magic and 2 of version, then the header
+/// length, a little-endian `u16` in version 1 and a `u32` after. A preamble that is not one
+/// is left for ndarray-npy to name.
+fn check_npy_header_length(path: &Path) -> Result<(), RecordedError> {
+    use std::io::Read;
+    let io = |source| RecordedError::Io {
+        path: path.to_owned(),
+        source,
+    };
+    let file = std::fs::File::open(path).map_err(io)?;
+    let file_len = file.metadata().map_err(io)?.len();
+    let mut preamble = Vec::with_capacity(12);
+    file.take(12).read_to_end(&mut preamble).map_err(io)?;
+    let declared = match preamble.as_slice() {
+        [b'\x93', b'N', b'U', b'M', b'P', b'Y', 1, _, a, b, ..] => {
+            10 + u64::from(u16::from_le_bytes([*a, *b]))
+        }
+        [b'\x93', b'N', b'U', b'M', b'P', b'Y', 2 | 3, _, a, b, c, d] => {
+            12 + u64::from(u32::from_le_bytes([*a, *b, *c, *d]))
+        }
+        _ => return Ok(()),
+    };
+    if declared > file_len {
+        return Err(RecordedError::Npy {
+            path: path.to_owned(),
+            detail: format!(
+                "its header claims to end at byte {declared}, past the end of the file \
+                 ({file_len} bytes): the file is damaged"
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// A float32 or float64 element of a `.npy` array, as `f64`.
+///
+/// ndarray-npy allocates the length a header declares before it reads the data, so a header
+/// of a few bytes could claim terabytes. This element reads what the file holds first, and
+/// hands it to `f64`'s reader (or `f32`'s, for the other descriptor) only when it holds at
+/// least 4 bytes for every declared element: the allocation is then at most twice the file.
+#[derive(Clone, Copy, Debug)]
+struct Float(f64);
+
+impl ReadableElement for Float {
+    fn read_to_end_exact_vec<R: std::io::Read>(
+        mut reader: R,
+        descriptor: &py_literal::Value,
+        len: usize,
+    ) -> Result<Vec<Self>, ReadDataError> {
+        let mut bytes = Vec::new();
+        reader.read_to_end(&mut bytes)?;
+        if len.checked_mul(4).is_none_or(|needed| needed > bytes.len()) {
+            return Err(ReadDataError::MissingData);
+        }
+        match f64::read_to_end_exact_vec(bytes.as_slice(), descriptor, len) {
+            Ok(values) => Ok(values.into_iter().map(Float).collect()),
+            Err(ReadDataError::WrongDescriptor(_)) => {
+                f32::read_to_end_exact_vec(bytes.as_slice(), descriptor, len)
+                    .map(|values| values.into_iter().map(|v| Float(v.into())).collect())
+            }
+            Err(err) => Err(err),
+        }
+    }
 }
 
 /// Writes `[rows, columns]` row-major values as a float64 `.npy` file, atomically (a temporary
@@ -595,24 +660,17 @@ pub fn write_npy_matrix(path: &Path, columns: usize, values: &[f64]) -> Result<(
     );
     let array = Array2::from_shape_vec((values.len() / columns, columns), values.to_vec())
         .expect("the shape fits the values");
-    let temporary = path.with_file_name(format!(
-        ".{}.partial-{}",
-        file_name(path),
-        std::process::id()
-    ));
-    let result = ndarray_npy::write_npy(&temporary, &array)
-        .map_err(|err| RecordedError::Npy {
-            path: path.to_owned(),
-            detail: err.to_string(),
-        })
-        .and_then(|()| {
-            std::fs::rename(&temporary, path).map_err(|source| RecordedError::Io {
-                path: path.to_owned(),
-                source,
-            })
-        });
-    if result.is_err() {
-        let _ = std::fs::remove_file(&temporary);
-    }
-    result
+    let io = |source| RecordedError::Io {
+        path: path.to_owned(),
+        source,
+    };
+    let mut file = crate::atomic::temporary_beside(path).map_err(io)?;
+    let mut out = std::io::BufWriter::new(&mut file);
+    ndarray_npy::WriteNpyExt::write_npy(&array, &mut out).map_err(|err| RecordedError::Npy {
+        path: path.to_owned(),
+        detail: err.to_string(),
+    })?;
+    std::io::Write::flush(&mut out).map_err(io)?;
+    drop(out);
+    file.persist(path).map(drop).map_err(|err| io(err.error))
 }

@@ -354,6 +354,79 @@ fn npy_matrices_round_trip_and_leave_no_partial_file() {
     assert!(write_npy_matrix(&dir.path().join("no/such/m.npy"), 3, &values).is_err());
 }
 
+/// A version-1 `.npy` file: magic, header padded to 64 bytes, then `data`.
+fn npy_file(header: &str, data: &[u8]) -> Vec<u8> {
+    let mut text = header.to_owned();
+    while !(10 + text.len() + 1).is_multiple_of(64) {
+        text.push(' ');
+    }
+    text.push('\n');
+    let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+    bytes.extend_from_slice(&(text.len() as u16).to_le_bytes());
+    bytes.extend_from_slice(text.as_bytes());
+    bytes.extend_from_slice(data);
+    bytes
+}
+
+#[test]
+fn an_npy_header_declaring_more_than_the_file_holds_is_an_error_before_any_allocation() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("t.npy");
+    let data: Vec<u8> = [1.0f64, 2.0, 3.0, 4.0]
+        .iter()
+        .flat_map(|v| v.to_le_bytes())
+        .collect();
+    // 2^40 rows: 8 TiB as float64. Allocated up front, this would abort the process.
+    for shape in ["(1099511627776, 2)", "(3, 2)"] {
+        let header = format!("{{'descr': '<f8', 'fortran_order': False, 'shape': {shape}, }}");
+        std::fs::write(&path, npy_file(&header, &data)).unwrap();
+        let err = read_npy_matrix(&path).unwrap_err().to_string();
+        assert!(
+            err.contains("t.npy") && err.contains("EOF"),
+            "{shape}: {err}"
+        );
+    }
+    // What fits is read, float32 and float64, in either byte order.
+    for (descr, bytes) in [
+        ("<f8", data.clone()),
+        (
+            ">f8",
+            [1.0f64, 2.0, 3.0, 4.0]
+                .iter()
+                .flat_map(|v| v.to_be_bytes())
+                .collect(),
+        ),
+        (
+            "<f4",
+            [1.0f32, 2.0, 3.0, 4.0]
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect(),
+        ),
+    ] {
+        let header = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': (2, 2), }}");
+        std::fs::write(&path, npy_file(&header, &bytes)).unwrap();
+        let (columns, values) = read_npy_matrix(&path).unwrap_or_else(|e| panic!("{descr}: {e}"));
+        assert_eq!((columns, values), (2, vec![1.0, 2.0, 3.0, 4.0]), "{descr}");
+    }
+    // A header length past the end of the file (a version-2 file's u32): refused before
+    // ndarray-npy allocates it.
+    let mut bytes = npy_file(
+        "{'descr': '<f8', 'fortran_order': False, 'shape': (2, 2), }",
+        &data,
+    );
+    bytes[6] = 2;
+    bytes.splice(8..10, [0xf0, 0xff, 0xff, 0xff]);
+    std::fs::write(&path, &bytes).unwrap();
+    let err = read_npy_matrix(&path).unwrap_err().to_string();
+    assert!(err.contains("past the end of the file"), "{err}");
+    // Too many bytes for the shape is an error too.
+    let header = "{'descr': '<f8', 'fortran_order': False, 'shape': (1, 2), }";
+    std::fs::write(&path, npy_file(header, &data)).unwrap();
+    let err = read_npy_matrix(&path).unwrap_err().to_string();
+    assert!(err.contains("extra bytes"), "{err}");
+}
+
 /// A pool of linear tasks `x' = A_i x` at random states.
 fn linear_pool(maps: &[[[f64; 2]; 2]], pairs: usize) -> TaskPool {
     let (mut x, mut y) = (Vec::new(), Vec::new());

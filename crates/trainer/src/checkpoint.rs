@@ -45,18 +45,10 @@ struct CheckpointState {
     fit_done: bool,
 }
 
-/// Writes `contents` to `path` atomically (temporary file in the same directory, then rename).
+/// Writes `contents` to `path` atomically ([`lilad_dataset::atomic::write_atomic`]: a
+/// temporary file in the same directory, then a rename).
 pub fn write_atomic(path: &Path, contents: &[u8]) -> Result<(), TrainError> {
-    // A temporary name of this process and call alone: two processes (or threads) writing
-    // the same file never write into one temporary file.
-    static CALLS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-    let call = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    let name = path
-        .file_name()
-        .map_or_else(Default::default, |n| n.to_string_lossy());
-    let tmp = path.with_file_name(format!(".{name}.{}-{call}.tmp", std::process::id()));
-    fs::write(&tmp, contents).map_err(TrainError::io("writing", &tmp))?;
-    fs::rename(&tmp, path).map_err(TrainError::io("renaming into", path))
+    lilad_dataset::atomic::write_atomic(path, contents).map_err(TrainError::io("writing", path))
 }
 
 /// Replaces directory `target` by the complete directory `staged`: the old one is moved aside

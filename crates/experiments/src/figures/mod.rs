@@ -21,7 +21,6 @@ use std::ffi::OsString;
 use std::fs;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
-use std::sync::atomic::{AtomicU64, Ordering};
 
 use anyhow::{Context, Result, ensure};
 use plotters::coord::Shift;
@@ -474,47 +473,6 @@ fn with_extension(stem: &Path, extension: &str) -> PathBuf {
     PathBuf::from(name)
 }
 
-/// A hidden temporary path beside `target`, ending in the same extension (the PNG encoder picks
-/// the format from it).
-fn temporary_beside(target: &Path) -> PathBuf {
-    static COUNTER: AtomicU64 = AtomicU64::new(0);
-    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
-    let name = target
-        .file_stem()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let extension = target
-        .extension()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    target.with_file_name(format!(
-        ".{name}.tmp-{}-{n}.{extension}",
-        std::process::id()
-    ))
-}
-
-/// Removes its file when dropped, unless [`Temporary::commit`] renamed it into place.
-struct Temporary(Option<PathBuf>);
-
-impl Temporary {
-    fn commit(mut self, target: &Path) -> Result<()> {
-        let path = self.0.take().expect("committed once");
-        if let Err(err) = fs::rename(&path, target) {
-            let _ = fs::remove_file(&path);
-            return Err(err).with_context(|| format!("cannot write {}", target.display()));
-        }
-        Ok(())
-    }
-}
-
-impl Drop for Temporary {
-    fn drop(&mut self) {
-        if let Some(path) = self.0.take() {
-            let _ = fs::remove_file(path);
-        }
-    }
-}
-
 /// Draws `figure` to `<stem>.png` and `<stem>.svg`, each atomically.
 fn save(stem: &Path, figure: &impl Figure) -> Result<Vec<PathBuf>> {
     ensure_font()?;
@@ -525,10 +483,12 @@ fn save(stem: &Path, figure: &impl Figure) -> Result<Vec<PathBuf>> {
     }
     let size = figure.size();
 
-    // The guard is declared first so that it is dropped last: the bitmap backend saves on drop
-    // when drawing failed half-way, and the guard then removes what it saved.
-    let tmp = temporary_beside(&png);
-    let guard = Temporary(Some(tmp.clone()));
+    // The temporary path is declared first so that it is dropped last: the bitmap backend
+    // saves on drop when drawing failed half-way, and dropping the path then removes what it
+    // saved.
+    let tmp = lilad_dataset::atomic::temporary_beside(&png)
+        .with_context(|| format!("cannot write {}", png.display()))?
+        .into_temp_path();
     {
         let root = BitMapBackend::new(&tmp, size).into_drawing_area();
         root.fill(&WHITE)?;
@@ -536,7 +496,9 @@ fn save(stem: &Path, figure: &impl Figure) -> Result<Vec<PathBuf>> {
         root.present()
             .with_context(|| format!("cannot write {}", png.display()))?;
     }
-    guard.commit(&png)?;
+    tmp.persist(&png)
+        .map_err(|e| e.error)
+        .with_context(|| format!("cannot write {}", png.display()))?;
 
     let mut text = String::new();
     {
@@ -545,10 +507,8 @@ fn save(stem: &Path, figure: &impl Figure) -> Result<Vec<PathBuf>> {
         figure.draw(&root)?;
         root.present()?;
     }
-    let tmp = temporary_beside(&svg);
-    let guard = Temporary(Some(tmp.clone()));
-    fs::write(&tmp, text).with_context(|| format!("cannot write {}", svg.display()))?;
-    guard.commit(&svg)?;
+    lilad_dataset::atomic::write_atomic(&svg, text.as_bytes())
+        .with_context(|| format!("cannot write {}", svg.display()))?;
 
     Ok(vec![png, svg])
 }
