@@ -6,9 +6,10 @@
 //! DIR/lyapunov/       V (LILAD only)
 //! ```
 //!
-//! `trained.json` records the CRC-32 of each of the other four (two for ICL) files, and
-//! loading checks them: a damaged weights file is an error naming it, not another model. The
-//! files read are those four, by fixed names under `DIR`: nothing in the JSON names a path.
+//! `trained.json` records the CRC-32 of each of the other four (two for ICL) files, and of its
+//! own fields, and loading checks them: a damaged weights file, or a damaged or edited `beta`
+//! or scale, is an error naming the file, not another model. The files read are those four,
+//! by fixed names under `DIR`: nothing in the JSON names a path.
 //!
 //! The bundle is what inference needs: the trainer writes it, certification and prediction read
 //! it, and neither of those depends on training. The models work in scaled coordinates
@@ -89,9 +90,12 @@ pub struct TrainedInfo {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shift: Option<Vec<f64>>,
     /// The CRC-32 of each model file, as 8 hex digits, by its path under the bundle
-    /// (`dynamics/model.bpk`, ...): written by [`TrainedModel::save`], checked by
-    /// [`TrainedModel::load`]. `None` in a bundle saved before bundles carried them (it loads
-    /// unchecked; see [`TrainedModel::checked`]) and in a model not yet saved.
+    /// (`dynamics/model.bpk`, ...), and under `trained.json` that of this description's other
+    /// fields (serde_json's compact form, so whitespace does not count): written by
+    /// [`TrainedModel::save`], checked by [`TrainedModel::load`]. `None` in a bundle saved
+    /// before bundles carried them (it loads unchecked; see [`TrainedModel::checked`]) and in
+    /// a model not yet saved; a bundle saved before the description's own entry loads with its
+    /// model files checked.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub checksums: Option<BTreeMap<String, String>>,
 }
@@ -151,16 +155,23 @@ impl TrainedModel {
         for file in model_files(self.info.method) {
             checksums.insert(file.clone(), checksum(&dir.join(&file))?);
         }
-        let info = TrainedInfo {
+        let mut info = TrainedInfo {
             checksums: Some(checksums),
             ..self.info.clone()
         };
+        let own = description_checksum(&info);
+        info.checksums
+            .as_mut()
+            .expect("set above")
+            .insert(TRAINED_FILE.to_owned(), own);
         let path = dir.join(TRAINED_FILE);
         let json = serde_json::to_string_pretty(&info).expect("always serialises");
-        fs::write(&path, json).map_err(|source| ModelError::Io {
-            action: "writing",
-            path,
-            source,
+        lilad_dataset::atomic::write_atomic(&path, json.as_bytes()).map_err(|source| {
+            ModelError::Io {
+                action: "writing",
+                path,
+                source,
+            }
         })
     }
 
@@ -177,8 +188,8 @@ impl TrainedModel {
                 path: path.clone(),
                 message: err.to_string(),
             })?;
-        if let Some(checksums) = &info.checksums {
-            verify(dir, info.method, checksums)?;
+        if info.checksums.is_some() {
+            verify(dir, &info)?;
         }
         let dynamics = InContextTransformer::load(dir.join(DYNAMICS_DIR), device)?;
         let lyapunov = match info.method {
@@ -238,18 +249,42 @@ fn checksum(path: &Path) -> Result<String, ModelError> {
     Ok(format!("{:08x}", crc32fast::hash(&bytes)))
 }
 
-/// Checks every model file of the bundle in `dir` against `checksums` (from its
-/// `trained.json`): an error naming the first file that is missing from them or differs.
-fn verify(
-    dir: &Path,
-    method: Method,
-    checksums: &BTreeMap<String, String>,
-) -> Result<(), ModelError> {
-    for file in model_files(method) {
-        let path = dir.join(&file);
-        let Some(recorded) = checksums.get(&file) else {
+/// The description's own checksum: the CRC-32 of `info` without its `trained.json` entry,
+/// serialised compactly. Serialising what was parsed gives the bytes that were written
+/// (`f64`s print as their shortest round-trip form), whatever the file's whitespace.
+fn description_checksum(info: &TrainedInfo) -> String {
+    let mut bare = info.clone();
+    if let Some(checksums) = &mut bare.checksums {
+        checksums.remove(TRAINED_FILE);
+    }
+    let bytes = serde_json::to_vec(&bare).expect("always serialises");
+    format!("{:08x}", crc32fast::hash(&bytes))
+}
+
+/// Checks the bundle in `dir` against the checksums of its `info` (from its `trained.json`):
+/// the description itself when it records its own, then every model file. An error names the
+/// first file that differs or has no checksum, or an entry for a file the bundle has not.
+fn verify(dir: &Path, info: &TrainedInfo) -> Result<(), ModelError> {
+    let checksums = info.checksums.as_ref().expect("checked by the caller");
+    let description = dir.join(TRAINED_FILE);
+    if let Some(recorded) = checksums.get(TRAINED_FILE) {
+        let actual = description_checksum(info);
+        if &actual != recorded {
             return Err(ModelError::ConfigFile {
-                path: dir.join(TRAINED_FILE),
+                path: description,
+                message: format!(
+                    "its fields' checksum is {actual}, it records {recorded}: the file is \
+                     damaged or was edited (retrain, or copy the bundle again)"
+                ),
+            });
+        }
+    }
+    let files = model_files(info.method);
+    for file in &files {
+        let path = dir.join(file);
+        let Some(recorded) = checksums.get(file) else {
+            return Err(ModelError::ConfigFile {
+                path: description,
                 message: format!("no checksum of `{file}`; the file is damaged or was edited"),
             });
         };
@@ -263,6 +298,19 @@ fn verify(
                 ),
             });
         }
+    }
+    if let Some(other) = checksums
+        .keys()
+        .find(|key| key.as_str() != TRAINED_FILE && !files.contains(key))
+    {
+        return Err(ModelError::ConfigFile {
+            path: description,
+            message: format!(
+                "a checksum of `{other}`, which is no file of a {} bundle; the file is damaged \
+                 or was edited",
+                info.method.name()
+            ),
+        });
     }
     Ok(())
 }

@@ -8,6 +8,9 @@ use std::fs;
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::Path;
 
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
 use lilad_dataset::StateScale;
 use lilad_icl_transformer::InContextTransformerConfig;
 use lilad_lyapunov::{LyapunovConfig, Method, TrainedInfo, TrainedModel};
@@ -62,8 +65,61 @@ fn a_saved_bundle_loads_checked_and_every_file_has_a_checksum() {
             "dynamics/config.json",
             "dynamics/model.bpk",
             "lyapunov/config.json",
-            "lyapunov/model.bpk"
+            "lyapunov/model.bpk",
+            "trained.json"
         ]
+    );
+}
+
+#[test]
+fn an_edited_description_is_an_error_and_one_from_before_its_own_checksum_loads() {
+    let device = BackendKind::Flex.device();
+    let dir = tempfile::tempdir().unwrap();
+    bundle(dir.path(), &device);
+    let json_path = dir.path().join("trained.json");
+    let text = fs::read_to_string(&json_path).unwrap();
+    let json: serde_json::Value = serde_json::from_str(&text).unwrap();
+
+    // Another layout of the same fields loads: whitespace is not part of the checksum.
+    fs::write(&json_path, json.to_string()).unwrap();
+    TrainedModel::load(dir.path(), &device).unwrap();
+
+    // A valid description of another model: the certificate would hold for another beta.
+    for (field, value) in [
+        ("beta", serde_json::json!(0.9)),
+        ("steps", serde_json::json!(1)),
+        ("system", serde_json::json!("sp")),
+    ] {
+        let mut edited = json.clone();
+        edited[field] = value;
+        fs::write(&json_path, edited.to_string()).unwrap();
+        let err = TrainedModel::load(dir.path(), &device)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("trained.json") && err.contains("damaged or was edited"),
+            "{field}: {err}"
+        );
+    }
+
+    // A bundle saved before the description carried its own checksum: its model files are
+    // still checked.
+    let mut older = json;
+    older["checksums"]
+        .as_object_mut()
+        .unwrap()
+        .remove("trained.json");
+    fs::write(&json_path, older.to_string()).unwrap();
+    assert!(TrainedModel::load(dir.path(), &device).unwrap().checked());
+    // An entry for a file that is not the bundle's is refused.
+    older["checksums"]["dynamics/extra.bpk"] = serde_json::json!("00000000");
+    fs::write(&json_path, older.to_string()).unwrap();
+    let err = TrainedModel::load(dir.path(), &device)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("`dynamics/extra.bpk`, which is no file"),
+        "{err}"
     );
 }
 
@@ -114,6 +170,8 @@ fn a_bundle_without_checksums_loads_unchecked_and_one_without_an_entry_is_refuse
     // the missing one.
     let mut edited = json;
     let checksums = edited["checksums"].as_object_mut().unwrap();
+    // (Without the description's own entry, which would refuse the edit first.)
+    checksums.remove("trained.json");
     let value = checksums.remove("dynamics/model.bpk").unwrap();
     checksums.insert("../../dynamics/model.bpk".into(), value);
     fs::write(&json_path, edited.to_string()).unwrap();
@@ -124,18 +182,6 @@ fn a_bundle_without_checksums_loads_unchecked_and_one_without_an_entry_is_refuse
 }
 
 /// A seeded stream of numbers (64-bit LCG, the high bits).
-struct Stream(u64);
-
-impl Stream {
-    fn below(&mut self, n: usize) -> usize {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((self.0 >> 33) as usize) % n.max(1)
-    }
-}
-
 #[test]
 fn damaged_bundles_are_errors_naming_their_file_or_loads_whose_checksums_held() {
     let device = BackendKind::Flex.device();
@@ -143,6 +189,7 @@ fn damaged_bundles_are_errors_naming_their_file_or_loads_whose_checksums_held() 
     let bundle_dir = dir.path().join("bundle");
     bundle(&bundle_dir, &device);
     let bundle = bundle_dir;
+    let saved = TrainedModel::load(&bundle, &device).unwrap().info;
     let files = [
         "trained.json",
         "dynamics/config.json",
@@ -150,7 +197,7 @@ fn damaged_bundles_are_errors_naming_their_file_or_loads_whose_checksums_held() 
         "lyapunov/config.json",
         "lyapunov/model.bpk",
     ];
-    let mut stream = Stream(7);
+    let mut stream = ChaCha8Rng::seed_from_u64(7);
     let (mut tried, mut loaded) = (0, 0);
     for file in files {
         let path = bundle.join(file);
@@ -159,14 +206,16 @@ fn damaged_bundles_are_errors_naming_their_file_or_loads_whose_checksums_held() 
         let cuts: Vec<usize> = if file == "trained.json" {
             (0..original.len()).collect()
         } else {
-            (0..60).map(|_| stream.below(original.len())).collect()
+            (0..60)
+                .map(|_| stream.random_range(0..original.len()))
+                .collect()
         };
         let mut mutants: Vec<Vec<u8>> = cuts.iter().map(|&n| original[..n].to_vec()).collect();
         for _ in 0..300 {
             let mut copy = original.clone();
-            for _ in 0..1 + stream.below(3) {
-                let at = stream.below(copy.len());
-                copy[at] ^= 1 << stream.below(8);
+            for _ in 0..1 + stream.random_range(0..3) {
+                let at = stream.random_range(0..copy.len());
+                copy[at] ^= 1 << stream.random_range(0..8);
             }
             mutants.push(copy);
         }
@@ -177,11 +226,14 @@ fn damaged_bundles_are_errors_naming_their_file_or_loads_whose_checksums_held() 
             tried += 1;
             match result {
                 Ok(model) => {
-                    // Only trained.json can change and still load (its checksums are the
-                    // others'); a load without checksums is a legacy bundle's.
+                    // Only trained.json can change and still load, and then only in its
+                    // layout: its fields are those saved (their own checksum held).
                     assert_eq!(file, "trained.json", "{file} mutant {i} loaded");
+                    assert_eq!(
+                        model.info, saved,
+                        "trained.json mutant {i} loaded other fields"
+                    );
                     loaded += 1;
-                    let _ = model.checked();
                 }
                 Err(err) => {
                     let message = err.to_string();
