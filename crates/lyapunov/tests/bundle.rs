@@ -44,6 +44,11 @@ fn bundle(dir: &Path, device: &Device) {
     model.save(dir).unwrap();
 }
 
+/// The error of loading the bundle in `dir`, which must fail.
+fn load_error(dir: &Path, device: &Device) -> String {
+    TrainedModel::load(dir, device).unwrap_err().to_string()
+}
+
 #[test]
 fn a_saved_bundle_loads_checked_and_every_file_has_a_checksum() {
     let device = BackendKind::Flex.device();
@@ -93,9 +98,7 @@ fn an_edited_description_is_an_error_and_one_from_before_its_own_checksum_loads(
         let mut edited = json.clone();
         edited[field] = value;
         fs::write(&json_path, edited.to_string()).unwrap();
-        let err = TrainedModel::load(dir.path(), &device)
-            .unwrap_err()
-            .to_string();
+        let err = load_error(dir.path(), &device);
         assert!(
             err.contains("trained.json") && err.contains("damaged or was edited"),
             "{field}: {err}"
@@ -114,9 +117,7 @@ fn an_edited_description_is_an_error_and_one_from_before_its_own_checksum_loads(
     // An entry for a file that is not the bundle's is refused.
     older["checksums"]["dynamics/extra.bpk"] = serde_json::json!("00000000");
     fs::write(&json_path, older.to_string()).unwrap();
-    let err = TrainedModel::load(dir.path(), &device)
-        .unwrap_err()
-        .to_string();
+    let err = load_error(dir.path(), &device);
     assert!(
         err.contains("`dynamics/extra.bpk`, which is no file"),
         "{err}"
@@ -139,9 +140,7 @@ fn a_flipped_bit_in_any_model_file_is_an_error_naming_it() {
         let at = bytes.len() / 2;
         bytes[at] ^= 0x10;
         fs::write(&path, &bytes).unwrap();
-        let err = TrainedModel::load(dir.path(), &device)
-            .unwrap_err()
-            .to_string();
+        let err = load_error(dir.path(), &device);
         assert!(
             err.contains(file) && err.contains("checksum"),
             "{file}: {err}"
@@ -175,9 +174,7 @@ fn a_bundle_without_checksums_loads_unchecked_and_one_without_an_entry_is_refuse
     let value = checksums.remove("dynamics/model.bpk").unwrap();
     checksums.insert("../../dynamics/model.bpk".into(), value);
     fs::write(&json_path, edited.to_string()).unwrap();
-    let err = TrainedModel::load(dir.path(), &device)
-        .unwrap_err()
-        .to_string();
+    let err = load_error(dir.path(), &device);
     assert!(err.contains("no checksum of `dynamics/model.bpk`"), "{err}");
 }
 
@@ -257,9 +254,7 @@ fn damaged_bundles_are_errors_naming_their_file_or_loads_whose_checksums_held() 
         serde_json::from_str(&std::fs::read_to_string(&json_path).unwrap()).unwrap();
     json["checksums"] = serde_json::json!({ "../outside.bpk": "00000000" });
     std::fs::write(&json_path, json.to_string()).unwrap();
-    let err = TrainedModel::load(&bundle, &device)
-        .unwrap_err()
-        .to_string();
+    let err = load_error(&bundle, &device);
     assert!(
         err.contains("no checksum of `dynamics/config.json`"),
         "{err}"

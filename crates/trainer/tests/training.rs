@@ -10,8 +10,8 @@ use lilad_systems::SystemSpec;
 use lilad_tensor::{BackendKind, Tensor, tensor_from_f32, tensor_to_vec};
 use lilad_trainer::{
     CONFIG_FILE, Event, LOCK_FILE, LyapunovFit, LyapunovLossConfig, MatrixLayout, Method,
-    MetricsRecord, Phase, Profile, RunOptions, TrainConfig, TrainError, TrainedModel, Trainer,
-    ViolationForm, data_loss, read_metrics, run, violation_loss,
+    MetricsRecord, Phase, Profile, RunOptions, RunOutcome, TrainConfig, TrainError, TrainedModel,
+    Trainer, ViolationForm, data_loss, read_metrics, run, violation_loss,
 };
 
 /// Every float parameter of a module, in visiting order.
@@ -288,6 +288,16 @@ fn icl_trains_no_lyapunov_model() {
     assert_eq!(trainer.validate().unwrap().violation_rate, None);
 }
 
+/// [`run`] on the default device with no observer.
+fn run_quietly(
+    config: &TrainConfig,
+    pool: &TaskPool,
+    beta: f64,
+    options: &RunOptions,
+) -> Result<RunOutcome, TrainError> {
+    run(config, pool, beta, device(), options, &mut |_| {})
+}
+
 fn options(dir: &Path, resume: bool, stop_after: Option<u64>) -> RunOptions {
     RunOptions {
         dir: dir.to_owned(),
@@ -308,15 +318,7 @@ fn a_directory_another_run_holds_is_refused_and_free_once_it_ends() {
     // Another process's run, as the operating system sees it: the directory's lock is held.
     let other = std::fs::File::create(dir.join(LOCK_FILE)).unwrap();
     other.lock().unwrap();
-    let err = run(
-        &config,
-        &pool,
-        beta,
-        device(),
-        &options(&dir, false, None),
-        &mut |_| {},
-    )
-    .unwrap_err();
+    let err = run_quietly(&config, &pool, beta, &options(&dir, false, None)).unwrap_err();
     assert!(matches!(err, TrainError::Busy { .. }), "{err}");
     let text = err.to_string();
     assert!(
@@ -326,26 +328,10 @@ fn a_directory_another_run_holds_is_refused_and_free_once_it_ends() {
     // Nothing was written for the refused run.
     assert!(!dir.join(CONFIG_FILE).exists());
     drop(other);
-    let outcome = run(
-        &config,
-        &pool,
-        beta,
-        device(),
-        &options(&dir, false, None),
-        &mut |_| {},
-    )
-    .unwrap();
+    let outcome = run_quietly(&config, &pool, beta, &options(&dir, false, None)).unwrap();
     assert!(!outcome.already_done);
     // A finished run releases the lock: the same directory is reused at once.
-    let again = run(
-        &config,
-        &pool,
-        beta,
-        device(),
-        &options(&dir, false, None),
-        &mut |_| {},
-    )
-    .unwrap();
+    let again = run_quietly(&config, &pool, beta, &options(&dir, false, None)).unwrap();
     assert!(again.already_done);
 }
 
@@ -356,38 +342,15 @@ fn a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one() {
     let root = tempfile::tempdir().unwrap();
     let (whole, split) = (root.path().join("whole"), root.path().join("split"));
 
-    let reference = run(
-        &config,
-        &pool,
-        beta,
-        device(),
-        &options(&whole, false, None),
-        &mut |_| {},
-    )
-    .unwrap()
-    .model;
+    let reference = run_quietly(&config, &pool, beta, &options(&whole, false, None))
+        .unwrap()
+        .model;
 
     // Killed after 8 steps: the checkpoint of step 5 survives, steps 5..8 are redone.
-    let err = run(
-        &config,
-        &pool,
-        beta,
-        device(),
-        &options(&split, false, Some(8)),
-        &mut |_| {},
-    )
-    .unwrap_err();
+    let err = run_quietly(&config, &pool, beta, &options(&split, false, Some(8))).unwrap_err();
     assert!(matches!(err, TrainError::Checkpoint { .. }), "{err}");
     // Without resuming, an unfinished run is not silently restarted.
-    let err = run(
-        &config,
-        &pool,
-        beta,
-        device(),
-        &options(&split, false, None),
-        &mut |_| {},
-    )
-    .unwrap_err();
+    let err = run_quietly(&config, &pool, beta, &options(&split, false, None)).unwrap_err();
     assert!(matches!(err, TrainError::Unfinished { .. }), "{err}");
     assert!(err.to_string().contains("unfinished run"), "{err}");
 
@@ -432,15 +395,7 @@ fn a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one() {
     assert_eq!(whole_losses, split_losses);
 
     // A finished run is not trained again.
-    let again = run(
-        &config,
-        &pool,
-        beta,
-        device(),
-        &options(&split, true, None),
-        &mut |_| {},
-    )
-    .unwrap();
+    let again = run_quietly(&config, &pool, beta, &options(&split, true, None)).unwrap();
     assert!(again.already_done);
 }
 
@@ -583,15 +538,7 @@ fn a_diverging_run_names_the_step_and_keeps_the_last_checkpoint() {
     config.dynamics.final_fraction = 1.0;
     config.dynamics.learning_rate = 1e30;
     let root = tempfile::tempdir().unwrap();
-    let err = run(
-        &config,
-        &pool,
-        beta,
-        device(),
-        &options(root.path(), false, None),
-        &mut |_| {},
-    )
-    .unwrap_err();
+    let err = run_quietly(&config, &pool, beta, &options(root.path(), false, None)).unwrap_err();
     let TrainError::NonFinite {
         step, checkpoint, ..
     } = &err
