@@ -9,6 +9,12 @@
 //! The models see states divided by the trained model's state scale; the rollouts come back in
 //! the system's own coordinates. A context longer than the model's `max_context` is cut to its
 //! first `max_context` pairs (pairs are shuffled, so any prefix is a fair sample).
+//!
+//! A model trained on a recorded pool made with an equilibrium shift `x*` works in `x - x*`,
+//! the pool's coordinates, and so does this method by default (the evaluation protocol's
+//! data are the pool's). [`InContextMethod::in_recorded_coordinates`] takes contexts and
+//! initial states in the recorded coordinates `x` and returns the rollouts' states there;
+//! `gamma`, `V` and the certificate stay about `x - x*`.
 
 use lilad_dataset::{
     AdaptedDynamics, ContextPairs, DynamicsMethod, EvaluationError, MethodRollout,
@@ -27,6 +33,9 @@ pub struct InContextMethod<'m> {
     certify: CertifyConfig,
     /// Whether a model with `V` rolls out `gamma G` (true) or `G` alone.
     certified: bool,
+    /// Whether states come and go in the recorded coordinates `x` (the model's shift added
+    /// back) rather than in the model's `x - x*`.
+    recorded: bool,
 }
 
 impl<'m> InContextMethod<'m> {
@@ -38,7 +47,24 @@ impl<'m> InContextMethod<'m> {
             name: name.into(),
             certify,
             certified: true,
+            recorded: false,
         }
+    }
+
+    /// Contexts, initial states and the rollouts' states in the recorded coordinates `x` of a
+    /// model trained on a shifted pool (its [`TrainedInfo::shift`](lilad_lyapunov::TrainedInfo)
+    /// `x*`): each is moved to `x - x*` before the model sees it, and the rollouts back. The
+    /// same as [`new`](Self::new) for a model without a shift.
+    pub fn in_recorded_coordinates(self) -> Self {
+        Self {
+            recorded: true,
+            ..self
+        }
+    }
+
+    /// The equilibrium subtracted from states coming in and added to states going out.
+    fn shift(&self) -> Option<&[f64]> {
+        self.model.info.shift.as_deref().filter(|_| self.recorded)
     }
 
     /// The model's `G` rolled out alone, `x_{k+1} = G(x_k | C)`, whether or not it has a `V`:
@@ -87,6 +113,13 @@ impl<'m> InContextMethod<'m> {
         let pairs = context.len().min(self.model.dynamics.config().max_context);
         let mut x = context.x[..pairs * d].to_vec();
         let mut y = context.y[..pairs * d].to_vec();
+        if let Some(shift) = self.shift() {
+            for values in [&mut x, &mut y] {
+                for (v, s) in values.iter_mut().zip(shift.iter().cycle()) {
+                    *v = (f64::from(*v) - s) as f32;
+                }
+            }
+        }
         self.model.scale().apply(&mut x);
         self.model.scale().apply(&mut y);
         Ok((x, y))
@@ -151,17 +184,32 @@ impl InContextMethod<'_> {
     }
 }
 
-/// Initial states scaled into the model's coordinates, as `f32`.
+/// Initial states shifted (in recorded coordinates) and scaled into the model's
+/// coordinates, as `f32`.
 fn scaled_initial_states(method: &InContextMethod<'_>, initial_states: &[f64]) -> Vec<f32> {
-    let mut x: Vec<f32> = initial_states.iter().map(|&v| v as f32).collect();
+    let mut x: Vec<f32> = match method.shift() {
+        Some(shift) => initial_states
+            .iter()
+            .zip(shift.iter().cycle())
+            .map(|(v, s)| (v - s) as f32)
+            .collect(),
+        None => initial_states.iter().map(|&v| v as f32).collect(),
+    };
     method.model.scale().apply(&mut x);
     x
 }
 
-/// Scaled `f32` states back to the system's coordinates.
+/// Scaled `f32` states back to the system's (or the recorded) coordinates.
 fn unscaled(method: &InContextMethod<'_>, mut states: Vec<f32>) -> Vec<f64> {
     method.model.scale().invert(&mut states);
-    states.into_iter().map(f64::from).collect()
+    match method.shift() {
+        Some(shift) => states
+            .into_iter()
+            .zip(shift.iter().cycle())
+            .map(|(v, s)| f64::from(v) + s)
+            .collect(),
+        None => states.into_iter().map(f64::from).collect(),
+    }
 }
 
 /// One rollout of an adapted in-context model.
@@ -170,7 +218,8 @@ fn unscaled(method: &InContextMethod<'_>, mut states: Vec<f32>) -> Vec<f64> {
 /// `states`: `[steps + 1, d]`.
 #[derive(Clone, Debug)]
 pub struct InContextRollout {
-    /// The trajectory in the system's coordinates, `x_0` first.
+    /// The trajectory in the system's coordinates (the recorded ones, through
+    /// [`InContextMethod::in_recorded_coordinates`]), `x_0` first.
     pub states: Vec<f64>,
     /// LILAD's certified rollout: `gamma` of each step, `V` at each state and the
     /// certificate. Its `states` and `V` are in the model's (scaled) coordinates, where the
@@ -204,8 +253,8 @@ impl AdaptedInContext<'_> {
         self.context_pairs
     }
 
-    /// Rollouts of `steps` steps from initial states `[S, d]` (system coordinates), advanced
-    /// together: certified for LILAD, plain for ICL.
+    /// Rollouts of `steps` steps from initial states `[S, d]` (system coordinates, or the
+    /// recorded ones), advanced together: certified for LILAD, plain for ICL.
     pub fn rollouts(
         &self,
         initial_states: &[f64],

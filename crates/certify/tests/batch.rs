@@ -214,6 +214,72 @@ fn in_context_batches_equal_single_states_for_icl_and_lilad() {
     }
 }
 
+#[test]
+fn in_recorded_coordinates_a_shifted_model_rolls_out_as_in_its_own_plus_the_shift() {
+    // Dyadic values, so that adding the shift and taking it away again is exact in f32 and
+    // f64: the two paths must then agree bit for bit.
+    let dyadic = |v: &f32| (v * 256.0).round() / 256.0;
+    let (cx, cy) = context(4, 9);
+    let (cx, cy): (Vec<f32>, Vec<f32>) = (
+        cx.iter().map(dyadic).collect(),
+        cy.iter().map(dyadic).collect(),
+    );
+    let x0: Vec<f64> = values(8, 5 * D, 2.0)
+        .iter()
+        .map(|v| dyadic(v).into())
+        .collect();
+    let shift = [2.0, -0.5];
+    let moved = |values: &[f64]| -> Vec<f64> {
+        values
+            .iter()
+            .zip(shift.iter().cycle())
+            .map(|(v, s)| v + s)
+            .collect()
+    };
+    let moved_f32 = |values: &[f32]| -> Vec<f32> {
+        values
+            .iter()
+            .zip(shift.iter().cycle())
+            .map(|(&v, s)| (f64::from(v) + s) as f32)
+            .collect()
+    };
+    for lilad in [false, true] {
+        let mut model = bundle(3, lilad);
+        let rollouts =
+            |model: &TrainedModel, recorded: bool, cx: &[f32], cy: &[f32], x0: &[f64]| {
+                let method = InContextMethod::new(model, "m", CertifyConfig::default());
+                let method = if recorded {
+                    method.in_recorded_coordinates()
+                } else {
+                    method
+                };
+                let adapted = method
+                    .adapt_in_context(ContextPairs {
+                        x: cx,
+                        y: cy,
+                        dim: D,
+                    })
+                    .unwrap();
+                adapted.rollouts(x0, 6).unwrap()
+            };
+        // Without a shift the recorded coordinates are the model's.
+        let own = rollouts(&model, false, &cx, &cy, &x0);
+        let same = rollouts(&model, true, &cx, &cy, &x0);
+        assert_eq!(
+            own.iter().map(|r| &r.states).collect::<Vec<_>>(),
+            same.iter().map(|r| &r.states).collect::<Vec<_>>()
+        );
+        model.info.shift = Some(shift.to_vec());
+        let own = rollouts(&model, false, &cx, &cy, &x0);
+        let recorded = rollouts(&model, true, &moved_f32(&cx), &moved_f32(&cy), &moved(&x0));
+        for (i, (o, r)) in own.iter().zip(&recorded).enumerate() {
+            assert_eq!(r.states, moved(&o.states), "lilad {lilad}, state {i}");
+            // gamma, V and the certificate are about x - x*: the same on both paths.
+            assert_eq!(r.certified, o.certified, "lilad {lilad}, state {i}");
+        }
+    }
+}
+
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(16))]
 

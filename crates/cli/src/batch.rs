@@ -177,16 +177,15 @@ impl CertificateSummary {
     }
 }
 
-/// Rolls out every state of `x0` (`[S, d]`, the model's coordinates), writes the arrays
-/// (`to_recorded` maps a state back to the recorded coordinates) and returns the
-/// certificates' summary (`None` for ICL). Progress goes to stderr, a line a chunk.
+/// Rolls out every state of `x0` (`[S, d]`, in the coordinates `adapted` takes and gives),
+/// writes the arrays and returns the certificates' summary (`None` for ICL). Progress goes to
+/// stderr, a line a chunk.
 pub fn roll_out(
     adapted: &AdaptedInContext<'_>,
     x0: &[f64],
     d: usize,
     steps: usize,
     output: &BatchOutput<'_>,
-    to_recorded: impl Fn(&[f64]) -> Vec<f64>,
     certified: bool,
 ) -> Result<Option<CertificateSummary>> {
     let states = x0.len() / d;
@@ -209,10 +208,10 @@ pub fn roll_out(
         steps,
         output.chunk,
         |first, rollouts: Vec<InContextRollout>| {
-            let recorded = rollouts
-                .iter()
-                .flat_map(|r| r.states.chunks(d).flat_map(&to_recorded));
-            out.write_rows(first, recorded)?;
+            out.write_rows(
+                first,
+                rollouts.iter().flat_map(|r| r.states.iter().copied()),
+            )?;
             let certificates = rollouts.iter().filter_map(|r| r.certified.as_ref());
             for (k, c) in certificates.clone().enumerate() {
                 summary.add(first + k, &c.certificate);

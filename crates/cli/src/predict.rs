@@ -136,25 +136,23 @@ pub fn run(args: Args) -> Result<()> {
         );
     }
     let name = model.info.method.name();
-    let shift = Shift::of(&model);
-    let to_f32 = |values: Vec<f64>| -> Vec<f32> { values.iter().map(|&v| v as f32).collect() };
-    let cx = to_f32(shift.to_model(&pairs.states));
-    let cy = to_f32(shift.to_model(&pairs.next_states));
-    let x0 = shift.to_model(&x0);
+    note_shift(&model);
+    let to_f32 = |values: &[f64]| -> Vec<f32> { values.iter().map(|&v| v as f32).collect() };
+    let (cx, cy) = (to_f32(&pairs.states), to_f32(&pairs.next_states));
     let certify = CertifyConfig {
         mode: args.gamma_mode,
         ..CertifyConfig::default()
     };
-    let method = InContextMethod::new(&model, name, certify);
+    let method = InContextMethod::new(&model, name, certify).in_recorded_coordinates();
     let adapted = method.adapt_in_context(ContextPairs {
         x: &cx,
         y: &cy,
         dim: d,
     })?;
     if args.x0_file.is_some() {
-        run_batch(&args, &model, &adapted, &shift, &x0)
+        run_batch(&args, &model, &adapted, &x0)
     } else {
-        run_single(&args, &model, &adapted, &shift, &x0)
+        run_single(&args, &model, &adapted, &x0)
     }
 }
 
@@ -163,7 +161,6 @@ fn run_single(
     args: &Args,
     model: &TrainedModel,
     adapted: &lilad_certify::AdaptedInContext<'_>,
-    shift: &Shift,
     x0: &[f64],
 ) -> Result<()> {
     let d = model.dim();
@@ -171,11 +168,7 @@ fn run_single(
     let prediction = Prediction {
         method: model.info.method.name(),
         context_pairs: adapted.context_pairs(),
-        states: rollout
-            .states
-            .chunks(d)
-            .map(|state| shift.to_recorded(state))
-            .collect(),
+        states: rollout.states.chunks(d).map(<[f64]>::to_vec).collect(),
         gamma: rollout
             .certified
             .as_ref()
@@ -216,7 +209,6 @@ fn run_batch(
     args: &Args,
     model: &TrainedModel,
     adapted: &lilad_certify::AdaptedInContext<'_>,
-    shift: &Shift,
     x0: &[f64],
 ) -> Result<()> {
     let d = model.dim();
@@ -230,15 +222,7 @@ fn run_batch(
         chunk: usize::try_from(args.chunk).unwrap_or(usize::MAX),
     };
     let certified = model.lyapunov.is_some();
-    let certificates = crate::batch::roll_out(
-        adapted,
-        x0,
-        d,
-        args.steps,
-        &output,
-        |state| shift.to_recorded(state),
-        certified,
-    )?;
+    let certificates = crate::batch::roll_out(adapted, x0, d, args.steps, &output, certified)?;
     if let Some(summary) = &certificates {
         eprintln!(
             "certificates: {} of {} rollouts hold; {:.1}% of steps attenuated on average",
@@ -263,36 +247,16 @@ fn run_batch(
     Ok(())
 }
 
-/// The coordinates of a model trained on a shifted pool, `x - x*` (`x* = 0` for any other).
-struct Shift(Vec<f64>);
-
-impl Shift {
-    /// The model's `x*`; a note on stderr of what that means for the inputs and outputs.
-    fn of(model: &TrainedModel) -> Self {
-        let Some(shift) = &model.info.shift else {
-            return Self(vec![0.0; model.dim()]);
-        };
+/// A note on stderr of what a model trained on a shifted pool means for the inputs and outputs:
+/// the library moves them between the recorded coordinates and the model's `x - x*`.
+fn note_shift(model: &TrainedModel) {
+    if let Some(shift) = &model.info.shift {
         eprintln!(
             "note: the model works in x - x*, x* = ({}) (its pool's --shift): the context, --x0 \
              and the states written are in the recorded coordinates, V and the certificate about \
              x - x*",
             crate::util::join_values(shift)
         );
-        Self(shift.clone())
-    }
-
-    /// Recorded states (one or more, `d` values each) in the model's coordinates.
-    fn to_model(&self, values: &[f64]) -> Vec<f64> {
-        values
-            .iter()
-            .zip(self.0.iter().cycle())
-            .map(|(v, s)| v - s)
-            .collect()
-    }
-
-    /// One state of the model back in the recorded coordinates.
-    fn to_recorded(&self, state: &[f64]) -> Vec<f64> {
-        state.iter().zip(&self.0).map(|(v, s)| v + s).collect()
     }
 }
 
