@@ -45,7 +45,6 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static ALLOCATOR: Counting = Counting;
 
-/// A seeded stream of numbers (64-bit LCG, the high bits).
 /// Mutants of `bytes`: a truncation at every offset in `cuts`, then `flips` copies with one
 /// to three random bytes changed.
 fn mutants(

@@ -555,15 +555,15 @@ pub fn read_npy_rows(path: &Path, shape: &str) -> Result<(usize, Vec<f64>), Reco
         )),
         other => npy(other.to_string()),
     };
-    check_npy_header_length(path)?;
-    let array: Array2<Float> = match ndarray_npy::read_npy::<_, Array2<Float>>(path) {
+    let io = |source| RecordedError::Io {
+        path: path.to_owned(),
+        source,
+    };
+    let mut file = std::fs::File::open(path).map_err(io)?;
+    check_npy_header_length(path, &mut file)?;
+    let array: Array2<Float> = match ndarray_npy::ReadNpyExt::read_npy(file) {
         Ok(array) => array,
-        Err(ReadNpyError::Io(source)) => {
-            return Err(RecordedError::Io {
-                path: path.to_owned(),
-                source,
-            });
-        }
+        Err(ReadNpyError::Io(source)) => return Err(io(source)),
         Err(other) => return Err(explain(other)),
     };
     let dim = array.ncols();
@@ -587,17 +587,20 @@ pub fn read_npy_rows(path: &Path, shape: &str) -> Result<(usize, Vec<f64>), Reco
 /// header length the file declares before it reads the header (up to 4 GiB in a version 2 or
 /// 3 file). The format fixes the preamble: 6 bytes of magic and 2 of version, then the header
 /// length, a little-endian `u16` in version 1 and a `u32` after. A preamble that is not one
-/// is left for ndarray-npy to name.
-fn check_npy_header_length(path: &Path) -> Result<(), RecordedError> {
-    use std::io::Read;
+/// is left for ndarray-npy to name. `file` (opened from `path`) is left at its start.
+fn check_npy_header_length(path: &Path, file: &mut std::fs::File) -> Result<(), RecordedError> {
+    use std::io::{Read, Seek};
     let io = |source| RecordedError::Io {
         path: path.to_owned(),
         source,
     };
-    let file = std::fs::File::open(path).map_err(io)?;
     let file_len = file.metadata().map_err(io)?.len();
     let mut preamble = Vec::with_capacity(12);
-    file.take(12).read_to_end(&mut preamble).map_err(io)?;
+    file.by_ref()
+        .take(12)
+        .read_to_end(&mut preamble)
+        .map_err(io)?;
+    file.rewind().map_err(io)?;
     let declared = match preamble.as_slice() {
         [b'\x93', b'N', b'U', b'M', b'P', b'Y', 1, _, a, b, ..] => {
             10 + u64::from(u16::from_le_bytes([*a, *b]))
@@ -660,17 +663,13 @@ pub fn write_npy_matrix(path: &Path, columns: usize, values: &[f64]) -> Result<(
     );
     let array = Array2::from_shape_vec((values.len() / columns, columns), values.to_vec())
         .expect("the shape fits the values");
-    let io = |source| RecordedError::Io {
-        path: path.to_owned(),
-        source,
-    };
-    let mut file = crate::atomic::temporary_beside(path).map_err(io)?;
-    let mut out = std::io::BufWriter::new(&mut file);
-    ndarray_npy::WriteNpyExt::write_npy(&array, &mut out).map_err(|err| RecordedError::Npy {
+    let mut bytes = Vec::new();
+    ndarray_npy::WriteNpyExt::write_npy(&array, &mut bytes).map_err(|err| RecordedError::Npy {
         path: path.to_owned(),
         detail: err.to_string(),
     })?;
-    std::io::Write::flush(&mut out).map_err(io)?;
-    drop(out);
-    file.persist(path).map(drop).map_err(|err| io(err.error))
+    crate::atomic::write_atomic(path, &bytes).map_err(|source| RecordedError::Io {
+        path: path.to_owned(),
+        source,
+    })
 }

@@ -188,9 +188,7 @@ impl TrainedModel {
                 path: path.clone(),
                 message: err.to_string(),
             })?;
-        if info.checksums.is_some() {
-            verify(dir, &info)?;
-        }
+        verify(dir, &info)?;
         let dynamics = InContextTransformer::load(dir.join(DYNAMICS_DIR), device)?;
         let lyapunov = match info.method {
             Method::Lilad => Some(LyapunovModel::load(dir.join(LYAPUNOV_DIR), device)?),
@@ -262,10 +260,13 @@ fn description_checksum(info: &TrainedInfo) -> String {
 }
 
 /// Checks the bundle in `dir` against the checksums of its `info` (from its `trained.json`):
-/// the description itself when it records its own, then every model file. An error names the
-/// first file that differs or has no checksum, or an entry for a file the bundle has not.
+/// the description itself when it records its own, then every model file; nothing for a
+/// bundle without checksums. An error names the first file that differs or has no checksum,
+/// or an entry for a file the bundle has not.
 fn verify(dir: &Path, info: &TrainedInfo) -> Result<(), ModelError> {
-    let checksums = info.checksums.as_ref().expect("checked by the caller");
+    let Some(checksums) = &info.checksums else {
+        return Ok(());
+    };
     let description = dir.join(TRAINED_FILE);
     if let Some(recorded) = checksums.get(TRAINED_FILE) {
         let actual = description_checksum(info);

@@ -178,7 +178,6 @@ fn a_bundle_without_checksums_loads_unchecked_and_one_without_an_entry_is_refuse
     assert!(err.contains("no checksum of `dynamics/model.bpk`"), "{err}");
 }
 
-/// A seeded stream of numbers (64-bit LCG, the high bits).
 #[test]
 fn damaged_bundles_are_errors_naming_their_file_or_loads_whose_checksums_held() {
     let device = BackendKind::Flex.device();

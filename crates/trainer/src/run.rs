@@ -223,8 +223,8 @@ fn claim_dir(
     options: &RunOptions,
     device: &Device,
 ) -> Result<Option<TrainedModel>, TrainError> {
+    // The directory exists: `lock_dir` created it.
     let dir = &options.dir;
-    fs::create_dir_all(dir).map_err(TrainError::io("creating", dir))?;
     let config_path = dir.join(CONFIG_FILE);
     let toml = config.to_toml();
     match fs::read_to_string(&config_path) {
