@@ -42,6 +42,11 @@ impl ContextCache {
         self.previous_pairs.device()
     }
 
+    /// The precision the context was encoded in (that of the context's states).
+    pub fn dtype(&self) -> burn::tensor::DType {
+        self.previous_pairs.dtype()
+    }
+
     /// The same cache cut off from the autodiff graph: queries against it
     /// still differentiate with respect to the queries and the model's
     /// weights, but no gradient flows back into the context encoding.

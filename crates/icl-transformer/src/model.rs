@@ -421,7 +421,8 @@ impl InContextTransformer {
         let state_dim = self.config.state_dim;
 
         let pairs_xy = Tensor::cat(vec![context_x.clone(), context_y], 2); // [b, p, 2n]
-        let zero_pair = Tensor::zeros([batch, 1, 2 * state_dim], &device);
+        // In the context's precision, so a model cast to f64 encodes in f64 throughout.
+        let zero_pair = Tensor::zeros([batch, 1, 2 * state_dim], (&device, context_x.dtype()));
         let previous_pairs = Tensor::cat(vec![zero_pair, pairs_xy], 1); // [b, p + 1, 2n]
 
         let tokens = self.embedding.forward(

@@ -9,9 +9,9 @@
 
 use std::path::Path;
 
-use burn::module::Module;
+use burn::module::{Module, ModuleMapper, Param};
 use burn::tensor::activation::relu;
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{Device, FloatDType, Int, Tensor, TensorData};
 use lilad_icl_transformer::{
     CONFIG_FILE, ContextCache, InContextTransformer, ModelError, WEIGHTS_FILE,
 };
@@ -109,6 +109,20 @@ impl LyapunovModel {
         Self { net, config }
     }
 
+    /// A copy of the model on `device` with every parameter cast to `f64`: `V` from the same
+    /// weights in double precision (the certificate's re-check). Its contexts and states are
+    /// `f64` tensors too; every operation then runs in `f64`, the fused ones through their
+    /// composed form (their kernels are `f32` only).
+    pub fn to_f64(&self, device: &Device) -> Self {
+        struct ToF64<'a>(&'a Device);
+        impl ModuleMapper for ToF64<'_> {
+            fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+                param.map(|t| t.to_device(self.0).cast(FloatDType::F64))
+            }
+        }
+        self.clone().map(&mut ToF64(device))
+    }
+
     /// The configuration the model was built from.
     pub fn config(&self) -> &LyapunovConfig {
         &self.config
@@ -201,9 +215,10 @@ impl LyapunovModel {
         let cache = self.net.encode_context(context_x, context_y)?;
         let prefixes = cache.pairs().min(self.net.config().max_context) + 1;
         let prefix_list: Vec<usize> = (0..prefixes).collect();
+        // In the cache's precision (f64 for a model cast by `to_f64`).
         let origins = Tensor::zeros(
             [cache.batch(), prefixes, self.net.config().state_dim],
-            &cache.device(),
+            (&cache.device(), cache.dtype()),
         );
         let raw = self.net.query_prefixes(&cache, origins, &prefix_list)?; // [b, prefixes, 1 + rn]
         Ok(LyapunovContext {

@@ -34,4 +34,4 @@ pub use init::ParamInit;
 
 /// The burn tensor types the models are written against, re-exported so the
 /// workspace uses one burn through one crate.
-pub use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
+pub use burn::tensor::{Bool, DType, Device, Int, Tensor, TensorData};

@@ -196,9 +196,13 @@ pub(super) fn composed_attention<B: Backend>(
                 (0..context_tokens).map(move |k| if k < p { 0.0 } else { f32::NEG_INFINITY })
             })
             .collect();
-        let mask = B::float_from_data(
-            TensorData::new(mask, [1, 1, queries, context_tokens]),
-            &device,
+        // In the scores' precision: a model cast to f64 attends in f64.
+        let mask = B::float_cast(
+            B::float_from_data(
+                TensorData::new(mask, [1, 1, queries, context_tokens]),
+                &device,
+            ),
+            scores.dtype().into(),
         );
         let scores = B::float_add(scores, mask);
         let self_score = B::float_sum_dim(B::float_mul(query, self_key), 3); // [b, h, q, 1]
