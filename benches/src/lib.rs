@@ -535,9 +535,11 @@ mod tests {
             let at_state = model
                 .lyapunov_values(&context, &states[i * STATE_DIM..(i + 1) * STATE_DIM])
                 .unwrap()[0];
+            // The step's guarantee, and below it the search's target.
+            let guarantee = (GAMMA_BETA * at_state as f64).max(model.band());
             assert!(
-                (at_next as f64) < GAMMA_BETA * at_state as f64,
-                "state {i}: {at_next} >= beta {at_state}"
+                (at_next as f64) < model.target(at_state) && (at_next as f64) <= guarantee,
+                "state {i}: V {at_state} -> {at_next}"
             );
         }
     }

@@ -116,13 +116,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             / (steps * d) as f64;
         println!(
             "rollout {s}: certified {}, decrease {} (max V ratio {:.3e} <= beta {} at the {}/{} \
-             steps f32 resolves), bound {}, attenuated {:.0}% of steps, min gamma {:.4}; MAE to \
-             the truth {error:.4}",
+             steps outside the band), bound {}, attenuated {:.0}% of steps, min gamma {:.4}; MAE \
+             to the truth {error:.4}",
             c.holds(),
             c.decrease_holds,
             c.max_ratio,
             c.beta,
-            c.resolved_steps(),
+            c.outside_band_steps(),
             c.steps,
             c.exponential_bound_holds,
             100.0 * c.attenuated_fraction,

@@ -1,19 +1,27 @@
 //! The attenuator `gamma(x)` for a batch of states.
 //!
-//! With `t(x) = beta (1 - margin) V(x | C)` and `H(g) = V(g G(x | C) | C) - t(x)`:
+//! The guarantee a step must give is `V(x_{k+1} | C) <= max(beta V(x_k | C), B)`: a decrease
+//! by `beta` outside the band `{V <= B}`, and no exit from it
+//! ([`CertifiedModel::band`], `B = 4 r` with `r` the `f32` resolution of `V`,
+//! [`CertifiedModel::resolution`]). The search aims inside it, at
+//! ```text
+//! t(x) = max(beta (1 - margin) V(x | C), B) - 2 r,      H(g) = V(g G(x | C) | C) - t(x)
+//! ```
 //! - `H(1) < 0`: no attenuation, `gamma = 1`.
-//! - otherwise `H(0) = V(0 | C) - t(x) = -t(x) < 0` (`V(0 | C) = 0` exactly, `V(x | C) > 0`
-//!   for `x != 0`), so `H` changes sign on `[0, 1]` (the paper's intermediate-value argument)
-//!   and bisection keeps `H(lo) < 0 <= H(hi)` until `hi - lo <= tolerance`, returning `lo`:
-//!   the certified step always satisfies the decrease strictly.
-//! - `x = 0` (`V(x | C) = 0`): only `gamma G(x) = 0` keeps `V(x_{k+1}) <= beta V(x_k) = 0`, so
-//!   `gamma = 0` and the origin stays put.
-//! - A non-finite `G(x)` or `V` (a state so large that `f32` overflows): `gamma = 0`, the safe
-//!   step to the origin, reported in [`GammaBatch::fallback`].
+//! - otherwise `H(0) = V(0 | C) - t(x) <= -(B - 2 r) < 0` (`V(0 | C) = 0` exactly), so `H`
+//!   changes sign on `[0, 1]` (the paper's intermediate-value argument) and bisection keeps
+//!   `H(lo) < 0 <= H(hi)` until `hi - lo <= tolerance`, returning `lo`: the certified step
+//!   satisfies `V(x_{k+1}) < t(x_k)` strictly.
+//! - A non-finite `G(x)` or `V` (a state so large that `f32` overflows): the safe step to the
+//!   origin, `gamma = 0` and the next state exactly `0` whatever `G(x)` is, reported in
+//!   [`GammaBatch::fallback`].
 //!
-//! The small `margin` (default `1e-4`) absorbs `f32` rounding: `V` at a point evaluated in
-//! another batch can differ in the last bits, and the certificate re-checks every step with a
-//! fresh evaluation against the plain `beta`.
+//! Why `t` sits below the guarantee: the relative `margin` (default `1e-4`) absorbs rounding
+//! relative to `V`, and the absolute `2 r` an error of up to `r` in each of the two values
+//! (`(1 + beta) r <= 2 r`), so the guarantee still holds for any evaluation of `V` within `r`
+//! of this one: another batch, another backend, or the `f64` re-check
+//! ([`Precision::F64`]). `B - 2 r = 2 r > 0` keeps `t` positive, which the bisection needs at
+//! states where `V` is `0` or tiny.
 //!
 //! Every state of a batch is bisected together on one encoded context: each bisection step is
 //! one batched query of `V` against the cached context (no per-state loop over the model, no
@@ -38,7 +46,9 @@
 
 use lilad_icl_transformer::{ContextCache, InContextTransformer};
 use lilad_lyapunov::{LyapunovContext, LyapunovModel};
-use lilad_tensor::{Device, Tensor, tensor_from_f32, tensor_to_vec};
+use lilad_tensor::{
+    BackendKind, DType, Device, Tensor, TensorData, tensor_from_f32, tensor_to_vec,
+};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -61,6 +71,28 @@ pub enum GammaMode {
     },
 }
 
+/// The precision of the `V` a certificate's verdict rests on.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// `V` as the models run, in `f32` on their backend.
+    #[default]
+    F32,
+    /// `V` re-evaluated in `f64` on the CPU from the same weights, at every state of every
+    /// certified rollout.
+    F64,
+}
+
+impl Precision {
+    /// `f32` or `f64`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::F64 => "f64",
+        }
+    }
+}
+
 /// Settings of the attenuator.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CertifyConfig {
@@ -72,6 +104,11 @@ pub struct CertifyConfig {
     pub margin: f64,
     /// Search mode.
     pub mode: GammaMode,
+    /// The precision of `V` the rollouts' certificates rest on: with [`Precision::F64`] every
+    /// state of a certified rollout is re-evaluated in `f64` and the certificate is checked
+    /// on those values (the `f32` one is kept beside it).
+    #[serde(default)]
+    pub recheck: Precision,
 }
 
 impl Default for CertifyConfig {
@@ -81,6 +118,7 @@ impl Default for CertifyConfig {
             max_iterations: 40,
             margin: 1e-4,
             mode: GammaMode::Bisection,
+            recheck: Precision::F32,
         }
     }
 }
@@ -132,6 +170,8 @@ pub struct CertifiedModel<'a> {
     pub beta: f64,
     /// Attenuator settings.
     pub config: CertifyConfig,
+    /// `V` in `f64` on the CPU, with [`Precision::F64`].
+    lyapunov_f64: Option<LyapunovModel>,
 }
 
 /// A test-time context encoded once for both models.
@@ -139,6 +179,8 @@ pub struct CertifiedModel<'a> {
 pub struct EncodedContext {
     pub(crate) dynamics: ContextCache,
     pub(crate) lyapunov: LyapunovContext,
+    /// The context encoded for `V` in `f64`, with [`Precision::F64`].
+    pub(crate) lyapunov_f64: Option<LyapunovContext>,
     /// Prefix the queries are conditioned on: all pairs of the context.
     pub prefix: usize,
 }
@@ -210,12 +252,36 @@ impl<'a> CertifiedModel<'a> {
                 lyapunov: v,
             });
         }
+        let lyapunov_f64 = (config.recheck == Precision::F64)
+            .then(|| lyapunov.to_f64(&BackendKind::Ndarray.device()));
         Ok(Self {
             dynamics,
             lyapunov,
             beta,
             config,
+            lyapunov_f64,
         })
+    }
+
+    /// The absolute resolution `r` of `V` in `f32`: the warp subtracts `c tanh(Vraw(0))` from
+    /// `c tanh(Vraw(x))`, two numbers up to `c` in size, so `V` carries an absolute rounding
+    /// error of a few `c * 2^-23` whatever its size; `8 c eps_f32` bounds that with room for
+    /// the sums after it. The re-check in `f64` ([`Precision::F64`]) measures the real error.
+    pub fn resolution(&self) -> f64 {
+        8.0 * self.lyapunov.warp().c * f64::from(f32::EPSILON)
+    }
+
+    /// The band `B = 4 r` of the guarantee `V(x_{k+1}) <= max(beta V(x_k), B)`: below it
+    /// `V` need not decrease, only stay below `B` (see the module docs for why `4 r`).
+    pub fn band(&self) -> f64 {
+        4.0 * self.resolution()
+    }
+
+    /// The search's target `t(x) = max(beta (1 - margin) V(x), B) - 2 r` at a state with
+    /// `V(x) = v`: strictly positive, and the certified step has `V(x_{k+1}) < t(x_k)`.
+    pub fn target(&self, v: f32) -> f64 {
+        let r = self.resolution();
+        (self.beta * (1.0 - self.config.margin) * f64::from(v)).max(self.band()) - 2.0 * r
     }
 
     /// State dimension `d`.
@@ -259,11 +325,44 @@ impl<'a> CertifiedModel<'a> {
         let device = self.device();
         let x = tensor_from_f32(context_x, [1, pairs, d], &device);
         let y = tensor_from_f32(context_y, [1, pairs, d], &device);
+        let lyapunov_f64 = match &self.lyapunov_f64 {
+            Some(v) => {
+                let device = v.net.device();
+                Some(v.encode_context(
+                    tensor_f64(context_x, [1, pairs, d], &device),
+                    tensor_f64(context_y, [1, pairs, d], &device),
+                )?)
+            }
+            None => None,
+        };
         Ok(EncodedContext {
             dynamics: self.dynamics.encode_context(x.clone(), y.clone())?,
             lyapunov: self.lyapunov.encode_context(x, y)?,
+            lyapunov_f64,
             prefix: pairs,
         })
+    }
+
+    /// `V(x | C)` in `f64` for states `[n, d]` (with [`Precision::F64`]; `None` otherwise),
+    /// the `f32` states read exactly, in queries of [`GAMMA_CHUNK`] states.
+    pub fn lyapunov_values_f64(
+        &self,
+        context: &EncodedContext,
+        states: &[f32],
+    ) -> Result<Option<Vec<f64>>, CertifyError> {
+        let (Some(v), Some(encoded)) = (&self.lyapunov_f64, &context.lyapunov_f64) else {
+            return Ok(None);
+        };
+        let (d, device) = (self.dim(), v.net.device());
+        let mut out = Vec::with_capacity(states.len() / d.max(1));
+        for chunk in states.chunks(GAMMA_CHUNK * d) {
+            let rows = chunk.len() / d;
+            let x = tensor_f64(chunk, [1, rows, d], &device);
+            let values = v.values(encoded, x, context.prefix)?;
+            let values = values.into_data().convert::<f64>().try_into_vec::<f64>();
+            out.extend(values.expect("a tensor converted to f64 holds f64 values"));
+        }
+        Ok(Some(out))
     }
 
     /// `G(x | C)` for states `[n, d]`, in batched queries ([`GAMMA_CHUNK`] states each).
@@ -354,10 +453,7 @@ impl<'a> CertifiedModel<'a> {
         let prediction = self.predict(context, states)?;
         let v_state = self.lyapunov_values(context, states)?;
         let v_full = self.lyapunov_values(context, &prediction)?;
-        let target: Vec<f64> = v_state
-            .iter()
-            .map(|&v| self.beta * (1.0 - self.config.margin) * v as f64)
-            .collect();
+        let target: Vec<f64> = v_state.iter().map(|&v| self.target(v)).collect();
 
         let mut out = GammaBatch {
             gamma: vec![1.0; n],
@@ -377,9 +473,9 @@ impl<'a> CertifiedModel<'a> {
                 .all(|v| v.is_finite())
                 && out.v_state[i].is_finite()
                 && v_full[i].is_finite();
-            if !finite || out.v_state[i] <= 0.0 {
-                // The origin, or an overflow: the step to 0 is the only safe one.
-                out.fallback[i] = !finite;
+            if !finite {
+                // An overflow: the step to the origin is the only safe one.
+                out.fallback[i] = true;
                 out.attenuated[i] = true;
                 out.gamma[i] = 0.0;
                 out.gamma_upper[i] = 0.0;
@@ -424,9 +520,14 @@ impl<'a> CertifiedModel<'a> {
             }
         }
         for i in 0..n {
-            let g = out.gamma[i] as f32;
-            for v in &mut out.next_states[i * d..(i + 1) * d] {
-                *v *= g;
+            let next = &mut out.next_states[i * d..(i + 1) * d];
+            if out.fallback[i] {
+                // Exactly the origin: `0 * G(x)` would be NaN where `G(x)` is infinite.
+                next.fill(0.0);
+            } else {
+                // The same `f32` products the search evaluated `V` at.
+                let g = out.gamma[i] as f32;
+                next.iter_mut().for_each(|v| *v *= g);
             }
         }
         Ok(out)
@@ -571,4 +672,10 @@ pub(crate) fn check_states(
         });
     }
     Ok(values.len() / dim)
+}
+
+/// A `f64` tensor of `shape` on `device` from `f32` values, read exactly.
+fn tensor_f64<const D: usize>(values: &[f32], shape: [usize; D], device: &Device) -> Tensor<D> {
+    let values: Vec<f64> = values.iter().map(|&v| f64::from(v)).collect();
+    Tensor::from_data(TensorData::new(values, shape), (device, DType::F64))
 }

@@ -3,11 +3,13 @@
 //! Given a trained dynamics model `G(x | C)`, a Lyapunov model `V(x | C)` and a test-time
 //! context `C`, the certified map is `x -> gamma(x) G(x | C)` with `gamma(x)` chosen so that
 //! ```text
-//! V(gamma(x) G(x | C) | C) < beta' V(x | C),   beta' = beta (1 - margin)
+//! V(gamma(x) G(x | C) | C) <= max(beta V(x | C), B)
 //! ```
-//! for every state `x`, in or out of the training distribution, whatever the weights. Since
+//! (the search aims below it, see [`gamma`]) for every state `x`, in or out of the training distribution, whatever the weights. Since
 //! `V(0 | C) = 0` exactly and `V >= eps |x|^2`, rollouts of the certified map satisfy
-//! `|x_k|^2 <= beta^k V(x_0 | C) / eps`: exponential stability by construction.
+//! `V(x_k | C) <= max(beta^k V(x_0 | C), B)` and `|x_k|^2 <= max(beta^k V(x_0 | C), B) / eps`:
+//! exponential convergence to the band `B` (`4 r`, `r` the `f32` resolution of `V`, about
+//! `4e-6 c`) by construction; every rollout's [`Certificate`] checks it.
 //!
 //! - [`gamma`]: the attenuator for a batch of states under one encoded context, bisected
 //!   together (plain bisection, or the largest-root mode).
@@ -53,7 +55,7 @@ pub mod rollout;
 
 pub use error::CertifyError;
 pub use gamma::{
-    CertifiedModel, CertifyConfig, EncodedContext, GAMMA_CHUNK, GammaBatch, GammaMode,
+    CertifiedModel, CertifyConfig, EncodedContext, GAMMA_CHUNK, GammaBatch, GammaMode, Precision,
 };
 pub use method::{AdaptedInContext, InContextMethod, InContextRollout};
-pub use rollout::{Certificate, CertifiedRollout};
+pub use rollout::{Certificate, CertifiedRollout, Violation, ViolationKind};

@@ -354,11 +354,16 @@ impl AdaptedDynamics for AdaptedInContext<'_> {
             .into_iter()
             .map(|r| MethodRollout {
                 details: r.certified.map(|c| {
-                    serde_json::json!({
+                    let mut details = serde_json::json!({
                         "certificate": c.certificate,
                         "certified": c.certificate.holds(),
                         "attenuated_steps": c.attenuated.iter().filter(|&&a| a).count(),
-                    })
+                    });
+                    // Beside a verdict on V in f64, the f32 one it re-checked.
+                    if let Some(f32_certificate) = &c.f32_certificate {
+                        details["f32_certified"] = f32_certificate.holds().into();
+                    }
+                    details
                 }),
                 states: r.states,
             })

@@ -5,20 +5,34 @@
 //! one batched query of `G` and one batched bisection of `V` against the same encoded context.
 //!
 //! The [`Certificate`] does not trust the search: it evaluates `V` afresh at every state of
-//! the finished trajectory (one batched query) and checks
-//! - `V(x_{k+1} | C) <= beta V(x_k | C)` at every step, and
-//! - `|x_k|^2 <= beta^k V(x_0 | C) / eps` (the exponential bound that follows from it and
-//!   `V >= eps |x|^2`), up to a relative `1e-5` for `f32` rounding of `|x|^2` and `V`.
+//! the finished trajectory (one batched query) and checks the guarantee the search aims at,
+//! with `B` the band ([`CertifiedModel::band`]):
+//! - every `V(x_k | C)` is finite (a rollout whose `V(x_0)` overflowed proves nothing);
+//! - `V(x_{k+1}) <= max(beta V(x_k), B)` at every step: `V(x_{k+1}) / V(x_k) <= beta` at every
+//!   step that ends outside the band, so [`Certificate::max_ratio`], taken over those steps,
+//!   is at most `beta` exactly when this check holds;
+//! - `|x_k|^2 <= max(beta^k V(x_0), B) / eps` at every `k`, up to a relative `1e-5` for the
+//!   `f32` rounding of `|x|^2` and of `V`'s floor `eps |x|^2`.
+//!
+//! The second gives, by induction, `V(x_k) <= max(beta^k V(x_0), B)`: exponential decrease
+//! to the band `{V <= B}` and no exit from it; with `V >= eps |x|^2` the third follows, and
+//! it is checked on its own. With [`Precision::F64`] the same checks run on `V`
+//! re-evaluated in `f64` and the verdict rests on those values.
 
 use serde::Serialize;
 
 use crate::error::CertifyError;
-use crate::gamma::{CertifiedModel, EncodedContext, check_states};
+use crate::gamma::{CertifiedModel, EncodedContext, Precision, check_states};
 
 /// Relative slack of the exponential-bound check for `f32` rounding.
 const BOUND_SLACK: f64 = 1e-5;
 
 /// What a rollout proves about itself.
+///
+/// `holds()` is the verdict: every `V(x_k)` finite, `V(x_{k+1}) <= max(beta V(x_k), band)` at
+/// every step and `|x_k|^2 <= max(beta^k V(x_0), band) / eps` at every state, on `V` in
+/// [`precision`](Self::precision); [`violation`](Self::violation) names the first state where
+/// it fails.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Certificate {
     /// Steps in the rollout.
@@ -31,23 +45,79 @@ pub struct Certificate {
     pub min_gamma: f64,
     /// Median `gamma`.
     pub median_gamma: f64,
-    /// Largest observed `V(x_{k+1}) / V(x_k)` over resolved steps (0 / 0 counts as 0).
+    /// Largest `V(x_{k+1}) / V(x_k)` over the steps that end outside the band
+    /// (`V(x_{k+1}) > band`; infinite where `V(x_k) = 0`), `0` where there are none: at most
+    /// `beta` exactly when `decrease_holds` (and every `V` is finite).
     pub max_ratio: f64,
     /// `beta`.
     pub beta: f64,
-    /// Whether `V(x_{k+1}) <= beta V(x_k) + resolution` held at every step where `V` is
-    /// resolved (at least one of the two values above `resolution`).
+    /// The band `B`: `V(x_{k+1}) <= max(beta V(x_k), B)` is the decrease checked.
+    pub band: f64,
+    /// Whether every `V` is finite and `V(x_{k+1}) <= max(beta V(x_k), band)` at every step.
     pub decrease_holds: bool,
-    /// Whether `|x_k|^2 <= beta^k V(x_0) / eps` held at every step.
+    /// Whether every `V` is finite and `|x_k|^2 <= max(beta^k V(x_0), band) / eps` at every
+    /// step.
     pub exponential_bound_holds: bool,
-    /// The absolute `f32` resolution of `V` (see [`CertifiedModel::resolution`]).
+    /// The absolute `f32` resolution `r` of `V` (see [`CertifiedModel::resolution`]).
     pub resolution: f64,
-    /// Steps where both `V(x_k)` and `V(x_{k+1})` are below `resolution`: the state is in
-    /// the sublevel set `{V <= resolution}`, where `f32` cannot resolve a decrease.
-    pub unresolved_steps: usize,
-    /// Steps where `V` is resolved (`steps - unresolved_steps`) and `gamma < 1`: where the
-    /// certificate changed `G`'s prediction while `f32` could still tell.
-    pub attenuated_resolved_steps: usize,
+    /// Steps that end in the band (`V(x_{k+1}) <= band`), where `V` need not decrease.
+    pub band_steps: usize,
+    /// Steps that end outside the band and have `gamma < 1`: where the certificate changed
+    /// `G`'s prediction to give the decrease.
+    pub attenuated_outside_band: usize,
+    /// The precision of the `V` values the checks ran on.
+    pub precision: Precision,
+    /// The first state where a check fails, and which; `None` where the certificate holds.
+    pub violation: Option<Violation>,
+}
+
+/// Where and why a certificate fails.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Violation {
+    /// The state `x_k` at which the check fails (`0` is the initial state).
+    pub state: usize,
+    /// Which check.
+    pub kind: ViolationKind,
+}
+
+/// The check a [`Violation`] fails.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+#[serde(rename_all = "snake_case", tag = "check")]
+pub enum ViolationKind {
+    /// `V(x_k)` is NaN or infinite.
+    NonFiniteLyapunov,
+    /// `V(x_k) > max(beta V(x_{k-1}), band)`.
+    Increase {
+        /// `V(x_k) / V(x_{k-1})`.
+        ratio: f64,
+    },
+    /// `|x_k|^2 > max(beta^k V(x_0), band) / eps`.
+    ExponentialBound {
+        /// `|x_k|^2`.
+        norm2: f64,
+        /// `max(beta^k V(x_0), band) / eps`.
+        bound: f64,
+    },
+}
+
+impl std::fmt::Display for Violation {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let k = self.state;
+        match &self.kind {
+            ViolationKind::NonFiniteLyapunov => {
+                write!(f, "not certified: V is not finite at x_{k}")
+            }
+            ViolationKind::Increase { ratio } => write!(
+                f,
+                "not certified: V(x_{k}) / V(x_{}) = {ratio} exceeds beta outside the band",
+                k - 1
+            ),
+            ViolationKind::ExponentialBound { norm2, bound } => write!(
+                f,
+                "not certified: |x_{k}|^2 = {norm2} exceeds the exponential bound {bound}"
+            ),
+        }
+    }
 }
 
 impl Certificate {
@@ -56,16 +126,17 @@ impl Certificate {
         self.decrease_holds && self.exponential_bound_holds
     }
 
-    /// Steps where `f32` resolves `V` (the complement of `unresolved_steps`).
-    pub fn resolved_steps(&self) -> usize {
-        self.steps - self.unresolved_steps
+    /// Steps that end outside the band (the complement of `band_steps`).
+    pub fn outside_band_steps(&self) -> usize {
+        self.steps - self.band_steps
     }
 }
 
 /// One certified rollout.
 ///
 /// # Shapes
-/// `states`: `[steps + 1, d]`; `gamma`, `attenuated`: `[steps]`; `lyapunov`: `[steps + 1]`.
+/// `states`: `[steps + 1, d]`; `gamma`, `attenuated`: `[steps]`; `lyapunov` and
+/// `lyapunov_f64`: `[steps + 1]`.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct CertifiedRollout {
     /// The trajectory, `x_0` first.
@@ -76,8 +147,29 @@ pub struct CertifiedRollout {
     pub attenuated: Vec<bool>,
     /// `V(x_k | C)`, evaluated afresh for the certificate.
     pub lyapunov: Vec<f32>,
-    /// The certificate.
+    /// `V(x_k | C)` re-evaluated in `f64` ([`Precision::F64`]).
+    pub lyapunov_f64: Option<Vec<f64>>,
+    /// The certificate: on `lyapunov_f64` where there is one, else on `lyapunov`.
     pub certificate: Certificate,
+    /// The certificate on the `f32` values, beside an `f64` one.
+    pub f32_certificate: Option<Certificate>,
+}
+
+/// Whether `steps` steps of `states` rollouts of dimension `d` fit in memory's address space:
+/// `states * (steps + 1) * d` values, counted without overflow.
+pub(crate) fn check_horizon(states: usize, steps: usize, d: usize) -> Result<(), CertifyError> {
+    steps
+        .checked_add(1)
+        .and_then(|n| n.checked_mul(d))
+        .and_then(|n| n.checked_mul(states.max(1)))
+        .and_then(|n| n.checked_mul(std::mem::size_of::<f64>()))
+        .filter(|&bytes| bytes <= isize::MAX as usize)
+        .map(drop)
+        .ok_or_else(|| {
+            CertifyError::Config(format!(
+                "{steps} steps of {states} rollouts of {d}-dimensional states do not fit in memory"
+            ))
+        })
 }
 
 impl CertifiedModel<'_> {
@@ -94,6 +186,7 @@ impl CertifiedModel<'_> {
     ) -> Result<Vec<CertifiedRollout>, CertifyError> {
         let d = self.dim();
         let s = check_states("initial states", initial_states, d)?;
+        check_horizon(s, steps, d)?;
         let mut trajectories: Vec<Vec<f32>> =
             initial_states.chunks(d).map(<[f32]>::to_vec).collect();
         let mut gammas = vec![Vec::with_capacity(steps); s];
@@ -111,26 +204,39 @@ impl CertifiedModel<'_> {
             current = batch.next_states;
         }
         // V afresh at every state of every trajectory, in chunks of queries on the pool.
-        let lyapunov = self.lyapunov_values(context, &trajectories.concat())?;
+        let all_states = trajectories.concat();
+        let lyapunov = self.lyapunov_values(context, &all_states)?;
+        let lyapunov_f64 = self.lyapunov_values_f64(context, &all_states)?;
         let per_rollout = steps + 1;
         Ok(trajectories
             .into_iter()
             .zip(gammas)
             .zip(attenuated)
-            .zip(fallbacks)
-            .zip(lyapunov.chunks(per_rollout))
-            .map(
-                |((((states, gamma), attenuated), fallback_steps), lyapunov)| {
-                    let certificate = self.certificate(&states, lyapunov, &gamma, fallback_steps);
-                    CertifiedRollout {
-                        states,
-                        gamma,
-                        attenuated,
-                        lyapunov: lyapunov.to_vec(),
-                        certificate,
-                    }
-                },
-            )
+            .enumerate()
+            .map(|(r, ((states, gamma), attenuated))| {
+                let rows = r * per_rollout..(r + 1) * per_rollout;
+                let lyapunov = lyapunov[rows.clone()].to_vec();
+                let wide: Vec<f64> = lyapunov.iter().map(|&v| f64::from(v)).collect();
+                let f32_certificate =
+                    self.certificate(&states, &wide, &gamma, fallbacks[r], Precision::F32);
+                let lyapunov_f64 = lyapunov_f64.as_ref().map(|v| v[rows].to_vec());
+                let (certificate, f32_certificate) = match &lyapunov_f64 {
+                    Some(v) => (
+                        self.certificate(&states, v, &gamma, fallbacks[r], Precision::F64),
+                        Some(f32_certificate),
+                    ),
+                    None => (f32_certificate, None),
+                };
+                CertifiedRollout {
+                    states,
+                    gamma,
+                    attenuated,
+                    lyapunov,
+                    lyapunov_f64,
+                    certificate,
+                    f32_certificate,
+                }
+            })
             .collect())
     }
 
@@ -201,6 +307,7 @@ impl CertifiedModel<'_> {
     ) -> Result<Vec<f32>, CertifyError> {
         let d = self.dim();
         let s = check_states("initial states", initial_states, d)?;
+        check_horizon(s, steps, d)?;
         let mut out = vec![0f32; s * (steps + 1) * d];
         let len = (steps + 1) * d;
         for (r, x0) in initial_states.chunks(d).enumerate() {
@@ -230,58 +337,48 @@ impl CertifiedModel<'_> {
         Ok(out)
     }
 
-    /// Checks a trajectory `[T + 1, d]` against `V` evaluated afresh.
+    /// Checks a trajectory `[T + 1, d]` (`T >= 0`) against `V` evaluated afresh, in `f64`
+    /// with [`Precision::F64`].
     pub fn certify_trajectory(
         &self,
         context: &EncodedContext,
         states: &[f32],
     ) -> Result<Certificate, CertifyError> {
-        check_states("trajectory", states, self.dim())?;
-        let lyapunov = self.lyapunov_values(context, states)?;
-        let steps = lyapunov.len().saturating_sub(1);
-        Ok(self.certificate(states, &lyapunov, &vec![1.0; steps], 0))
+        if check_states("trajectory", states, self.dim())? == 0 {
+            return Err(CertifyError::Shape {
+                what: "trajectory (it needs at least its initial state)",
+                len: 0,
+                dim: self.dim(),
+            });
+        }
+        let steps = states.len() / self.dim() - 1;
+        let gamma = vec![1.0; steps];
+        Ok(match self.lyapunov_values_f64(context, states)? {
+            Some(v) => self.certificate(states, &v, &gamma, 0, Precision::F64),
+            None => {
+                let v: Vec<f64> = self
+                    .lyapunov_values(context, states)?
+                    .into_iter()
+                    .map(f64::from)
+                    .collect();
+                self.certificate(states, &v, &gamma, 0, Precision::F32)
+            }
+        })
     }
 
+    /// The certificate of `states` `[steps + 1, d]` on `lyapunov` `[steps + 1]` (`V` in
+    /// `precision`), `gamma` `[steps]`.
     fn certificate(
         &self,
         states: &[f32],
-        lyapunov: &[f32],
+        lyapunov: &[f64],
         gamma: &[f64],
         fallback_steps: usize,
+        precision: Precision,
     ) -> Certificate {
-        let d = self.dim();
-        let eps = self.lyapunov.warp().eps;
         let steps = gamma.len();
-        let mut max_ratio: f64 = 0.0;
-        let mut decrease_holds = true;
-        let resolution = self.resolution();
-        let mut unresolved_steps = 0;
-        let mut attenuated_resolved_steps = 0;
-        for k in 0..steps {
-            let (now, next) = (lyapunov[k] as f64, lyapunov[k + 1] as f64);
-            if now <= resolution && next <= resolution {
-                // Both values are below what f32 resolves of V: the states lie in the
-                // sublevel set {V <= resolution}, a ratio of rounding errors says nothing.
-                unresolved_steps += 1;
-                decrease_holds &= next.is_finite();
-                continue;
-            }
-            let ratio = if now > 0.0 {
-                next / now
-            } else if next == 0.0 {
-                0.0
-            } else {
-                f64::INFINITY
-            };
-            max_ratio = max_ratio.max(ratio);
-            attenuated_resolved_steps += (gamma[k] < 1.0) as usize;
-            decrease_holds &= next <= self.beta * now + resolution && next.is_finite();
-        }
-        let v0 = lyapunov[0] as f64;
-        let exponential_bound_holds = states.chunks(d).enumerate().all(|(k, x)| {
-            let norm2: f64 = x.iter().map(|&v| (v as f64) * (v as f64)).sum();
-            norm2 <= self.beta.powi(k as i32) * v0 / eps * (1.0 + BOUND_SLACK)
-        });
+        debug_assert_eq!(lyapunov.len(), steps + 1);
+        let checks = self.checks(states, lyapunov, gamma);
         let mut sorted = gamma.to_vec();
         sorted.sort_by(f64::total_cmp);
         Certificate {
@@ -294,20 +391,72 @@ impl CertifiedModel<'_> {
             fallback_steps,
             min_gamma: sorted.first().copied().unwrap_or(1.0),
             median_gamma: if steps == 0 { 1.0 } else { sorted[steps / 2] },
-            max_ratio,
+            max_ratio: checks.max_ratio,
             beta: self.beta,
-            decrease_holds,
-            exponential_bound_holds,
-            resolution,
-            unresolved_steps,
-            attenuated_resolved_steps,
+            band: self.band(),
+            decrease_holds: checks.finite && checks.max_ratio <= self.beta,
+            exponential_bound_holds: checks.finite && checks.bound_holds,
+            resolution: self.resolution(),
+            band_steps: checks.band_steps,
+            attenuated_outside_band: checks.attenuated_outside_band,
+            precision,
+            violation: checks.violation,
         }
     }
 
-    /// The absolute resolution of `V` in `f32`: the warp subtracts `c tanh(Vraw(0))` from
-    /// `c tanh(Vraw(x))`, two numbers up to `c` in size, so `V` carries an absolute rounding
-    /// error of a few `c * 2^-23`. `8 c eps_f32` bounds it with room for the sums after.
-    pub fn resolution(&self) -> f64 {
-        8.0 * self.lyapunov.warp().c * f64::from(f32::EPSILON)
+    /// The certificate's checks over a trajectory, in one pass.
+    fn checks(&self, states: &[f32], lyapunov: &[f64], gamma: &[f64]) -> Checks {
+        let (d, eps, band) = (self.dim(), self.lyapunov.warp().eps, self.band());
+        let mut checks = Checks {
+            finite: true,
+            max_ratio: 0.0,
+            bound_holds: true,
+            band_steps: 0,
+            attenuated_outside_band: 0,
+            violation: None,
+        };
+        let v0 = lyapunov[0];
+        for (k, (x, &v)) in states.chunks(d).zip(lyapunov).enumerate() {
+            if !v.is_finite() {
+                checks.finite = false;
+                checks.fail(k, ViolationKind::NonFiniteLyapunov);
+                continue;
+            }
+            if k > 0 && v > band {
+                let now = lyapunov[k - 1];
+                let ratio = if now > 0.0 { v / now } else { f64::INFINITY };
+                checks.max_ratio = checks.max_ratio.max(ratio);
+                checks.attenuated_outside_band += usize::from(gamma[k - 1] < 1.0);
+                if !(ratio <= self.beta) {
+                    checks.fail(k, ViolationKind::Increase { ratio });
+                }
+            } else if k > 0 {
+                checks.band_steps += 1;
+            }
+            let norm2: f64 = x.iter().map(|&c| f64::from(c) * f64::from(c)).sum();
+            let bound = (self.beta.powf(k as f64) * v0).max(band) / eps;
+            if !(norm2 <= bound * (1.0 + BOUND_SLACK)) {
+                checks.bound_holds = false;
+                checks.fail(k, ViolationKind::ExponentialBound { norm2, bound });
+            }
+        }
+        checks
+    }
+}
+
+/// What [`CertifiedModel::checks`] finds.
+struct Checks {
+    finite: bool,
+    max_ratio: f64,
+    bound_holds: bool,
+    band_steps: usize,
+    attenuated_outside_band: usize,
+    violation: Option<Violation>,
+}
+
+impl Checks {
+    /// Records a failed check at state `state`, keeping the first.
+    fn fail(&mut self, state: usize, kind: ViolationKind) {
+        self.violation.get_or_insert(Violation { state, kind });
     }
 }

@@ -1,7 +1,7 @@
 //! The guarantee: for any weights, contexts and states the certified step decreases V.
 
 use lilad_certify::{
-    CertifiedModel, CertifyConfig, CertifyError, GAMMA_CHUNK, GammaBatch, GammaMode,
+    CertifiedModel, CertifyConfig, CertifyError, GAMMA_CHUNK, GammaBatch, GammaMode, ViolationKind,
 };
 use lilad_icl_transformer::{InContextTransformer, InContextTransformerConfig};
 use lilad_lyapunov::{LyapunovConfig, LyapunovModel};
@@ -78,10 +78,13 @@ proptest! {
         let v_now = model.lyapunov_values(&ctx, &states).unwrap();
         for i in 0..16 {
             prop_assert!((0.0..=1.0).contains(&batch.gamma[i]));
+            // The step's guarantee, and below it the search's target, strictly.
+            let guarantee = (BETA * v_now[i] as f64).max(model.band());
             prop_assert!(
-                (v_next[i] as f64) <= BETA * v_now[i] as f64,
-                "state {i}: V(next) = {} > beta V(x) = {} (gamma {})", v_next[i], BETA * v_now[i] as f64, batch.gamma[i]
+                (v_next[i] as f64) <= guarantee,
+                "state {i}: V(next) = {} > max(beta V(x), B) = {guarantee} (gamma {})", v_next[i], batch.gamma[i]
             );
+            prop_assert!(batch.fallback[i] || (v_next[i] as f64) < model.target(v_now[i]));
         }
     }
 
@@ -102,20 +105,21 @@ proptest! {
             prop_assert_eq!(rollout.states.len(), 26 * D);
             // The certificate's check agrees with an independent re-check of the trajectory.
             prop_assert!(model.certify_trajectory(&ctx, &rollout.states).unwrap().decrease_holds);
-            // Attenuated steps counted where f32 resolves V, recounted from gamma and V.
+            // Attenuated steps counted outside the band, recounted from gamma and V.
             let c = &rollout.certificate;
-            let resolved: Vec<bool> = rollout
+            let outside: Vec<bool> = rollout
                 .lyapunov
                 .windows(2)
-                .map(|w| w[0] as f64 > c.resolution || w[1] as f64 > c.resolution)
+                .map(|w| w[1] as f64 > c.band)
                 .collect();
-            let attenuated = resolved
+            let attenuated = outside
                 .iter()
                 .zip(&rollout.gamma)
-                .filter(|&(&r, &g)| r && g < 1.0)
+                .filter(|&(&o, &g)| o && g < 1.0)
                 .count();
-            prop_assert_eq!(c.attenuated_resolved_steps, attenuated);
-            prop_assert_eq!(c.resolved_steps(), resolved.iter().filter(|&&r| r).count());
+            prop_assert_eq!(c.attenuated_outside_band, attenuated);
+            prop_assert_eq!(c.outside_band_steps(), outside.iter().filter(|&&o| o).count());
+            prop_assert_eq!(c.violation.as_ref(), None);
         }
     }
 }
@@ -144,7 +148,12 @@ fn gamma_is_one_exactly_where_there_is_no_violation_and_the_bracket_is_tight() {
         let prediction = model.predict(&ctx, &states).unwrap();
         let v_pred = model.lyapunov_values(&ctx, &prediction).unwrap();
         let v_now = model.lyapunov_values(&ctx, &states).unwrap();
-        let target = |i: usize| BETA * (1.0 - config.margin) * v_now[i] as f64;
+        // The documented target, from the documented constants.
+        let r = 8.0 * v.warp().c * f64::from(f32::EPSILON);
+        assert_eq!(model.resolution(), r);
+        assert_eq!(model.band(), 4.0 * r);
+        let target =
+            |i: usize| (BETA * (1.0 - config.margin) * v_now[i] as f64).max(4.0 * r) - 2.0 * r;
         for i in 0..64 {
             if (v_pred[i] as f64) < target(i) {
                 seen.0 += 1;
@@ -219,18 +228,156 @@ fn the_largest_root_mode_is_never_below_plain_bisection() {
 }
 
 #[test]
-fn the_origin_stays_put_and_overflowing_states_fall_back_to_it() {
+fn the_origin_stays_in_the_band_and_overflowing_states_fall_back_to_it() {
     let (g, v) = paper_models(3);
     let model = CertifiedModel::new(&g, &v, BETA, CertifyConfig::default()).unwrap();
     let (cx, cy) = context(5, 4);
     let ctx = model.encode(&cx, &cy).unwrap();
     let states = [0.0, 0.0, 0.0, 3e30, -3e30, 1e30];
     let batch = model.gamma(&ctx, &states).unwrap();
-    assert_eq!(batch.gamma[0], 0.0);
-    assert_eq!(&batch.next_states[..D], &[0.0; D]);
     assert!(!batch.fallback[0], "the origin is not a fallback");
+    let v_next = model
+        .lyapunov_values(&ctx, &batch.next_states[..D])
+        .unwrap()[0];
+    assert!(
+        (v_next as f64) < model.band() - 2.0 * model.resolution(),
+        "V(next) = {v_next} at the origin"
+    );
     assert!(batch.fallback[1] && batch.gamma[1] == 0.0, "{batch:?}");
     assert_eq!(&batch.next_states[D..], &[0.0; D]);
+}
+
+/// A `G` of the form `M(x, C) x` (a fixed origin) with the head's bias, `M`'s offset, set to 3
+/// in every entry: `G(x)` is about `9e38` in each component at `x = (1e38, 1e38, 1e38)`, past
+/// `f32`'s range.
+#[test]
+fn the_fallback_gives_the_origin_where_g_overflows() {
+    let (mut g, v) = models_with(6, 0, true, false);
+    let device = g.device();
+    let width = g.config().head_width();
+    g.head.bias = Some(burn::module::Param::from_tensor(
+        lilad_tensor::tensor_from_f32(&vec![3.0; width], [width], &device),
+    ));
+    let model = CertifiedModel::new(&g, &v, BETA, CertifyConfig::default()).unwrap();
+    let (cx, cy) = context(6, 4);
+    let ctx = model.encode(&cx, &cy).unwrap();
+    let states = [1e38, 1e38, 1e38, -1e38, -1e38, -1e38];
+    let prediction = model.predict(&ctx, &states).unwrap();
+    assert!(
+        prediction.iter().all(|p| p.is_infinite()),
+        "the test needs G to overflow: {prediction:?}"
+    );
+    let batch = model.gamma(&ctx, &states).unwrap();
+    assert_eq!(batch.fallback, [true, true]);
+    assert_eq!(batch.next_states, [0.0; 2 * D]);
+    // The rollout goes on from the origin (a NaN state would be an error here).
+    let rollouts = model.rollout(&ctx, &states[..D], 3).unwrap();
+    assert_eq!(rollouts[0].certificate.fallback_steps, 1);
+    assert!(rollouts[0].states[D..].iter().all(|x| x.is_finite()));
+}
+
+#[test]
+fn a_rollout_whose_v_overflows_at_x0_is_not_certified() {
+    let (g, v) = paper_models(3);
+    let model = CertifiedModel::new(&g, &v, BETA, CertifyConfig::default()).unwrap();
+    let (cx, cy) = context(5, 4);
+    let ctx = model.encode(&cx, &cy).unwrap();
+    let x0 = [3e30, -3e30, 1e30];
+    assert!(model.lyapunov_values(&ctx, &x0).unwrap()[0].is_infinite());
+    let rollout = model.rollout(&ctx, &x0, 5).unwrap().remove(0);
+    let c = &rollout.certificate;
+    assert!(
+        !c.holds() && !c.decrease_holds && !c.exponential_bound_holds,
+        "{c:?}"
+    );
+    let violation = c.violation.as_ref().expect("a violation");
+    assert_eq!(violation.state, 0);
+    assert_eq!(violation.kind, ViolationKind::NonFiniteLyapunov);
+    assert_eq!(
+        violation.to_string(),
+        "not certified: V is not finite at x_0"
+    );
+}
+
+/// A state `t u` along `u` whose `V` lies in `(lo, hi)`, by bisection on `t`.
+fn state_with_v_between(
+    model: &CertifiedModel<'_>,
+    ctx: &lilad_certify::EncodedContext,
+    lo: f64,
+    hi: f64,
+) -> Vec<f32> {
+    let u = [0.6f32, -0.3, 0.2];
+    let (mut a, mut b) = (0.0f32, 1.0f32);
+    for _ in 0..60 {
+        let t = 0.5 * (a + b);
+        let x: Vec<f32> = u.iter().map(|c| c * t).collect();
+        let value = model.lyapunov_values(ctx, &x).unwrap()[0] as f64;
+        if value <= lo {
+            a = t;
+        } else if value >= hi {
+            b = t;
+        } else {
+            return x;
+        }
+    }
+    panic!("no state with V in ({lo}, {hi})");
+}
+
+/// `V` kept constant just above the band: no decrease, so no certificate, and the ratio says
+/// the same as the verdict.
+#[test]
+fn a_constant_v_above_the_band_is_not_certified() {
+    let (g, v) = paper_models(2);
+    let model = CertifiedModel::new(&g, &v, BETA, CertifyConfig::default()).unwrap();
+    let (cx, cy) = context(4, 4);
+    let ctx = model.encode(&cx, &cy).unwrap();
+    // Above B but below resolution / (1 - beta), where a decrease tolerated up to an absolute
+    // resolution would pass a constant V.
+    let band = model.band();
+    let x = state_with_v_between(&model, &ctx, 1.2 * band, model.resolution() / (1.0 - BETA));
+    let trajectory = x.repeat(4);
+    let c = model.certify_trajectory(&ctx, &trajectory).unwrap();
+    assert!(!c.decrease_holds && !c.holds(), "{c:?}");
+    assert_eq!(c.max_ratio, 1.0);
+    assert!(c.max_ratio > c.beta);
+    assert_eq!(c.band_steps, 0);
+    assert!(matches!(
+        c.violation.as_ref().map(|v| (&v.kind, v.state)),
+        Some((ViolationKind::Increase { .. }, 1))
+    ));
+    // Inside the band, a constant V is what the guarantee allows.
+    let inside = state_with_v_between(&model, &ctx, 0.1 * band, 0.9 * band).repeat(4);
+    let c = model.certify_trajectory(&ctx, &inside).unwrap();
+    assert!(c.decrease_holds, "{c:?}");
+    assert_eq!((c.band_steps, c.max_ratio), (3, 0.0));
+}
+
+#[test]
+fn an_empty_trajectory_is_an_error_not_a_panic() {
+    let (g, v) = paper_models(1);
+    let model = CertifiedModel::new(&g, &v, BETA, CertifyConfig::default()).unwrap();
+    let (cx, cy) = context(2, 4);
+    let ctx = model.encode(&cx, &cy).unwrap();
+    let err = model.certify_trajectory(&ctx, &[]).unwrap_err();
+    assert!(err.to_string().contains("initial state"), "{err}");
+    let c = model.certify_trajectory(&ctx, &[0.1, 0.2, 0.3]).unwrap();
+    assert_eq!(c.steps, 0);
+}
+
+#[test]
+fn a_horizon_that_cannot_fit_in_memory_is_an_error_not_an_abort() {
+    let (g, v) = paper_models(1);
+    let model = CertifiedModel::new(&g, &v, BETA, CertifyConfig::default()).unwrap();
+    let (cx, cy) = context(2, 4);
+    let ctx = model.encode(&cx, &cy).unwrap();
+    for steps in [usize::MAX, usize::MAX / 2] {
+        let err = model.rollout(&ctx, &[0.1, 0.2, 0.3], steps).unwrap_err();
+        assert!(err.to_string().contains("do not fit in memory"), "{err}");
+        let err = model
+            .plain_rollout(&ctx, &[0.1, 0.2, 0.3], steps)
+            .unwrap_err();
+        assert!(err.to_string().contains("do not fit in memory"), "{err}");
+    }
 }
 
 #[test]
@@ -346,7 +493,7 @@ fn a_batch_of_several_chunks_is_certified_chunk_by_chunk_whatever_the_threads() 
     let v_next = model.lyapunov_values(&ctx, &one.next_states).unwrap();
     for (i, (&next, &state)) in v_next.iter().zip(&one.v_state).enumerate() {
         assert!(
-            (next as f64) < BETA * state as f64 || state == 0.0,
+            (next as f64) < model.target(state),
             "state {i}: V {state} -> {next}"
         );
     }

@@ -145,12 +145,12 @@ pub struct CertificateSummary {
     pub mean_attenuated_fraction: f64,
     /// Smallest `gamma` of any step.
     pub min_gamma: f64,
-    /// Largest `V(x_{k+1}) / V(x_k)` of any resolved step.
+    /// Largest `V(x_{k+1}) / V(x_k)` of any step that ends outside the band.
     pub max_ratio: f64,
     /// Steps where the safe fallback `gamma = 0` was taken, in all.
     pub fallback_steps: usize,
-    /// Steps where `f32` cannot resolve `V` (in `{V <= resolution}`), in all.
-    pub unresolved_steps: usize,
+    /// Steps that end in the band `{V <= B}`, in all.
+    pub band_steps: usize,
 }
 
 impl CertificateSummary {
@@ -173,7 +173,7 @@ impl CertificateSummary {
         };
         self.max_ratio = self.max_ratio.max(c.max_ratio);
         self.fallback_steps += c.fallback_steps;
-        self.unresolved_steps += c.unresolved_steps;
+        self.band_steps += c.band_steps;
     }
 }
 

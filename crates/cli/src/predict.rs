@@ -70,6 +70,11 @@ pub struct Args {
     /// LILAD's gamma search: bisection, or largest-root[:K] (a K-point grid, then bisection).
     #[arg(long, default_value = "bisection", value_parser = crate::util::parse_gamma_mode)]
     gamma_mode: GammaMode,
+    /// The precision the certificates rest on: f32 (`V` as the model runs), or f64 (`V`
+    /// re-evaluated in double precision on the CPU at every state; the f32 verdict is kept
+    /// beside it).
+    #[arg(long, default_value = "f32", value_parser = crate::util::parse_precision)]
+    recheck: lilad_certify::Precision,
     /// Backend: ndarray, flex or wgpu (when built with it).
     #[arg(long, default_value_t = BackendKind::default())]
     backend: BackendKind,
@@ -85,6 +90,12 @@ struct Prediction {
     /// `V` at each state, in the model's (scaled) coordinates (LILAD).
     lyapunov: Option<Vec<f32>>,
     certificate: Option<lilad_certify::Certificate>,
+    /// `V` at each state in `f64`, with `--recheck f64` (the certificate rests on it).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    lyapunov_f64: Option<Vec<f64>>,
+    /// The certificate on the `f32` values, beside one on `f64` values.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    f32_certificate: Option<lilad_certify::Certificate>,
     /// The equilibrium `x*` the model's pool subtracted: `states` are in the recorded
     /// coordinates, `lyapunov` and the certificate about `x - x*`.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -141,6 +152,7 @@ pub fn run(args: Args) -> Result<()> {
     let (cx, cy) = (to_f32(&pairs.states), to_f32(&pairs.next_states));
     let certify = CertifyConfig {
         mode: args.gamma_mode,
+        recheck: args.recheck,
         ..CertifyConfig::default()
     };
     let method = InContextMethod::new(&model, name, certify).in_recorded_coordinates();
@@ -174,12 +186,23 @@ fn run_single(
             .as_ref()
             .map_or_else(|| vec![1.0; args.steps], |c| c.gamma.clone()),
         lyapunov: rollout.certified.as_ref().map(|c| c.lyapunov.clone()),
+        lyapunov_f64: rollout
+            .certified
+            .as_ref()
+            .and_then(|c| c.lyapunov_f64.clone()),
+        f32_certificate: rollout
+            .certified
+            .as_ref()
+            .and_then(|c| c.f32_certificate.clone()),
         certificate: rollout.certified.map(|c| c.certificate),
         shift: model.info.shift.clone(),
     };
     write_prediction(args, &prediction, d)?;
     if let Some(certificate) = &prediction.certificate {
         eprintln!("{}", certificate_line(certificate));
+    }
+    if let Some(f32_certificate) = &prediction.f32_certificate {
+        eprintln!("re-checked from {}", certificate_line(f32_certificate));
     }
     Ok(())
 }
@@ -291,22 +314,23 @@ fn write_prediction(args: &Args, prediction: &Prediction, d: usize) -> Result<()
     Ok(())
 }
 
-/// `certificate: decrease holds at every step, ...`: the rollout's certificate in one line.
+/// `certificate (V in f32, band 3.8e-6): decrease holds at every step, ...`: the rollout's
+/// certificate in one line, with the first violation where there is one.
 fn certificate_line(certificate: &lilad_certify::Certificate) -> String {
-    format!(
-        "certificate: decrease {} at every step, exponential bound {}; {:.1}% of steps attenuated",
-        if certificate.decrease_holds {
-            "holds"
-        } else {
-            "FAILS"
-        },
-        if certificate.exponential_bound_holds {
-            "holds"
-        } else {
-            "FAILS"
-        },
+    let verdict = |holds: bool| if holds { "holds" } else { "FAILS" };
+    let mut line = format!(
+        "certificate (V in {}, band {:.2e}): decrease {} at every step, exponential bound {}; \
+         {:.1}% of steps attenuated",
+        certificate.precision.name(),
+        certificate.band,
+        verdict(certificate.decrease_holds),
+        verdict(certificate.exponential_bound_holds),
         100.0 * certificate.attenuated_fraction
-    )
+    );
+    if let Some(violation) = &certificate.violation {
+        line.push_str(&format!("; {violation}"));
+    }
+    line
 }
 
 /// The prediction on stdout, or atomically into `out`.

@@ -71,6 +71,11 @@ pub struct Args {
     /// same with any N.
     #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
     jobs: Option<u64>,
+    /// The precision LILAD's certificates rest on: f32, or f64 (`V` re-evaluated in double
+    /// precision at every state of every certified rollout; the table says where the two
+    /// verdicts differ).
+    #[arg(long, default_value = "f32", value_parser = crate::util::parse_precision)]
+    recheck: lilad_certify::Precision,
     #[command(flatten)]
     report: ReportArgs,
 }
@@ -96,6 +101,7 @@ impl Args {
             icl_config: self.icl_config,
             lilad_from_scratch: self.lilad_from_scratch,
             jobs: self.jobs.map(|n| n as usize),
+            recheck: self.recheck,
             table,
             stress,
             command,

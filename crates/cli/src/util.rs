@@ -106,6 +106,16 @@ pub fn parse_gamma_mode(text: &str) -> Result<lilad_certify::GammaMode, String> 
     }
 }
 
+/// `--recheck`: `f32` (the certificate on `V` as the models run) or `f64` (every state's `V`
+/// re-evaluated in double precision on the CPU, the verdict on those values).
+pub fn parse_precision(text: &str) -> Result<lilad_certify::Precision, String> {
+    match text {
+        "f32" => Ok(lilad_certify::Precision::F32),
+        "f64" => Ok(lilad_certify::Precision::F64),
+        _ => Err(format!("`{text}`: expected `f32` or `f64`")),
+    }
+}
+
 /// Writes `value` as JSON to `path` atomically ([`lilad_trainer::write_atomic`]: a temporary
 /// file beside it, then a rename), so an interrupted run leaves the old file or the new one,
 /// never half of one. `option` (the command-line option that named `path`) starts the error.

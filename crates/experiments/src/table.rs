@@ -201,10 +201,14 @@ pub struct CertificateSummary {
     pub certified: usize,
     /// Rollouts.
     pub rollouts: usize,
-    /// Steps attenuated (`gamma < 1`) where `f32` resolves `V`.
-    pub attenuated_resolved: usize,
-    /// Steps where `f32` resolves `V`.
-    pub resolved: usize,
+    /// Steps that end outside the certificate's band and were attenuated (`gamma < 1`).
+    pub attenuated_outside_band: usize,
+    /// Steps that end outside the certificate's band.
+    pub outside_band: usize,
+    /// Rollouts whose certificate was re-checked on `V` in `f64` (`--recheck f64`).
+    pub rechecked: usize,
+    /// Of those, the rollouts whose `f64` verdict differs from the `f32` one.
+    pub recheck_differs: usize,
 }
 
 impl CertificateSummary {
@@ -220,8 +224,13 @@ impl CertificateSummary {
             let count = |field: &str| certificate[field].as_u64().unwrap_or(0) as usize;
             summary.rollouts += 1;
             summary.certified += details["certified"].as_bool().unwrap_or(false) as usize;
-            summary.attenuated_resolved += count("attenuated_resolved_steps");
-            summary.resolved += count("steps") - count("unresolved_steps");
+            summary.attenuated_outside_band += count("attenuated_outside_band");
+            summary.outside_band += count("steps") - count("band_steps");
+            if let Some(f32_certified) = details["f32_certified"].as_bool() {
+                summary.rechecked += 1;
+                summary.recheck_differs +=
+                    usize::from(Some(f32_certified) != details["certified"].as_bool());
+            }
         }
         summary
     }
@@ -234,14 +243,16 @@ impl CertificateSummary {
             .fold(Self::default(), |a, b| Self {
                 certified: a.certified + b.certified,
                 rollouts: a.rollouts + b.rollouts,
-                attenuated_resolved: a.attenuated_resolved + b.attenuated_resolved,
-                resolved: a.resolved + b.resolved,
+                attenuated_outside_band: a.attenuated_outside_band + b.attenuated_outside_band,
+                outside_band: a.outside_band + b.outside_band,
+                rechecked: a.rechecked + b.rechecked,
+                recheck_differs: a.recheck_differs + b.recheck_differs,
             })
     }
 
-    /// Share of the resolved steps that were attenuated.
+    /// Share of the steps outside the band that were attenuated.
     pub fn attenuated_share(&self) -> f64 {
-        self.attenuated_resolved as f64 / self.resolved.max(1) as f64
+        self.attenuated_outside_band as f64 / self.outside_band.max(1) as f64
     }
 }
 
@@ -515,15 +526,15 @@ fn certificates_markdown(out: &mut String, results: &[SystemResults]) {
     }
     let _ = writeln!(
         out,
-        "\nLILAD's certificates: rollouts certified, and the share of the steps where `f32` \
-         resolves `V` that the certificate attenuated (`gamma < 1`):\n"
+        "\nLILAD's certificates: rollouts certified, and the share of the steps outside the \
+         band `{{V <= B}}` that the certificate attenuated (`gamma < 1`):\n"
     );
     let _ = writeln!(
         out,
         "| Env | certified | attenuated | certified (out of the box) | attenuated (out of the box) |"
     );
     let _ = writeln!(out, "|---|---|---|---|---|");
-    for (name, [in_box, out_of_box]) in rows {
+    for (name, [in_box, out_of_box]) in &rows {
         let cell = |c: CertificateSummary| {
             if c.rollouts == 0 {
                 ["—".to_string(), "—".to_string()]
@@ -534,9 +545,19 @@ fn certificates_markdown(out: &mut String, results: &[SystemResults]) {
                 ]
             }
         };
-        let [a, b] = cell(in_box);
-        let [c, d] = cell(out_of_box);
+        let [a, b] = cell(*in_box);
+        let [c, d] = cell(*out_of_box);
         let _ = writeln!(out, "| {name} | {a} | {b} | {c} | {d} |");
+    }
+    let summaries = rows.iter().flat_map(|(_, cells)| cells);
+    let rechecked: usize = summaries.clone().map(|c| c.rechecked).sum();
+    let differs: usize = summaries.map(|c| c.recheck_differs).sum();
+    if rechecked > 0 {
+        let _ = writeln!(
+            out,
+            "\nThe certificates rest on `V` re-evaluated in `f64`; the `f32` verdict differs on \
+             {differs} of {rechecked} rollouts."
+        );
     }
 }
 
@@ -863,17 +884,17 @@ mod tests {
         );
     }
 
-    /// A LILAD evaluation whose rollouts carry certificates: `attenuated` of `resolved`
-    /// resolved steps each, one rollout uncertified.
-    fn certified(maes: &[f64], attenuated: u64, resolved: u64) -> Evaluation {
+    /// A LILAD evaluation whose rollouts carry certificates: `attenuated` of `outside` steps
+    /// outside the band each, one rollout uncertified.
+    fn certified(maes: &[f64], attenuated: u64, outside: u64) -> Evaluation {
         let mut e = evaluation("lilad", maes);
         for (i, rollout) in e.rollouts.iter_mut().enumerate() {
             rollout.details = Some(serde_json::json!({
                 "certified": i != 0,
                 "certificate": {
-                    "steps": resolved + 5,
-                    "unresolved_steps": 5,
-                    "attenuated_resolved_steps": attenuated,
+                    "steps": outside + 5,
+                    "band_steps": 5,
+                    "attenuated_outside_band": attenuated,
                 },
             }));
         }
@@ -918,8 +939,10 @@ mod tests {
             CertificateSummary {
                 certified: 1,
                 rollouts: 2,
-                attenuated_resolved: 2,
-                resolved: 20,
+                attenuated_outside_band: 2,
+                outside_band: 20,
+                rechecked: 0,
+                recheck_differs: 0,
             }
         );
         let columns = [Column::Icl, Column::Lilad, Column::LiladUncertified];

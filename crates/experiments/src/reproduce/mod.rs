@@ -28,7 +28,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use lilad_certify::CertifyConfig;
+use lilad_certify::{CertifyConfig, Precision};
 use lilad_dataset::{StressSweep, TaskPool, TestProtocol};
 use lilad_systems::SystemSpec;
 use lilad_tensor::BackendKind;
@@ -71,6 +71,9 @@ pub struct Options {
     pub lilad_from_scratch: bool,
     /// How many models train at once (`None`: [`default_jobs`]).
     pub jobs: Option<usize>,
+    /// The precision LILAD's certificates rest on ([`Precision::F64`]: `V` re-evaluated in
+    /// `f64` at every state; the certificate table says where the verdicts differ).
+    pub recheck: Precision,
     /// Evaluate the table's protocols (`table1.*`, Figures 1 and 2).
     pub table: bool,
     /// Run the stress sweep (`stress.*`, Figure 3).
@@ -102,6 +105,7 @@ impl Options {
             icl_config: None,
             lilad_from_scratch: false,
             jobs: None,
+            recheck: Precision::F32,
             table: true,
             stress: true,
             command: Vec::new(),
@@ -266,7 +270,10 @@ impl<'r> Reproduction<'r> {
             pools: options.out.join("pools"),
             methods,
             configs,
-            certify: CertifyConfig::default(),
+            certify: CertifyConfig {
+                recheck: options.recheck,
+                ..CertifyConfig::default()
+            },
             observer,
             matrix,
             stages: Vec::new(),
