@@ -286,6 +286,37 @@ fn a_trained_model_predicts_from_a_users_pairs_and_rejects_a_wrong_dimension() {
         .map(|v| v.as_f64().unwrap())
         .collect();
     assert!(v.windows(2).all(|w| w[1] <= 0.995 * w[0] + 1e-9), "{v:?}");
+    assert_eq!(prediction["certificate"]["precision"], "f32");
+
+    // The same rollout with its certificate on V in f64, the f32 one beside it.
+    let out = predict(
+        &context,
+        &["--steps", "30", "--format", "json", "--recheck", "f64"],
+    );
+    assert!(out.status.success(), "{}", stderr(&out));
+    let rechecked: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(rechecked["states"], prediction["states"]);
+    assert_eq!(rechecked["certificate"]["precision"], "f64");
+    assert_eq!(rechecked["f32_certificate"], prediction["certificate"]);
+    assert_eq!(rechecked["certificate"]["decrease_holds"], true);
+    let v64 = rechecked["lyapunov_f64"].as_array().unwrap();
+    assert_eq!(v64.len(), 31);
+    for (a, b) in v64.iter().zip(&v) {
+        let a = a.as_f64().unwrap();
+        assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "f64 {a}, f32 {b}");
+    }
+    assert!(
+        stderr(&out).contains("certificate (V in f64"),
+        "{}",
+        stderr(&out)
+    );
+    let out = predict(&context, &["--steps", "3", "--recheck", "f16"]);
+    assert!(!out.status.success());
+    assert!(
+        stderr(&out).contains("expected `f32` or `f64`"),
+        "{}",
+        stderr(&out)
+    );
 
     // Three steps with the context in `wrong`.
     let wrong = dir.path().join("wrong.csv");
