@@ -16,11 +16,11 @@
 //!   origin, `gamma = 0` and the next state exactly `0` whatever `G(x)` is, reported in
 //!   [`GammaBatch::fallback`].
 //!
-//! Why `t` sits below the guarantee: the relative `margin` (default `1e-4`) absorbs rounding
+//! Why `t` sits below the guarantee: the relative `margin` (default `1e-4`) absorbs errors
 //! relative to `V`, and the absolute `2 r` an error of up to `r` in each of the two values
-//! (`(1 + beta) r <= 2 r`), so the guarantee still holds for any evaluation of `V` within `r`
-//! of this one: another batch, another backend, or the `f64` re-check
-//! ([`Precision::F64`]). `B - 2 r = 2 r > 0` keeps `t` positive, which the bisection needs at
+//! (`(1 + beta) r <= 2 r`), so the guarantee still holds for any evaluation of `V` within
+//! `r + (margin / 2) V` of this one (docs/certify.md has the arithmetic): another batch,
+//! another backend, or the `f64` re-check ([`Precision::F64`]). `B - 2 r = 2 r > 0` keeps `t` positive, which the bisection needs at
 //! states where `V` is `0` or tiny.
 //!
 //! Every state of a batch is bisected together on one encoded context: each bisection step is
