@@ -191,3 +191,29 @@ pub enum RecordedError {
         detail: String,
     },
 }
+
+/// The most characters of a file's contents an error quotes ([`quoted`]).
+pub const QUOTE_LIMIT: usize = 200;
+
+/// `text` (a file's contents, or a parser's message that quotes them) as an error may quote
+/// it: whole when it has at most [`QUOTE_LIMIT`] characters, else its first and last
+/// `QUOTE_LIMIT / 2` with an ellipsis between and the total length after. A file's field or
+/// header can be any length; a message about it stays a few lines.
+///
+/// ```
+/// use lilad_dataset::quoted;
+///
+/// assert_eq!(quoted("1.5e"), "1.5e");
+/// let long = quoted(&"[".repeat(100_000));
+/// assert!(long.len() < 300 && long.contains("…") && long.contains("100000 characters"));
+/// ```
+pub fn quoted(text: &str) -> String {
+    let length = text.chars().count();
+    if length <= QUOTE_LIMIT {
+        return text.to_owned();
+    }
+    let half = QUOTE_LIMIT / 2;
+    let head: String = text.chars().take(half).collect();
+    let tail: String = text.chars().skip(length - half).collect();
+    format!("{head} … {tail} ({length} characters in all)")
+}

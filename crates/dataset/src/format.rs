@@ -307,8 +307,12 @@ pub(crate) fn read(path: &Path) -> Result<PoolData, PoolError> {
     if crc32fast::hash(&json) != stored_crc {
         return Err(corrupted("header checksum mismatch".into()));
     }
-    let header: PoolHeader = serde_json::from_slice(&json)
-        .map_err(|e| corrupted(format!("header does not parse: {e}")))?;
+    let header: PoolHeader = serde_json::from_slice(&json).map_err(|e| {
+        corrupted(format!(
+            "header does not parse: {}",
+            crate::quoted(&e.to_string())
+        ))
+    })?;
     if header.parameters.len() != header.tasks
         || header
             .parameters

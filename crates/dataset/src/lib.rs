@@ -19,6 +19,7 @@
 //!   per task).
 //! - [`recorded`]: pools from a user's own recorded trajectories (one directory per task,
 //!   CSV or `.npy` files), with held-out tasks kept whole for evaluation.
+//! - [`npy`]: blocks of rows of a `.npy` matrix read on demand, for files too large to hold.
 //! - [`atomic`]: files written under a temporary name and renamed into place when complete.
 //! - [`StateScale`]: optional per-coordinate scaling for learning. Scale only, never shift: the
 //!   origin must stay the equilibrium.
@@ -54,6 +55,7 @@ pub mod comparison;
 mod error;
 pub mod evaluation;
 mod format;
+pub mod npy;
 mod pairs;
 mod pool;
 mod prompts;
@@ -66,7 +68,7 @@ pub use beta::{BetaSuggestion, TaskBeta, suggest_beta};
 pub use comparison::{
     BootstrapConfig, Comparison, ComparisonError, PairedSample, Verdict, compare,
 };
-pub use error::{PoolError, RecordedError};
+pub use error::{PoolError, QUOTE_LIMIT, RecordedError, quoted};
 pub use evaluation::{
     AdaptedDynamics, ContextPairs, DynamicsMethod, Evaluation, EvaluationError, MethodRollout,
     RolloutScore, Summary, evaluate, evaluate_protocols,

@@ -284,7 +284,7 @@ impl TaskPool {
         if pool.header.system != spec.name || pool.header.dim != spec.dim() {
             return Err(wrong(format!(
                 "pool of system `{}` (dimension {}), expected `{}` (dimension {})",
-                pool.header.system,
+                crate::quoted(&pool.header.system),
                 pool.header.dim,
                 spec.name,
                 spec.dim()

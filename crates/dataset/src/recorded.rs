@@ -24,7 +24,7 @@ use ndarray::Array2;
 use ndarray_npy::{ReadDataError, ReadNpyError, ReadableElement};
 use rand::seq::SliceRandom;
 
-use crate::error::RecordedError;
+use crate::error::{RecordedError, quoted};
 use crate::format::{HeldOutHeader, RecordedHeader};
 use crate::pool::{RECORDED_FINGERPRINT, TaskPool};
 
@@ -448,69 +448,194 @@ pub fn read_trajectory(path: &Path) -> Result<(Trajectory, Vec<String>), Recorde
 /// A CSV matrix: `(columns, rows row-major, header names)`. Rows are file lines; a first line
 /// that is not all numbers is the header.
 pub fn read_csv_matrix(path: &Path) -> Result<(usize, Vec<f64>, Vec<String>), RecordedError> {
-    let mut reader = csv::ReaderBuilder::new()
-        .has_headers(false)
-        .flexible(true)
-        .trim(csv::Trim::All)
-        .comment(Some(b'#'))
-        .from_path(path)
-        .map_err(|err| csv_error(path, err))?;
-    let (mut names, mut values, mut dim) = (Vec::new(), Vec::new(), 0);
-    for record in reader.records() {
-        let record = record.map_err(|err| csv_error(path, err))?;
-        let line = record.position().map_or(0, csv::Position::line);
-        let parsed: Vec<Result<f64, _>> = record.iter().map(str::parse::<f64>).collect();
-        if dim == 0 && names.is_empty() && values.is_empty() && parsed.iter().any(Result::is_err) {
-            names = record.iter().map(str::to_string).collect();
-            dim = names.len();
-            continue;
-        }
-        if dim == 0 {
-            dim = record.len();
-        }
-        if record.len() != dim {
-            return Err(RecordedError::Ragged {
-                path: path.to_owned(),
-                line,
-                found: record.len(),
-                expected: dim,
-            });
-        }
-        for (column, (value, text)) in parsed.into_iter().zip(record.iter()).enumerate() {
-            let column_name = column_label(&names, column);
-            match value {
-                Ok(v) if v.is_finite() => values.push(v),
-                Ok(_) => {
-                    return Err(RecordedError::NonFinite {
-                        path: path.to_owned(),
-                        row: format!("line {line}"),
-                        column: column_name,
-                        value: text.to_string(),
-                    });
-                }
-                Err(_) => {
-                    return Err(RecordedError::NotANumber {
-                        path: path.to_owned(),
-                        line,
-                        column: column_name,
-                        value: text.to_string(),
-                    });
-                }
-            }
-        }
+    let mut rows = CsvRows::open(path)?;
+    let mut values = Vec::new();
+    while let Some(row) = rows.next_row()? {
+        values.extend_from_slice(row.values);
     }
-    if dim == 0 {
+    if rows.dim() == 0 {
         return Err(RecordedError::TooShort {
             path: path.to_owned(),
             rows: 0,
         });
     }
-    Ok((dim, values, names))
+    Ok((rows.dim, values, rows.names))
+}
+
+/// The rows of a CSV matrix one at a time, for a file too large to hold: the rules of
+/// [`read_csv_matrix`] (a first line that is not all numbers is the header, `#` starts a
+/// comment, every row as wide as the first, every value a finite number), checked row by row.
+///
+/// ```
+/// # let dir = tempfile::tempdir()?;
+/// # let path = dir.path().join("x0.csv");
+/// std::fs::write(&path, "theta,omega\n0.1,0\n# a comment\n-0.2,0.5\n")?;
+/// let mut rows = lilad_dataset::recorded::CsvRows::open(&path)?;
+/// assert_eq!(rows.next_row()?.unwrap().values, [0.1, 0.0]);
+/// let row = rows.next_row()?.unwrap();
+/// assert_eq!((row.values, row.line()), (&[-0.2, 0.5][..], 4));
+/// assert_eq!(row.names, ["theta", "omega"]);
+/// assert!(rows.next_row()?.is_none());
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+pub struct CsvRows {
+    path: PathBuf,
+    reader: csv::Reader<std::fs::File>,
+    record: csv::StringRecord,
+    names: Vec<String>,
+    /// Values a row: the header's or the first row's width, 0 before either is read.
+    dim: usize,
+    row: Vec<f64>,
+    /// Where the reader began reading the row last read: its byte offset in the file.
+    byte: u64,
+}
+
+/// One row of a [`CsvRows`].
+#[derive(Debug)]
+pub struct CsvRow<'a> {
+    /// Its values, `[d]`.
+    pub values: &'a [f64],
+    /// The header's names (empty without a header).
+    pub names: &'a [String],
+    path: &'a Path,
+    byte: u64,
+}
+
+impl CsvRow<'_> {
+    /// The line of the file the row is on: 1-based, as an editor counts, the header and
+    /// comment lines included. Counted from the file itself ([`line_at`]): for an error's
+    /// message, not for every row.
+    pub fn line(&self) -> u64 {
+        line_at(self.path, self.byte)
+    }
+}
+
+/// The 1-based line of the first record the CSV reader reads from byte `byte` on.
+///
+/// The reader's own line count cannot be used: it gives the line where it began reading, so
+/// the first of the comment lines before a record, and it counts a `\r\n` ending late. The
+/// file is read from its start: lines that end before `byte`, hold nothing after it but the
+/// line ending, or (from `byte` on) are comments or empty are passed over. `0` where the file
+/// cannot be read again.
+fn line_at(path: &Path, byte: u64) -> u64 {
+    use std::io::BufRead;
+    let Ok(file) = std::fs::File::open(path) else {
+        return 0;
+    };
+    let mut reader = std::io::BufReader::new(file);
+    let (mut line, mut start, mut text) = (1, 0u64, Vec::new());
+    loop {
+        text.clear();
+        match reader.read_until(b'\n', &mut text) {
+            Ok(0) | Err(_) => return line,
+            Ok(n) => {
+                let end = start + n as u64;
+                let from = usize::try_from(byte.saturating_sub(start)).map_or(n, |f| f.min(n));
+                let blank = text[from..].iter().all(|&b| b == b'\r' || b == b'\n');
+                let comment = start >= byte && text.first() == Some(&b'#');
+                if end > byte && !blank && !comment {
+                    return line;
+                }
+                (line, start) = (line + 1, end);
+            }
+        }
+    }
+}
+
+impl CsvRows {
+    /// Opens `path`; nothing is read yet.
+    pub fn open(path: &Path) -> Result<Self, RecordedError> {
+        let reader = csv::ReaderBuilder::new()
+            .has_headers(false)
+            .flexible(true)
+            .trim(csv::Trim::All)
+            .comment(Some(b'#'))
+            .from_path(path)
+            .map_err(|err| csv_error(path, err))?;
+        Ok(Self {
+            path: path.to_owned(),
+            reader,
+            record: csv::StringRecord::new(),
+            names: Vec::new(),
+            dim: 0,
+            row: Vec::new(),
+            byte: 0,
+        })
+    }
+
+    /// Values a row (0 until the header or the first row is read).
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    /// The next row, `None` at the end of the file.
+    pub fn next_row(&mut self) -> Result<Option<CsvRow<'_>>, RecordedError> {
+        loop {
+            let read = self.reader.read_record(&mut self.record);
+            if !read.map_err(|err| csv_error(&self.path, err))? {
+                return Ok(None);
+            }
+            self.byte = self.record.position().map_or(0, csv::Position::byte);
+            let first = self.dim == 0 && self.names.is_empty();
+            if first && self.record.iter().any(|v| v.parse::<f64>().is_err()) {
+                self.names = self.record.iter().map(str::to_string).collect();
+                self.dim = self.names.len();
+                continue;
+            }
+            self.parse_record()?;
+            return Ok(Some(CsvRow {
+                values: &self.row,
+                names: &self.names,
+                path: &self.path,
+                byte: self.byte,
+            }));
+        }
+    }
+
+    /// The current record's values into `row`, or the error naming its line and column.
+    fn parse_record(&mut self) -> Result<(), RecordedError> {
+        let path = &self.path;
+        let line = || line_at(path, self.byte);
+        if self.dim == 0 {
+            self.dim = self.record.len();
+        }
+        if self.record.len() != self.dim {
+            return Err(RecordedError::Ragged {
+                path: path.to_owned(),
+                line: line(),
+                found: self.record.len(),
+                expected: self.dim,
+            });
+        }
+        self.row.clear();
+        for (column, text) in self.record.iter().enumerate() {
+            match text.parse::<f64>() {
+                Ok(v) if v.is_finite() => self.row.push(v),
+                Ok(_) => {
+                    return Err(RecordedError::NonFinite {
+                        path: path.to_owned(),
+                        row: format!("line {}", line()),
+                        column: column_label(&self.names, column),
+                        value: quoted(text),
+                    });
+                }
+                Err(_) => {
+                    return Err(RecordedError::NotANumber {
+                        path: path.to_owned(),
+                        line: line(),
+                        column: column_label(&self.names, column),
+                        value: quoted(text),
+                    });
+                }
+            }
+        }
+        Ok(())
+    }
 }
 
 fn column_label(names: &[String], column: usize) -> String {
     match names.get(column) {
-        Some(name) => format!("{} (`{name}`)", column + 1),
+        Some(name) => format!("{} (`{}`)", column + 1, quoted(name)),
         None => (column + 1).to_string(),
     }
 }
@@ -524,10 +649,14 @@ fn csv_error(path: &Path, err: csv::Error) -> RecordedError {
         },
         _ => RecordedError::Csv {
             path: path.to_owned(),
-            message,
+            message: quoted(&message),
         },
     }
 }
+
+/// What lilad reads of a `.npy` file's elements, and how to save others so.
+pub(crate) const NPY_TYPES: &str =
+    "lilad reads float32 or float64 (save with np.save(path, x.astype(np.float64)))";
 
 /// A `.npy` matrix `[T, d]` of float32 or float64: `(d, rows row-major)`.
 pub fn read_npy_matrix(path: &Path) -> Result<(usize, Vec<f64>), RecordedError> {
@@ -550,10 +679,11 @@ pub fn read_npy_rows(path: &Path, shape: &str) -> Result<(usize, Vec<f64>), Reco
             npy(format!("holds a {found}-dimensional array; {shape}"))
         }
         ReadNpyError::WrongDescriptor(descr) => npy(format!(
-            "holds elements of type {descr}; lilad reads float32 or float64 (save with \
-             np.save(path, x.astype(np.float64)))"
+            "holds elements of type {}; {NPY_TYPES}",
+            quoted(&descr.to_string())
         )),
-        other => npy(other.to_string()),
+        // The parser's messages quote the header, which a damaged file makes any length.
+        other => npy(quoted(&other.to_string())),
     };
     let io = |source| RecordedError::Io {
         path: path.to_owned(),
@@ -588,7 +718,10 @@ pub fn read_npy_rows(path: &Path, shape: &str) -> Result<(usize, Vec<f64>), Reco
 /// 3 file). The format fixes the preamble: 6 bytes of magic and 2 of version, then the header
 /// length, a little-endian `u16` in version 1 and a `u32` after. A preamble that is not one
 /// is left for ndarray-npy to name. `file` (opened from `path`) is left at its start.
-fn check_npy_header_length(path: &Path, file: &mut std::fs::File) -> Result<(), RecordedError> {
+pub(crate) fn check_npy_header_length(
+    path: &Path,
+    file: &mut std::fs::File,
+) -> Result<(), RecordedError> {
     use std::io::{Read, Seek};
     let io = |source| RecordedError::Io {
         path: path.to_owned(),

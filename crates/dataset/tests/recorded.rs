@@ -3,7 +3,8 @@
 
 use std::path::Path;
 
-use lilad_dataset::recorded::{read_npy_matrix, write_npy_matrix};
+use lilad_dataset::npy::NpyRows;
+use lilad_dataset::recorded::{CsvRows, read_csv_matrix, read_npy_matrix, write_npy_matrix};
 use lilad_dataset::{RecordedError, TaskPool, TrajectorySet, suggest_beta};
 use ndarray::{Array1, Array2};
 
@@ -497,4 +498,116 @@ fn the_beta_suggestion_recovers_the_spectral_radius_of_linear_tasks() {
         "{}",
         suggestion.reason
     );
+}
+
+/// A version-2 `.npy` file (a `u32` header length): magic, the header padded to 64 bytes,
+/// then `data`.
+fn npy_file_v2(header: &str, data: &[u8]) -> Vec<u8> {
+    let mut text = header.to_owned();
+    while !(12 + text.len() + 1).is_multiple_of(64) {
+        text.push(' ');
+    }
+    text.push('\n');
+    let mut bytes = b"\x93NUMPY\x02\x00".to_vec();
+    bytes.extend_from_slice(&(text.len() as u32).to_le_bytes());
+    bytes.extend_from_slice(text.as_bytes());
+    bytes.extend_from_slice(data);
+    bytes
+}
+
+#[test]
+fn a_deeply_nested_npy_header_is_named_in_a_few_hundred_characters() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("deep.npy");
+    let nested = format!("{}{}", "[".repeat(100_000), "]".repeat(100_000));
+    for header in [
+        format!("{{'descr': '<f8', 'fortran_order': False, 'shape': {nested}, }}"),
+        format!("{{'descr': {nested}, 'fortran_order': False, 'shape': (1, 1), }}"),
+        format!("{{'descr': '{nested}', 'fortran_order': False, 'shape': (1, 1), }}"),
+    ] {
+        std::fs::write(&path, npy_file_v2(&header, &[0; 8])).unwrap();
+        let whole = read_npy_matrix(&path).unwrap_err().to_string();
+        let rows = NpyRows::open(&path, "one state a row")
+            .err()
+            .unwrap()
+            .to_string();
+        for err in [whole, rows] {
+            assert!(
+                err.contains("deep.npy") && err.len() < 600,
+                "{} characters: {}",
+                err.len(),
+                &err[..err.len().min(600)]
+            );
+            assert!(err.contains("characters in all"), "{err}");
+        }
+    }
+}
+
+#[test]
+fn npy_rows_read_any_block_as_the_whole_file_holds_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("m.npy");
+    let array = ndarray::Array2::from_shape_fn((7, 3), |(i, j)| (10 * i + j) as f64 - 0.5);
+    let whole: Vec<f64> = array.iter().copied().collect();
+    let check = |label: &str| {
+        let mut rows = NpyRows::open(&path, "rows").unwrap_or_else(|e| panic!("{label}: {e}"));
+        assert_eq!((rows.rows(), rows.columns()), (7, 3), "{label}");
+        for (first, count) in [(0, 7), (0, 1), (2, 3), (6, 1), (7, 0)] {
+            let block = rows.read(first, count).unwrap();
+            assert_eq!(
+                block,
+                whole[first * 3..(first + count) * 3],
+                "{label} {first}+{count}"
+            );
+        }
+    };
+    ndarray_npy::write_npy(&path, &array).unwrap();
+    check("C order, float64");
+    ndarray_npy::write_npy(&path, &array.mapv(|v| v as f32)).unwrap();
+    check("C order, float32");
+    ndarray_npy::write_npy(&path, &array.t().as_standard_layout().reversed_axes()).unwrap();
+    check("Fortran order, float64");
+    let big: Vec<u8> = whole.iter().flat_map(|v| v.to_be_bytes()).collect();
+    let header = "{'descr': '>f8', 'fortran_order': False, 'shape': (7, 3), }";
+    std::fs::write(&path, npy_file(header, &big)).unwrap();
+    check("big-endian float64");
+    // A file shorter or longer than its shape: refused at open, naming the sizes.
+    for cut in [big.len() - 8, big.len() + 8] {
+        let mut data = big.clone();
+        data.resize(cut, 0);
+        std::fs::write(&path, npy_file(header, &data)).unwrap();
+        let err = NpyRows::open(&path, "rows").err().unwrap().to_string();
+        assert!(err.contains("m.npy") && err.contains("168 bytes"), "{err}");
+    }
+    let header = "{'descr': '<i8', 'fortran_order': False, 'shape': (7, 3), }";
+    std::fs::write(&path, npy_file(header, &big)).unwrap();
+    let err = NpyRows::open(&path, "rows").err().unwrap().to_string();
+    assert!(err.contains("float32 or float64"), "{err}");
+}
+
+#[test]
+fn csv_rows_stream_what_read_csv_matrix_reads_and_quote_a_long_field_briefly() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("x.csv");
+    std::fs::write(&path, "a,b\n1,2\n# note\n3,4\n").unwrap();
+    let (dim, values, names) = read_csv_matrix(&path).unwrap();
+    let mut rows = CsvRows::open(&path).unwrap();
+    let mut streamed = Vec::new();
+    let mut lines = Vec::new();
+    while let Some(row) = rows.next_row().unwrap() {
+        streamed.extend_from_slice(row.values);
+        lines.push(row.line());
+    }
+    assert_eq!(
+        (dim, streamed, names),
+        (2, values, vec!["a".into(), "b".into()])
+    );
+    assert_eq!(lines, [2, 4]);
+    // The lines of an error count comment lines and `\r\n` endings as an editor does.
+    std::fs::write(&path, "a,b\r\n# one\r\n\r\n# two\r\n1,2\r\n3,x\r\n").unwrap();
+    let err = read_csv_matrix(&path).unwrap_err().to_string();
+    assert!(err.contains("line 6, column 2 (`b`)"), "{err}");
+    std::fs::write(&path, format!("1,2\n3,{}\n", "9x".repeat(50_000))).unwrap();
+    let err = read_csv_matrix(&path).unwrap_err().to_string();
+    assert!(err.contains("line 2, column 2") && err.len() < 400, "{err}");
 }
