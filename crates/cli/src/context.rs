@@ -34,15 +34,27 @@ pub struct Args {
 /// `lilad context`: reads the trajectory, cuts the pairs, writes them.
 pub fn run(args: Args) -> Result<()> {
     anyhow::ensure!(args.pairs > 0, "--pairs must be at least 1");
+    // `start + pairs` is the row of the state after the last pair: it must exist, so it
+    // must also be a number.
+    let end = args.start.checked_add(args.pairs).with_context(|| {
+        format!(
+            "--start {} with --pairs {}: the last pair would end past row {} (start + pairs \
+             overflows), beyond any file; give a --start below the trajectory's rows",
+            args.start,
+            args.pairs,
+            usize::MAX
+        )
+    })?;
     let (trajectory, names) = read_trajectory(&args.from)?;
     let rows = trajectory.rows();
     let values = trajectory
         .context(args.start, args.pairs)
         .with_context(|| {
+            // Rows after `start` make that many pairs: `rows - start - 1`, or none.
+            let available = rows.saturating_sub(args.start).saturating_sub(1);
             format!(
-                "{}: {rows} rows hold {} pairs from row {}; lower --pairs or --start",
+                "{}: {rows} rows hold {available} pairs from row {}; lower --pairs or --start",
                 args.from.display(),
-                rows.saturating_sub(args.start + 1),
                 args.start
             )
         })?;
@@ -57,13 +69,13 @@ pub fn run(args: Args) -> Result<()> {
         let text = csv_text(&values, d, &names)?;
         lilad_trainer::write_atomic(&args.out, text.as_bytes())?;
     }
-    let next = trajectory.state(args.start + args.pairs);
+    let next = trajectory.state(end);
     eprintln!(
         "wrote {} pairs of {} (rows {} to {}) to {}; --x0 {} continues the trajectory",
         args.pairs,
         args.from.display(),
         args.start,
-        args.start + args.pairs,
+        end,
         args.out.display(),
         join_values(next).replace(' ', "")
     );

@@ -173,6 +173,85 @@ fn systems_lists_every_system() {
 }
 
 #[test]
+fn context_start_near_usize_max_is_an_error_naming_start() {
+    let dir = tempfile::tempdir().unwrap();
+    let from = dir.path().join("run.csv");
+    std::fs::write(&from, "x,v\n1,2\n3,4\n5,6\n").unwrap();
+    let out = dir.path().join("context.csv");
+    let context = |start: &str, pairs: &str| {
+        lilad(&[
+            "context",
+            "--from",
+            from.to_str().unwrap(),
+            "--pairs",
+            pairs,
+            "--start",
+            start,
+            "--out",
+            out.to_str().unwrap(),
+        ])
+    };
+    for (start, pairs) in [("18446744073709551615", "1"), ("18446744073709551614", "2")] {
+        let run = context(start, pairs);
+        let message = stderr(&run);
+        assert!(!run.status.success(), "{message}");
+        assert!(!message.contains("panicked"), "{message}");
+        assert!(
+            message.contains(&format!("--start {start}")) && message.contains("overflows"),
+            "{message}"
+        );
+    }
+    // Past the rows, without overflow: how many pairs the rows hold.
+    let run = context("18446744073709551613", "1");
+    let message = stderr(&run);
+    assert!(
+        !run.status.success()
+            && message.contains("3 rows hold 0 pairs from row 18446744073709551613"),
+        "{message}"
+    );
+    assert!(!out.exists());
+}
+
+#[test]
+fn a_deeply_nested_npy_header_is_refused_in_a_few_hundred_characters() {
+    let dir = tempfile::tempdir().unwrap();
+    let from = dir.path().join("deep.npy");
+    // A version-2 header (a u32 length): 100,000 nested lists where the shape goes.
+    let mut header = format!(
+        "{{'descr': '<f8', 'fortran_order': False, 'shape': {}{}, }}",
+        "[".repeat(100_000),
+        "]".repeat(100_000)
+    );
+    while !(12 + header.len() + 1).is_multiple_of(64) {
+        header.push(' ');
+    }
+    header.push('\n');
+    let mut bytes = b"\x93NUMPY\x02\x00".to_vec();
+    bytes.extend_from_slice(&(header.len() as u32).to_le_bytes());
+    bytes.extend_from_slice(header.as_bytes());
+    bytes.extend_from_slice(&[0; 16]);
+    std::fs::write(&from, bytes).unwrap();
+    let out = dir.path().join("context.csv");
+    let run = lilad(&[
+        "context",
+        "--from",
+        from.to_str().unwrap(),
+        "--pairs",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let message = stderr(&run);
+    assert!(!run.status.success());
+    assert!(
+        message.contains("deep.npy") && message.len() < 600,
+        "{} characters: {}",
+        message.len(),
+        &message[..message.len().min(600)]
+    );
+}
+
+#[test]
 fn fit_stable_linear_reads_a_csv_and_prints_json() {
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("pairs.csv");
