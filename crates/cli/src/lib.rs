@@ -11,6 +11,7 @@ mod context;
 mod evaluate;
 mod fit_stable_linear;
 mod generate;
+mod interrupt;
 mod pool;
 mod predict;
 pub mod report;

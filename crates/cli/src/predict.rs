@@ -43,9 +43,11 @@ pub struct Args {
     /// Initial state, comma separated.
     #[arg(long, allow_hyphen_values = true, required_unless_present = "x0_file")]
     x0: Option<String>,
-    /// Initial states, one a row, as CSV or a `.npy` array `[states, d]`: every one rolled
-    /// out under the context, written to --out as a float64 `.npy` `[states, steps + 1, d]`,
-    /// the certificates summarised in JSON on stdout.
+    /// Initial states, one a row, as CSV or a `.npy` array `[states, d]`: every one checked
+    /// before any work, then read a chunk at a time and rolled out under the context, written
+    /// to --out as a float64 `.npy` `[states, steps + 1, d]` (renamed into place last, after
+    /// --gamma-out and --lyapunov-out), the certificates and divergences summarised in JSON on
+    /// stdout.
     #[arg(long, value_name = "FILE", conflicts_with_all = ["x0", "format"])]
     x0_file: Option<PathBuf>,
     /// With --x0-file: also write `gamma` of each step, float64 `[states, steps]` (LILAD).
@@ -55,9 +57,14 @@ pub struct Args {
     /// model's coordinates (LILAD).
     #[arg(long, value_name = "FILE.npy", requires = "x0_file")]
     lyapunov_out: Option<PathBuf>,
-    /// With --x0-file: states rolled out and written at a time (memory holds one chunk).
+    /// With --x0-file: states rolled out and written at a time (memory holds one chunk); fewer
+    /// for a horizon too long for --chunk-memory.
     #[arg(long, default_value_t = 8192, requires = "x0_file", value_parser = clap::value_parser!(u64).range(1..))]
     chunk: u64,
+    /// With --x0-file: MiB a chunk's rollouts may hold (about 40 bytes a value of the states,
+    /// per step): --chunk is cut to fit, down to one state. The arrays do not depend on it.
+    #[arg(long, value_name = "MIB", default_value_t = crate::batch::CHUNK_MEMORY, requires = "x0_file", value_parser = clap::value_parser!(u64).range(1..))]
+    chunk_memory: u64,
     /// Steps to roll out.
     #[arg(long)]
     steps: usize,
@@ -114,20 +121,8 @@ pub fn run(args: Args) -> Result<()> {
         args.model.display(),
         2 * d
     );
-    // Read before the context is encoded, so a bad file is reported at once.
-    let x0 = match (&args.x0, &args.x0_file) {
-        (_, Some(path)) => crate::batch::read_initial_states(path, d)?,
-        (Some(text), None) => {
-            let x0 = parse_vector("--x0", text)?;
-            anyhow::ensure!(
-                x0.len() == d,
-                "--x0 has {} values, the model's states have {d}",
-                x0.len()
-            );
-            x0
-        }
-        (None, None) => anyhow::bail!("give the initial state with --x0 or --x0-file"),
-    };
+    // Everything a user can get wrong is checked before the context is encoded.
+    let input = read_input(&args, &model)?;
     let max_context = model.dynamics.config().max_context;
     let n = pairs.states.len() / d;
     if n > max_context {
@@ -149,11 +144,66 @@ pub fn run(args: Args) -> Result<()> {
         y: &cy,
         dim: d,
     })?;
-    if args.x0_file.is_some() {
-        run_batch(&args, &model, &adapted, &x0)
-    } else {
-        run_single(&args, &model, &adapted, &x0)
+    match input {
+        Input::Batch(batch) => run_batch(&args, &model, &adapted, *batch),
+        Input::Single(x0) => run_single(&args, &model, &adapted, &x0),
     }
+}
+
+/// The initial states `predict` rolls out.
+enum Input<'a> {
+    /// `--x0`.
+    Single(Vec<f64>),
+    /// `--x0-file`, checked.
+    Batch(Box<crate::batch::Batch<'a>>),
+}
+
+/// `--x0` or `--x0-file`, checked against the model (its dimension, its `f32` range) with
+/// `--steps` and, for a batch, the outputs.
+fn read_input<'a>(args: &'a Args, model: &'a TrainedModel) -> Result<Input<'a>> {
+    let d = model.dim();
+    let range = crate::batch::ModelRange {
+        shift: model.info.shift.as_deref(),
+        scale: &model.scale().scale,
+    };
+    match (&args.x0, &args.x0_file) {
+        (_, Some(path)) => Ok(Input::Batch(Box::new(prepare_batch(
+            args, model, path, range,
+        )?))),
+        (Some(text), None) => {
+            let x0 = parse_vector("--x0", text)?;
+            anyhow::ensure!(
+                x0.len() == d,
+                "--x0 has {} values, the model's states have {d}",
+                x0.len()
+            );
+            crate::batch::check_x0(&range, &x0)?;
+            crate::batch::check_steps(args.steps, d)?;
+            Ok(Input::Single(x0))
+        }
+        (None, None) => anyhow::bail!("give the initial state with --x0 or --x0-file"),
+    }
+}
+
+/// `--x0-file`'s batch, every input and output checked.
+fn prepare_batch<'a>(
+    args: &'a Args,
+    model: &TrainedModel,
+    path: &std::path::Path,
+    range: crate::batch::ModelRange<'a>,
+) -> Result<crate::batch::Batch<'a>> {
+    let out = args.out.as_deref().context(
+        "--x0-file writes a float64 .npy array [states, steps + 1, d]: give it with --out FILE.npy",
+    )?;
+    let output = crate::batch::BatchOutput {
+        out,
+        gamma: args.gamma_out.as_deref(),
+        lyapunov: args.lyapunov_out.as_deref(),
+        chunk: usize::try_from(args.chunk).unwrap_or(usize::MAX),
+        chunk_memory: args.chunk_memory,
+    };
+    let certified = model.lyapunov.is_some();
+    crate::batch::Batch::prepare(path, model.dim(), args.steps, range, output, certified)
 }
 
 /// `predict --x0`: one rollout, written in `--format`, its certificate's line on stderr.
@@ -199,31 +249,23 @@ struct BatchPrediction<'a> {
     lyapunov_out: Option<&'a std::path::Path>,
     /// The certificates of the rollouts (LILAD).
     certificates: Option<crate::batch::CertificateSummary>,
+    /// The rollouts that diverged, as the evaluation counts them.
+    divergence: crate::batch::DivergenceSummary,
     #[serde(skip_serializing_if = "Option::is_none")]
     shift: Option<Vec<f64>>,
 }
 
 /// `predict --x0-file`: every initial state rolled out, the arrays written, the JSON summary
-/// on stdout and the certificates' line on stderr.
+/// on stdout, the certificates' and the divergences' lines on stderr.
 fn run_batch(
     args: &Args,
     model: &TrainedModel,
     adapted: &lilad_certify::AdaptedInContext<'_>,
-    x0: &[f64],
+    batch: crate::batch::Batch<'_>,
 ) -> Result<()> {
-    let d = model.dim();
-    let out = args.out.as_deref().context(
-        "--x0-file writes a float64 .npy array [states, steps + 1, d]: give it with --out FILE.npy",
-    )?;
-    let output = crate::batch::BatchOutput {
-        out,
-        gamma: args.gamma_out.as_deref(),
-        lyapunov: args.lyapunov_out.as_deref(),
-        chunk: usize::try_from(args.chunk).unwrap_or(usize::MAX),
-    };
-    let certified = model.lyapunov.is_some();
-    let certificates = crate::batch::roll_out(adapted, x0, d, args.steps, &output, certified)?;
-    if let Some(summary) = &certificates {
+    let states = batch.states();
+    let summaries = batch.roll_out(adapted)?;
+    if let Some(summary) = &summaries.certificates {
         eprintln!(
             "certificates: {} of {} rollouts hold; {:.1}% of steps attenuated on average",
             summary.held,
@@ -231,16 +273,18 @@ fn run_batch(
             100.0 * summary.mean_attenuated_fraction
         );
     }
+    eprintln!("{}", summaries.divergence.line());
     let prediction = BatchPrediction {
         method: model.info.method.name(),
         context_pairs: adapted.context_pairs(),
-        states: x0.len() / d,
+        states,
         steps: args.steps,
-        dim: d,
-        out,
-        gamma_out: output.gamma,
-        lyapunov_out: output.lyapunov,
-        certificates,
+        dim: model.dim(),
+        out: args.out.as_deref().expect("a batch has --out"),
+        gamma_out: args.gamma_out.as_deref(),
+        lyapunov_out: args.lyapunov_out.as_deref(),
+        certificates: summaries.certificates,
+        divergence: summaries.divergence,
         shift: model.info.shift.clone(),
     };
     println!("{}", serde_json::to_string_pretty(&prediction)?);

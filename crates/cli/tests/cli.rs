@@ -1,5 +1,6 @@
 //! The command line as a user meets it: outputs and error messages.
 
+mod batch;
 mod common;
 
 use std::path::Path;
@@ -393,6 +394,12 @@ fn a_trained_model_predicts_from_a_users_pairs_and_rejects_a_wrong_dimension() {
     );
 
     batch_predictions_are_single_ones_and_bad_batch_files_are_named(&model, &context, &prediction);
+    batch::initial_states_past_f32_are_named_by_file_row_and_column(&model, &context);
+    batch::steps_past_what_can_be_held_are_refused_naming_steps(&model, &context);
+    batch::the_arrays_of_a_batch_are_replaced_together_or_not_at_all(&model, &context);
+    batch::an_interrupted_batch_leaves_no_partial_file_and_the_old_set(&model, &context);
+    batch::a_long_horizon_cuts_the_chunk_and_keeps_every_bit(&model, &context);
+    batch::icl_divergences_are_counted_and_listed(&run.join("icl").join("model"), &context);
 }
 
 /// `predict --x0-file`: every rollout is the one `--x0` gives, in any chunks, and a bad file
@@ -549,7 +556,16 @@ fn batch_predictions_are_single_ones_and_bad_batch_files_are_named(
     );
     let nan = Array2::from_shape_vec((2, 2), vec![0.1, 0.2, f64::NAN, 0.0]).unwrap();
     ndarray_npy::write_npy(file("nan.npy"), &nan).unwrap();
-    refused("nan.npy", None, &to, &["nan.npy", "row 1", "column 0"]);
+    refused(
+        "nan.npy",
+        None,
+        &to,
+        &[
+            "nan.npy",
+            "row 2, column 1 (1-based; x0[1, 0] in NumPy)",
+            "NaN",
+        ],
+    );
     refused("x0.csv", None, &[], &["--out FILE.npy"]);
     assert!(!file("never.npy").exists());
 }

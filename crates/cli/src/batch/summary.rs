@@ -1,0 +1,141 @@
+//! What a batch's rollouts say, in the JSON on stdout: LILAD's certificates, and for every
+//! model the rollouts that diverged.
+
+use lilad_certify::{Certificate, InContextRollout};
+use serde::Serialize;
+
+/// Rows a summary lists at most.
+const LISTED: usize = 100;
+
+/// What the certificates of a batch say, in the JSON.
+#[derive(Serialize, Default)]
+pub struct CertificateSummary {
+    /// Rollouts whose certificate holds (both checks).
+    pub held: usize,
+    /// Rollouts where it does not.
+    pub failed: usize,
+    /// The first of them (up to 100), by row of the initial-states file (0-based).
+    pub failed_states: Vec<usize>,
+    /// Mean share of attenuated steps.
+    pub mean_attenuated_fraction: f64,
+    /// Smallest `gamma` of any step.
+    pub min_gamma: f64,
+    /// Largest `V(x_{k+1}) / V(x_k)` of any resolved step.
+    pub max_ratio: f64,
+    /// Steps where the safe fallback `gamma = 0` was taken, in all.
+    pub fallback_steps: usize,
+    /// Steps where `f32` cannot resolve `V` (in `{V <= resolution}`), in all.
+    pub unresolved_steps: usize,
+}
+
+impl CertificateSummary {
+    /// Adds the certificate of the rollout from row `index`.
+    pub fn add(&mut self, index: usize, c: &Certificate) {
+        if c.holds() {
+            self.held += 1;
+        } else {
+            self.failed += 1;
+            if self.failed_states.len() < LISTED {
+                self.failed_states.push(index);
+            }
+        }
+        let n = (self.held + self.failed) as f64;
+        self.mean_attenuated_fraction +=
+            (c.attenuated_fraction - self.mean_attenuated_fraction) / n;
+        self.min_gamma = if n == 1.0 {
+            c.min_gamma
+        } else {
+            self.min_gamma.min(c.min_gamma)
+        };
+        self.max_ratio = self.max_ratio.max(c.max_ratio);
+        self.fallback_steps += c.fallback_steps;
+        self.unresolved_steps += c.unresolved_steps;
+    }
+}
+
+/// The rollouts that diverged, by the evaluation's definition
+/// ([`lilad_dataset::evaluation::diverged`]): a state left the floating-point range, or the
+/// last state lies farther from the equilibrium than the first. For a model trained on a
+/// shifted pool the distances are to its `x*`, where its equilibrium is.
+#[derive(Serialize, Default)]
+pub struct DivergenceSummary {
+    /// Rollouts that diverged.
+    pub diverged: usize,
+    /// Rollouts in all.
+    pub rollouts: usize,
+    /// The first of them (up to 100).
+    pub diverged_states: Vec<DivergedState>,
+}
+
+/// One rollout that diverged.
+#[derive(Serialize)]
+pub struct DivergedState {
+    /// Its row of the initial-states file (0-based, as its index in `--out`).
+    pub row: usize,
+    /// The first step whose state is not finite (NaN or infinite in `--out`); `None` where
+    /// every state is finite and the rollout ended farther out than it started.
+    pub first_non_finite_step: Option<usize>,
+}
+
+impl DivergenceSummary {
+    /// Adds the rollout from row `index`, `[steps + 1, d]` in the recorded coordinates
+    /// (`shift` subtracted to measure from the equilibrium).
+    pub fn add(
+        &mut self,
+        index: usize,
+        rollout: &InContextRollout,
+        d: usize,
+        shift: Option<&[f64]>,
+    ) {
+        self.rollouts += 1;
+        let diverged = match shift {
+            Some(shift) => {
+                let moved: Vec<f64> = rollout
+                    .states
+                    .iter()
+                    .zip(shift.iter().cycle())
+                    .map(|(v, s)| v - s)
+                    .collect();
+                lilad_dataset::evaluation::diverged(&moved, d)
+            }
+            None => lilad_dataset::evaluation::diverged(&rollout.states, d),
+        };
+        if !diverged {
+            return;
+        }
+        self.diverged += 1;
+        if self.diverged_states.len() < LISTED {
+            let first = rollout.states.iter().position(|v| !v.is_finite());
+            self.diverged_states.push(DivergedState {
+                row: index,
+                first_non_finite_step: first.map(|at| at / d),
+            });
+        }
+    }
+
+    /// `rollouts: 3 of 10 diverged (...)`: the stderr line.
+    pub fn line(&self) -> String {
+        let rows: Vec<String> = self
+            .diverged_states
+            .iter()
+            .take(10)
+            .map(|s| s.row.to_string())
+            .collect();
+        let more = if self.diverged > rows.len() {
+            ", ..."
+        } else {
+            ""
+        };
+        if self.diverged == 0 {
+            format!("divergence: none of {} rollouts diverged", self.rollouts)
+        } else {
+            format!(
+                "divergence: {} of {} rollouts DIVERGED (a state not finite, or the last farther \
+                 from the equilibrium than the first); rows {}{more} (0-based), listed in the JSON",
+                self.diverged,
+                self.rollouts,
+                rows.join(", ")
+            )
+        }
+    }
+}
