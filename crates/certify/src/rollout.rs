@@ -427,7 +427,7 @@ impl CertifiedModel<'_> {
                 let ratio = if now > 0.0 { v / now } else { f64::INFINITY };
                 checks.max_ratio = checks.max_ratio.max(ratio);
                 checks.attenuated_outside_band += usize::from(gamma[k - 1] < 1.0);
-                if !(ratio <= self.beta) {
+                if ratio.is_nan() || ratio > self.beta {
                     checks.fail(k, ViolationKind::Increase { ratio });
                 }
             } else if k > 0 {
@@ -435,7 +435,7 @@ impl CertifiedModel<'_> {
             }
             let norm2: f64 = x.iter().map(|&c| f64::from(c) * f64::from(c)).sum();
             let bound = (self.beta.powf(k as f64) * v0).max(band) / eps;
-            if !(norm2 <= bound * (1.0 + BOUND_SLACK)) {
+            if norm2.is_nan() || norm2 > bound * (1.0 + BOUND_SLACK) {
                 checks.bound_holds = false;
                 checks.fail(k, ViolationKind::ExponentialBound { norm2, bound });
             }

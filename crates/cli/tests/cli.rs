@@ -1,5 +1,6 @@
 //! The command line as a user meets it: outputs and error messages.
 
+mod batch;
 mod common;
 
 use std::path::Path;
@@ -170,6 +171,85 @@ fn systems_lists_every_system() {
             s["name"]
         );
     }
+}
+
+#[test]
+fn context_start_near_usize_max_is_an_error_naming_start() {
+    let dir = tempfile::tempdir().unwrap();
+    let from = dir.path().join("run.csv");
+    std::fs::write(&from, "x,v\n1,2\n3,4\n5,6\n").unwrap();
+    let out = dir.path().join("context.csv");
+    let context = |start: &str, pairs: &str| {
+        lilad(&[
+            "context",
+            "--from",
+            from.to_str().unwrap(),
+            "--pairs",
+            pairs,
+            "--start",
+            start,
+            "--out",
+            out.to_str().unwrap(),
+        ])
+    };
+    for (start, pairs) in [("18446744073709551615", "1"), ("18446744073709551614", "2")] {
+        let run = context(start, pairs);
+        let message = stderr(&run);
+        assert!(!run.status.success(), "{message}");
+        assert!(!message.contains("panicked"), "{message}");
+        assert!(
+            message.contains(&format!("--start {start}")) && message.contains("overflows"),
+            "{message}"
+        );
+    }
+    // Past the rows, without overflow: how many pairs the rows hold.
+    let run = context("18446744073709551613", "1");
+    let message = stderr(&run);
+    assert!(
+        !run.status.success()
+            && message.contains("3 rows hold 0 pairs from row 18446744073709551613"),
+        "{message}"
+    );
+    assert!(!out.exists());
+}
+
+#[test]
+fn a_deeply_nested_npy_header_is_refused_in_a_few_hundred_characters() {
+    let dir = tempfile::tempdir().unwrap();
+    let from = dir.path().join("deep.npy");
+    // A version-2 header (a u32 length): 100,000 nested lists where the shape goes.
+    let mut header = format!(
+        "{{'descr': '<f8', 'fortran_order': False, 'shape': {}{}, }}",
+        "[".repeat(100_000),
+        "]".repeat(100_000)
+    );
+    while !(12 + header.len() + 1).is_multiple_of(64) {
+        header.push(' ');
+    }
+    header.push('\n');
+    let mut bytes = b"\x93NUMPY\x02\x00".to_vec();
+    bytes.extend_from_slice(&(header.len() as u32).to_le_bytes());
+    bytes.extend_from_slice(header.as_bytes());
+    bytes.extend_from_slice(&[0; 16]);
+    std::fs::write(&from, bytes).unwrap();
+    let out = dir.path().join("context.csv");
+    let run = lilad(&[
+        "context",
+        "--from",
+        from.to_str().unwrap(),
+        "--pairs",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let message = stderr(&run);
+    assert!(!run.status.success());
+    assert!(
+        message.contains("deep.npy") && message.len() < 600,
+        "{} characters: {}",
+        message.len(),
+        &message[..message.len().min(600)]
+    );
 }
 
 #[test]
@@ -345,6 +425,12 @@ fn a_trained_model_predicts_from_a_users_pairs_and_rejects_a_wrong_dimension() {
     );
 
     batch_predictions_are_single_ones_and_bad_batch_files_are_named(&model, &context, &prediction);
+    batch::initial_states_past_f32_are_named_by_file_row_and_column(&model, &context);
+    batch::steps_past_what_can_be_held_are_refused_naming_steps(&model, &context);
+    batch::the_arrays_of_a_batch_are_replaced_together_or_not_at_all(&model, &context);
+    batch::an_interrupted_batch_leaves_no_partial_file_and_the_old_set(&model, &context);
+    batch::a_long_horizon_cuts_the_chunk_and_keeps_every_bit(&model, &context);
+    batch::icl_divergences_are_counted_and_listed(&run.join("icl").join("model"), &context);
 }
 
 /// `predict --x0-file`: every rollout is the one `--x0` gives, in any chunks, and a bad file
@@ -501,7 +587,16 @@ fn batch_predictions_are_single_ones_and_bad_batch_files_are_named(
     );
     let nan = Array2::from_shape_vec((2, 2), vec![0.1, 0.2, f64::NAN, 0.0]).unwrap();
     ndarray_npy::write_npy(file("nan.npy"), &nan).unwrap();
-    refused("nan.npy", None, &to, &["nan.npy", "row 1", "column 0"]);
+    refused(
+        "nan.npy",
+        None,
+        &to,
+        &[
+            "nan.npy",
+            "row 2, column 1 (1-based; x0[1, 0] in NumPy)",
+            "NaN",
+        ],
+    );
     refused("x0.csv", None, &[], &["--out FILE.npy"]);
     assert!(!file("never.npy").exists());
 }
