@@ -165,7 +165,7 @@ mod tests {
         let budget = CHUNK_MEMORY << 20;
         assert_eq!(chunk_states(8192, budget, 100, 2), 8192);
         let long = chunk_states(8192, budget, 1_000_000, 2);
-        assert!(long < 8192 && long >= 1);
+        assert!((1..8192).contains(&long));
         assert!(long as u64 * rollout_bytes(1_000_000, 2).unwrap() <= budget);
         assert_eq!(chunk_states(8192, budget, usize::MAX - 1, 2), 1);
         assert_eq!(chunk_states(8192, budget, usize::MAX, 2), 1);
