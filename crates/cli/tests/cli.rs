@@ -430,7 +430,6 @@ fn a_trained_model_predicts_from_a_users_pairs_and_rejects_a_wrong_dimension() {
     batch::the_arrays_of_a_batch_are_replaced_together_or_not_at_all(&model, &context);
     batch::an_interrupted_batch_leaves_no_partial_file_and_the_old_set(&model, &context);
     batch::a_long_horizon_cuts_the_chunk_and_keeps_every_bit(&model, &context);
-    batch::icl_divergences_are_counted_and_listed(&run.join("icl").join("model"), &context);
 }
 
 /// `predict --x0-file`: every rollout is the one `--x0` gives, in any chunks, and a bad file

@@ -183,3 +183,44 @@ impl DivergenceSummary {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rollout(states: &[f64]) -> InContextRollout {
+        InContextRollout {
+            states: states.to_vec(),
+            certified: None,
+        }
+    }
+
+    #[test]
+    fn divergence_is_the_evaluations_rule_measured_from_the_equilibrium() {
+        let mut summary = DivergenceSummary::default();
+        // Out of range at step 2; farther out; closer in; closer to x* = (10, 0); farther from
+        // x* though closer to the origin.
+        summary.add(
+            0,
+            &rollout(&[1.0, 0.0, 2.0, 0.0, f64::INFINITY, 0.0, f64::NAN, 0.0]),
+            2,
+            None,
+        );
+        summary.add(1, &rollout(&[1.0, 0.0, 1.5, 0.0]), 2, None);
+        summary.add(2, &rollout(&[1.0, 0.0, 0.5, 0.0]), 2, None);
+        summary.add(3, &rollout(&[12.0, 0.0, 10.5, 0.0]), 2, Some(&[10.0, 0.0]));
+        summary.add(4, &rollout(&[9.5, 0.0, 7.0, 0.0]), 2, Some(&[10.0, 0.0]));
+        assert_eq!((summary.diverged, summary.rollouts), (3, 5));
+        let listed: Vec<_> = summary
+            .diverged_states
+            .iter()
+            .map(|s| (s.row, s.first_non_finite_step))
+            .collect();
+        assert_eq!(listed, [(0, Some(2)), (1, None), (4, None)]);
+        assert!(
+            summary.line().contains("3 of 5 rollouts DIVERGED"),
+            "{}",
+            summary.line()
+        );
+    }
+}

@@ -329,18 +329,98 @@ pub fn a_long_horizon_cuts_the_chunk_and_keeps_every_bit(model: &Path, context: 
     );
 }
 
-/// ICL from states far outside its training box: the rollouts that diverge (a state not
-/// finite, or the last farther from the origin than the first, the evaluation's rule) are
-/// counted in the JSON and on stderr, the first of them listed, each with the step it left
-/// the floating-point range.
-pub fn icl_divergences_are_counted_and_listed(icl: &Path, context: &Path) {
-    let batch = Batch::new(icl, context);
-    let mut x0 = states(6);
-    x0.extend([[1e30, -1e30], [3e37, 3e37], [-1e20, 5e19]]);
+/// Growing spirals, `x_{k+1} = r R(theta) x_k` with `r > 1`, one task a rotation: `tasks`
+/// directories of 3 CSV trajectories of 30 rows from near the origin.
+fn record_growing(dir: &Path, tasks: usize) {
+    for task in 0..tasks {
+        let (r, theta) = (1.08 + 0.01 * task as f64, 0.2 + 0.05 * task as f64);
+        let (s, c) = theta.sin_cos();
+        let task_dir = dir.join(format!("condition-{task}"));
+        std::fs::create_dir_all(&task_dir).unwrap();
+        for run in 0..3 {
+            let angle = 1.3 * (run + 2 * task) as f64;
+            let mut x = [0.05 * angle.cos(), 0.05 * angle.sin()];
+            let mut text = String::from("position,velocity\n");
+            for _ in 0..30 {
+                text.push_str(&format!("{},{}\n", x[0], x[1]));
+                x = [r * (c * x[0] - s * x[1]), r * (s * x[0] + c * x[1])];
+            }
+            std::fs::write(task_dir.join(format!("run-{run}.csv")), text).unwrap();
+        }
+    }
+}
+
+/// An ICL model of growing spirals under a growing context: the rollouts that diverge (a
+/// state not finite, or the last farther from the origin than the first, the evaluation's
+/// rule) are counted in the JSON and on stderr and listed, each with the step it left the
+/// floating-point range if it did.
+#[test]
+fn icl_divergences_are_counted_and_listed() {
+    let dir = tempfile::tempdir().unwrap();
+    let at = |name: &str| dir.path().join(name).to_str().unwrap().to_owned();
+    record_growing(&dir.path().join("grow"), 6);
+    let ok = |out: Output| {
+        assert!(out.status.success(), "{}", stderr(&out));
+        out
+    };
+    let pool = at("grow.pool");
+    ok(lilad(&[
+        "pool",
+        "--from",
+        &at("grow"),
+        "--out",
+        &pool,
+        "--holdout",
+        "1",
+    ]));
+    // The smoke profile's model, trained long enough to follow a context.
+    let train = [
+        "train",
+        "--pool",
+        &pool,
+        "--method",
+        "icl",
+        "--profile",
+        "smoke",
+    ];
+    let config = ok(lilad(&[&train[..], &["--print-config"][..]].concat()));
+    let config = String::from_utf8(config.stdout)
+        .unwrap()
+        .replacen("steps = 20\n", "steps = 400\n", 1)
+        .replacen("learning_rate = 0.001", "learning_rate = 0.01", 1);
+    std::fs::write(at("icl.toml"), config).unwrap();
+    let run = at("icl");
+    let config = at("icl.toml");
+    let rest = ["--config", &config, "--out", &run, "--quiet"];
+    ok(lilad(&[&train[..], &rest[..]].concat()));
+    // A context of 15 pairs from the first trajectory of a task.
+    let rows: Vec<String> = std::fs::read_to_string(dir.path().join("grow/condition-0/run-0.csv"))
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(str::to_owned)
+        .collect();
+    let mut context = String::from("x,v,next_x,next_v\n");
+    for pair in rows[..16].windows(2) {
+        context.push_str(&format!("{},{}\n", pair[0], pair[1]));
+    }
+    std::fs::write(at("context.csv"), context).unwrap();
+    let batch = Batch::new(
+        &dir.path().join("icl/model"),
+        &dir.path().join("context.csv"),
+    );
+    let x0 = [
+        [0.1, 0.0],
+        [0.5, 0.5],
+        [1.0, 1.0],
+        [2.0, -2.0],
+        [5.0, 5.0],
+        [1e3, 1e3],
+        [1e30, -1e30],
+    ];
     let npy = batch.write_npy("x0.npy", &x0);
     let out = batch.path("out.npy");
-    let run = batch.run(&npy, "40", &["--out", &out]);
-    assert!(run.status.success(), "{}", stderr(&run));
+    let run = ok(batch.run(&npy, "40", &["--out", &out]));
     let summary: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
     let divergence = &summary["divergence"];
     // The rule applied to what was written.
@@ -359,7 +439,7 @@ pub fn icl_divergences_are_counted_and_listed(icl: &Path, context: &Path) {
         .collect();
     assert!(!expected.is_empty(), "no rollout diverged: {summary}");
     assert_eq!(divergence["diverged"], expected.len(), "{summary}");
-    assert_eq!(divergence["rollouts"], 9, "{summary}");
+    assert_eq!(divergence["rollouts"], x0.len(), "{summary}");
     let listed: Vec<(usize, Option<usize>)> = divergence["diverged_states"]
         .as_array()
         .unwrap()
@@ -372,12 +452,10 @@ pub fn icl_divergences_are_counted_and_listed(icl: &Path, context: &Path) {
         })
         .collect();
     assert_eq!(listed, expected, "{summary}");
-    assert!(
-        stderr(&run).contains(&format!(
-            "divergence: {} of 9 rollouts DIVERGED",
-            expected.len()
-        )),
-        "{}",
-        stderr(&run)
+    let said = format!(
+        "divergence: {} of {} rollouts DIVERGED",
+        expected.len(),
+        x0.len()
     );
+    assert!(stderr(&run).contains(&said), "{}", stderr(&run));
 }
