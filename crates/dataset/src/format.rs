@@ -252,11 +252,9 @@ impl PoolWriter {
             .out
             .into_inner()
             .map_err(|e| io(&self.temporary)(e.into_error()))?;
-        file.as_file().sync_all().map_err(io(&self.temporary))?;
         // An unfinished pool never replaces anything: dropped before this, the temporary
         // file is removed.
-        file.persist(&self.path)
-            .map_err(|e| io(&self.path)(e.error))?;
+        crate::atomic::persist(file, &self.path).map_err(io(&self.path))?;
         Ok(())
     }
 }

@@ -45,26 +45,31 @@ struct CheckpointState {
     fit_done: bool,
 }
 
-/// Writes `contents` to `path` atomically ([`lilad_dataset::atomic::write_atomic`]: a
-/// temporary file in the same directory, then a rename).
+/// Writes `contents` to `path` atomically and durably ([`lilad_dataset::atomic::write_atomic`]:
+/// a temporary file in the same directory, synced, then a rename).
 pub fn write_atomic(path: &Path, contents: &[u8]) -> Result<(), TrainError> {
     lilad_dataset::atomic::write_atomic(path, contents).map_err(TrainError::io("writing", path))
 }
 
 /// Replaces directory `target` by the complete directory `staged`: the old one is moved aside
 /// first, so `target` is at every moment either the old directory, the new one, or (between two
-/// renames) absent, never half-written.
+/// renames) absent, never half-written. Durably: every file of `staged` is synced to the disk
+/// before the renames and the directory holding `target` after them
+/// ([`lilad_dataset::atomic::sync_tree`]), so a power cut cannot leave `target` naming files
+/// whose data never reached the disk.
 pub fn replace_dir(staged: &Path, target: &Path) -> Result<(), TrainError> {
+    lilad_dataset::atomic::sync_tree(staged).map_err(TrainError::io("syncing", staged))?;
     if target.exists() {
         let old = target.with_extension("old");
         let _ = fs::remove_dir_all(&old);
         fs::rename(target, &old).map_err(TrainError::io("moving aside", target))?;
         fs::rename(staged, target).map_err(TrainError::io("renaming into", target))?;
         let _ = fs::remove_dir_all(&old);
-        Ok(())
     } else {
-        fs::rename(staged, target).map_err(TrainError::io("renaming into", target))
+        fs::rename(staged, target).map_err(TrainError::io("renaming into", target))?;
     }
+    lilad_dataset::atomic::sync_parent(target)
+        .map_err(TrainError::io("syncing the directory of", target))
 }
 
 fn record_error(path: &Path) -> impl FnOnce(burn::store::RecordError) -> TrainError + '_ {

@@ -496,8 +496,7 @@ fn save(stem: &Path, figure: &impl Figure) -> Result<Vec<PathBuf>> {
         root.present()
             .with_context(|| format!("cannot write {}", png.display()))?;
     }
-    tmp.persist(&png)
-        .map_err(|e| e.error)
+    lilad_dataset::atomic::persist_path(tmp, &png)
         .with_context(|| format!("cannot write {}", png.display()))?;
 
     let mut text = String::new();
