@@ -1,7 +1,7 @@
 //! [`ModelError`]: what can go wrong building, feeding, saving or loading a
 //! model.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// An error from an in-context model.
 #[derive(Debug, thiserror::Error)]
@@ -80,4 +80,19 @@ pub enum ModelError {
         /// What mismatched.
         message: String,
     },
+}
+
+impl ModelError {
+    /// This error as one of the configuration file `path` it was read from: an
+    /// [`InvalidConfig`](Self::InvalidConfig) becomes a [`ConfigFile`](Self::ConfigFile)
+    /// naming the file; any other is returned as it is.
+    pub fn in_config_file(self, path: &Path) -> Self {
+        match self {
+            Self::InvalidConfig(message) => Self::ConfigFile {
+                path: path.to_owned(),
+                message,
+            },
+            other => other,
+        }
+    }
 }

@@ -38,6 +38,6 @@ pub use cache::ContextCache;
 pub use config::{InContextTransformerConfig, MatrixLayout};
 pub use embedding::TokenEmbedding;
 pub use error::ModelError;
-pub use io::{CONFIG_FILE, WEIGHTS_FILE};
+pub use io::{CONFIG_FILE, SavedModel, WEIGHTS_FILE};
 pub use mlp::Mlp;
 pub use model::InContextTransformer;

@@ -97,12 +97,58 @@ fn load_with_edited_config(
 
 #[test]
 fn weights_of_another_width_are_a_clear_error() {
-    let err = load_with_edited_config(|config| config.with_d_model(32));
+    // Narrower: wider would take more bytes than the weights file holds, refused first (below).
+    let err = load_with_edited_config(|config| config.with_d_model(8));
     let message = err.to_string();
     assert!(matches!(err, ModelError::Weights { .. }), "{message}");
     assert!(message.contains("shape mismatch"), "{message}");
-    assert!(message.contains("d_model 32"), "{message}");
+    assert!(message.contains("d_model 8"), "{message}");
     assert!(message.contains("ln_f.gamma"), "{message}");
+}
+
+#[test]
+fn sizes_the_weights_file_cannot_hold_are_refused_naming_the_field() {
+    for (edit, says) in [
+        (tiny_config().with_d_model(32), "d_model = 32"),
+        (tiny_config().with_n_layer(1_000_000), "n_layer = 1000000"),
+        (
+            tiny_config().with_max_context(usize::MAX - 1),
+            "2^64 or more",
+        ),
+    ] {
+        let err = load_with_edited_config(|_| edit);
+        let message = err.to_string();
+        assert!(matches!(err, ModelError::ConfigFile { .. }), "{message}");
+        assert!(
+            message.contains(says) && message.contains("config.json"),
+            "{message}"
+        );
+        assert!(message.contains("model.bpk holds"), "{message}");
+    }
+}
+
+/// The parameter count computed from the sizes is the model's own, in every variant of the
+/// head (the check of the weights' size relies on it).
+#[test]
+fn the_parameter_count_is_the_models() {
+    use burn::module::Module;
+    let device = BackendKind::Flex.device();
+    for config in [
+        tiny_config(),
+        tiny_config().with_n_layer(3).with_max_context(5),
+        InContextTransformerConfig::new(3, 1)
+            .with_d_model(12)
+            .with_n_head(3),
+        tiny_config().with_fixed_origin(true),
+    ] {
+        let model = config.init(&device);
+        assert_eq!(
+            config.parameter_count(),
+            Some(model.num_params() as u64),
+            "{}",
+            config.summary()
+        );
+    }
 }
 
 #[test]
@@ -126,7 +172,8 @@ fn weights_of_another_state_dim_are_a_clear_error() {
 #[test]
 fn invalid_saved_config_is_rejected() {
     let err = load_with_edited_config(|config| config.with_n_head(3));
-    assert!(matches!(err, ModelError::InvalidConfig(_)), "{err}");
+    assert!(matches!(err, ModelError::ConfigFile { .. }), "{err}");
+    assert!(err.to_string().contains("config.json"), "{err}");
     assert!(err.to_string().contains("divide d_model"), "{err}");
 }
 

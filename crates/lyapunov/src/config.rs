@@ -99,8 +99,11 @@ impl LyapunovConfig {
                     .into(),
             ));
         }
-        let expected = Self::output_dim(self.transformer.state_dim, self.quadratic_rank);
-        if self.transformer.output_dim != expected {
+        // Checked: the rank of a damaged configuration file may be any number.
+        let expected = (self.quadratic_rank.checked_mul(self.transformer.state_dim))
+            .and_then(|entries| entries.checked_add(1));
+        if expected != Some(self.transformer.output_dim) {
+            let expected = expected.map_or("more than usize::MAX".into(), |n| n.to_string());
             return Err(ModelError::InvalidConfig(format!(
                 "a Lyapunov model reads Vraw and a {} x {} matrix L(C) from the transformer: \
                  transformer.output_dim must be 1 + quadratic_rank * state_dim = {expected}, got {} \

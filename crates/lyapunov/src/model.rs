@@ -13,7 +13,7 @@ use burn::module::Module;
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use lilad_icl_transformer::{
-    CONFIG_FILE, ContextCache, InContextTransformer, ModelError, WEIGHTS_FILE,
+    CONFIG_FILE, ContextCache, InContextTransformer, ModelError, SavedModel,
 };
 
 use crate::config::LyapunovConfig;
@@ -451,22 +451,38 @@ impl LyapunovModel {
         })
     }
 
-    /// Loads a model saved by [`save`](Self::save) onto `device`.
+    /// Loads a model saved by [`save`](Self::save) onto `device`, reading each file once.
     pub fn load(dir: impl AsRef<Path>, device: &Device) -> Result<Self, ModelError> {
-        let dir = dir.as_ref();
-        let path = dir.join(CONFIG_FILE);
-        let json = std::fs::read_to_string(&path).map_err(|source| ModelError::Io {
-            action: "reading",
-            path: path.clone(),
-            source,
-        })?;
+        Self::from_saved(SavedModel::read(dir.as_ref())?, device)
+    }
+
+    /// Builds the model whose files `saved` holds onto `device`: the configuration (the full
+    /// Lyapunov one), the weights' record, the transformer's sizes checked against the weights'
+    /// length before anything is built ([`InContextTransformerConfig::check_fits_weights`]),
+    /// then the model.
+    ///
+    /// [`InContextTransformerConfig::check_fits_weights`]:
+    /// lilad_icl_transformer::InContextTransformerConfig::check_fits_weights
+    pub fn from_saved(saved: SavedModel, device: &Device) -> Result<Self, ModelError> {
+        let (config_path, weights_path) = (saved.config_path(), saved.weights_path());
         let config: LyapunovConfig =
-            serde_json::from_str(&json).map_err(|err| ModelError::ConfigFile {
-                path,
+            serde_json::from_slice(&saved.config).map_err(|err| ModelError::ConfigFile {
+                path: config_path.clone(),
                 message: err.to_string(),
             })?;
+        config
+            .validate()
+            .map_err(|err| err.in_config_file(&config_path))?;
+        let weights_len = saved.weights.len() as u64;
+        let record = saved.record(&config.transformer)?;
+        config.transformer.check_fits_weights(
+            &config_path,
+            "transformer.",
+            &weights_path,
+            weights_len,
+        )?;
         let model = config.try_init(device)?;
-        let net = model.net.load_weights(&dir.join(WEIGHTS_FILE))?;
+        let net = model.net.apply_record(record, &weights_path)?;
         Ok(Self::new(config, net))
     }
 }
