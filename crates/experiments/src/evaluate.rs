@@ -198,9 +198,10 @@ pub fn evaluate_pool(
     Ok(report)
 }
 
-/// What a model bundle without checksums is warned of.
-pub const UNCHECKED: &str =
-    "the bundle records no checksums (saved by an earlier version): its weights load unchecked";
+/// What a model bundle saved before bundles carried all their checksums is warned of, where
+/// [`TrainedModel::unchecked`] (which names the missing check) is not at hand.
+pub const UNCHECKED: &str = "the bundle was saved before bundles carried all their checksums: \
+     part of it loads unchecked; retrain it to have it all checked";
 
 /// Loads every model directory and checks it against the pool (its state dimension; a note
 /// when it was trained on another system).
@@ -223,8 +224,8 @@ fn load_models(
                 options.pool.display(),
                 pool.dim()
             );
-            if !model.checked() {
-                observer.warn(&format!("{}: {UNCHECKED}", dir.display()));
+            if let Some(unchecked) = model.unchecked() {
+                observer.warn(&format!("{}: {unchecked}", dir.display()));
             }
             if model.info.system != pool.system() {
                 observer.note(&format!(

@@ -30,7 +30,9 @@ pub mod warp;
 
 pub use config::LyapunovConfig;
 pub use model::{LyapunovContext, LyapunovModel, LyapunovValues};
-pub use trained::{DYNAMICS_DIR, LYAPUNOV_DIR, Method, TRAINED_FILE, TrainedInfo, TrainedModel};
+pub use trained::{
+    BUNDLE_FORMAT, DYNAMICS_DIR, LYAPUNOV_DIR, Method, TRAINED_FILE, TrainedInfo, TrainedModel,
+};
 pub use warp::{Warp, quadratic, smoothed_relu, smoothed_relu_scalar};
 
 /// Errors are those of the underlying transformer.
