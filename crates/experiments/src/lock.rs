@@ -28,17 +28,7 @@ pub fn lock_path(dir: &Path) -> PathBuf {
 /// Locks the cache entry `dir`, waiting for a process that holds it; `waiting` is called
 /// once, before the wait, when another process holds it.
 pub fn lock_entry(dir: &Path, waiting: impl FnOnce()) -> Result<EntryLock> {
-    let path = lock_path(dir);
-    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent)
-            .with_context(|| format!("creating {}", parent.display()))?;
-    }
-    let file = OpenOptions::new()
-        .create(true)
-        .truncate(false)
-        .write(true)
-        .open(&path)
-        .with_context(|| format!("opening the lock {}", path.display()))?;
+    let (file, path) = open_lock(dir)?;
     match file.try_lock() {
         Ok(()) => {}
         Err(TryLockError::WouldBlock) => {
@@ -51,6 +41,35 @@ pub fn lock_entry(dir: &Path, waiting: impl FnOnce()) -> Result<EntryLock> {
         }
     }
     Ok(EntryLock { _file: file })
+}
+
+/// Locks the cache entry `dir` if no one holds it: `None` when another holder has it (another
+/// process, or another lock of this one), without waiting.
+pub fn try_lock_entry(dir: &Path) -> Result<Option<EntryLock>> {
+    let (file, path) = open_lock(dir)?;
+    match file.try_lock() {
+        Ok(()) => Ok(Some(EntryLock { _file: file })),
+        Err(TryLockError::WouldBlock) => Ok(None),
+        Err(TryLockError::Error(err)) => {
+            Err(err).with_context(|| format!("locking {}", path.display()))
+        }
+    }
+}
+
+/// The lock file of `dir`, created (with its directory) when missing, and its path.
+fn open_lock(dir: &Path) -> Result<(File, PathBuf)> {
+    let path = lock_path(dir);
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent)
+            .with_context(|| format!("creating {}", parent.display()))?;
+    }
+    let file = OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .with_context(|| format!("opening the lock {}", path.display()))?;
+    Ok((file, path))
 }
 
 #[cfg(test)]
@@ -81,5 +100,17 @@ mod tests {
         drop(first);
         assert!(receiver.recv().unwrap(), "the second lock waited");
         waiter.join().unwrap();
+    }
+
+    #[test]
+    fn trying_a_held_lock_gives_none_and_a_free_one_the_lock() {
+        let dir = tempfile::tempdir().unwrap();
+        let entry = dir.path().join("models").join("sp-icl-0123");
+        let held = lock_entry(&entry, || panic!("nobody holds it yet")).unwrap();
+        assert!(try_lock_entry(&entry).unwrap().is_none());
+        drop(held);
+        let taken = try_lock_entry(&entry).unwrap();
+        assert!(taken.is_some());
+        assert!(try_lock_entry(&entry).unwrap().is_none());
     }
 }

@@ -182,13 +182,29 @@ fn shared_with_baselines(config: &TrainConfig) -> String {
     )
 }
 
-/// With `force`, removes a cached model so it is trained again.
+/// With `force`, removes a cached model so it is trained again, holding the entry's lock
+/// ([`crate::lock`]) while it does: a process training or loading the entry holds that lock,
+/// and removing the files under it would tear the model it is writing or reading.
+///
+/// When another holder has the lock this fails at once, the entry left as it is, where a
+/// training of the entry waits for it ([`crate::lock::lock_entry`]): waiting here would remove
+/// the other run's model the moment it was finished. The lock is released once the entry is
+/// gone; whoever takes it next finds no model and trains it.
 fn forget_if_forced(dir: &Path, force: bool) -> Result<()> {
-    if force && dir.exists() {
-        std::fs::remove_dir_all(dir)
-            .with_context(|| format!("removing {} (forced to train again)", dir.display()))?;
+    if !force || !dir.exists() {
+        return Ok(());
     }
-    Ok(())
+    let Some(_lock) = crate::lock::try_lock_entry(dir)? else {
+        bail!(
+            "cannot remove {} to train it again: another process holds its lock {} while it \
+             trains or loads the model; wait until that run has finished, then force the \
+             retraining again",
+            dir.display(),
+            crate::lock::lock_path(dir).display()
+        );
+    };
+    std::fs::remove_dir_all(dir)
+        .with_context(|| format!("removing {} (forced to train again)", dir.display()))
 }
 
 /// The configuration of `method` read from `path` (a LILAD or ICL configuration file).
@@ -526,5 +542,45 @@ impl<'r> Reproduction<'r> {
             });
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn forcing_an_entry_another_holder_has_locked_fails_and_keeps_it() {
+        let root = tempfile::tempdir().unwrap();
+        let entry = root.path().join("models").join("sp-icl-0123");
+        let trained = entry.join(MODEL_DIR).join("trained.json");
+        std::fs::create_dir_all(trained.parent().unwrap()).unwrap();
+        std::fs::write(&trained, b"{}").unwrap();
+        let held = crate::lock::lock_entry(&entry, || panic!("nobody holds it yet")).unwrap();
+
+        let err = forget_if_forced(&entry, true).unwrap_err().to_string();
+        assert!(
+            err.contains(&entry.display().to_string())
+                && err.contains("another process holds its lock")
+                && err.contains("sp-icl-0123.lock"),
+            "{err}"
+        );
+        assert_eq!(std::fs::read(&trained).unwrap(), b"{}");
+
+        // Released, the entry goes, and the lock is free again for its next training.
+        drop(held);
+        forget_if_forced(&entry, true).unwrap();
+        assert!(!entry.exists());
+        assert!(crate::lock::try_lock_entry(&entry).unwrap().is_some());
+    }
+
+    #[test]
+    fn without_force_a_locked_entry_is_left_alone() {
+        let root = tempfile::tempdir().unwrap();
+        let entry = root.path().join("sp-icl-0123");
+        std::fs::create_dir_all(&entry).unwrap();
+        let _held = crate::lock::lock_entry(&entry, || panic!("nobody holds it yet")).unwrap();
+        forget_if_forced(&entry, false).unwrap();
+        assert!(entry.is_dir());
     }
 }
