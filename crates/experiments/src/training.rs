@@ -393,3 +393,90 @@ fn step_summary(record: &MetricsRecord, last_validation: &str) -> String {
         record.step.data_loss,
     )
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Keeps the warnings.
+    #[derive(Default)]
+    struct Warnings(Mutex<Vec<String>>);
+
+    impl Observer for Warnings {
+        fn warn(&self, text: &str) {
+            self.0.lock().unwrap().push(text.to_string());
+        }
+    }
+
+    /// An ICL run of a few steps on a small pool of `sp`: the smallest cache entry.
+    fn tiny() -> (SystemSpec, TrainConfig, TaskPool) {
+        let spec = SystemSpec::builtin("sp").unwrap();
+        let mut config = TrainConfig::profile(Profile::Smoke, Method::Icl, 2, &spec.train);
+        config.steps = 3;
+        config.pool_tasks = 6;
+        config.pairs_per_task = 20;
+        config.validation_tasks = 2;
+        config.validation_batches = 1;
+        config.batch_tasks = 4;
+        config.model.context = 8;
+        config.checkpoint_every = 5;
+        config.validate_every = 1000;
+        let pool_config = PoolConfig {
+            tasks: config.pool_tasks,
+            pairs_per_task: config.pairs_per_task,
+            ..PoolConfig::from_spec(&spec)
+        };
+        let pool = TaskPool::generate(&spec, &pool_config, || {});
+        (spec, config, pool)
+    }
+
+    /// A finished model in a cache entry whose `trained.json` a power cut left empty or torn,
+    /// or whose weights file is gone, is no model: named in a warning, then trained again, and
+    /// the entry loads whole afterwards.
+    #[test]
+    fn a_torn_cached_model_is_warned_of_and_trained_again() {
+        let (spec, config, pool) = tiny();
+        let root = tempfile::tempdir().unwrap();
+        let dir = root.path().join("sp-icl-0123");
+        let train = |observer: &Warnings| {
+            train_in_context(
+                &spec,
+                &config,
+                &pool,
+                BackendKind::Flex,
+                &dir,
+                None,
+                true,
+                observer,
+            )
+            .unwrap()
+        };
+        assert!(!train(&Warnings::default()).already_done);
+        let model = dir.join(lilad_trainer::MODEL_DIR);
+        let trained = model.join(lilad_trainer::TRAINED_FILE);
+        let whole = std::fs::read(&trained).unwrap();
+        for damage in ["empty", "truncated", "without weights"] {
+            match damage {
+                "empty" => std::fs::write(&trained, b"").unwrap(),
+                "truncated" => std::fs::write(&trained, &whole[..whole.len() / 2]).unwrap(),
+                _ => std::fs::remove_file(model.join("dynamics").join("model.bpk")).unwrap(),
+            }
+            let observer = Warnings::default();
+            let outcome = train(&observer);
+            assert!(!outcome.already_done, "{damage}: reused");
+            let warnings = observer.0.into_inner().unwrap();
+            let prefix = format!("rejected the cached model {}: ", dir.display());
+            assert!(
+                warnings.len() == 1
+                    && warnings[0].starts_with(&prefix)
+                    && warnings[0].ends_with("; training it again"),
+                "{damage}: {warnings:?}"
+            );
+            let reloaded = lilad_trainer::TrainedModel::load(&model, &BackendKind::Flex.device());
+            assert!(reloaded.unwrap().checked(), "{damage}");
+        }
+        let observer = Warnings::default();
+        assert!(train(&observer).already_done);
+        assert!(observer.0.into_inner().unwrap().is_empty());
+    }
+}
