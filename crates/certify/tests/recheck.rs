@@ -14,11 +14,7 @@ const D: usize = 2;
 const BETA: f64 = 0.9;
 
 fn sizes(output_dim: usize) -> InContextTransformerConfig {
-    InContextTransformerConfig::new(D, output_dim)
-        .with_d_model(16)
-        .with_n_layer(2)
-        .with_n_head(2)
-        .with_max_context(12)
+    common::tiny(D, output_dim)
 }
 
 /// Untrained models, `V` with a quadratic part of `rank` rows.

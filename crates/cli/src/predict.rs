@@ -115,12 +115,8 @@ pub fn run(args: Args) -> Result<()> {
     let device = args.backend.device();
     let model = TrainedModel::load(&args.model, &device)
         .with_context(|| format!("--model {}", args.model.display()))?;
-    if !model.checked() {
-        eprintln!(
-            "warning: {}: {}",
-            args.model.display(),
-            lilad_experiments::evaluate::UNCHECKED
-        );
+    if let Some(unchecked) = model.unchecked() {
+        eprintln!("warning: {}: {unchecked}", args.model.display());
     }
     let d = model.dim();
     let pairs = read_pairs(&args.context)?;

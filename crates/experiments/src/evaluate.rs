@@ -198,11 +198,6 @@ pub fn evaluate_pool(
     Ok(report)
 }
 
-/// What a model bundle saved before bundles carried all their checksums is warned of, where
-/// [`TrainedModel::unchecked`] (which names the missing check) is not at hand.
-pub const UNCHECKED: &str = "the bundle was saved before bundles carried all their checksums: \
-     part of it loads unchecked; retrain it to have it all checked";
-
 /// Loads every model directory and checks it against the pool (its state dimension; a note
 /// when it was trained on another system).
 fn load_models(

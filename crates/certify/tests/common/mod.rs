@@ -1,5 +1,17 @@
 //! Inputs shared by the certification tests.
 
+use lilad_icl_transformer::InContextTransformerConfig;
+
+/// The tests' tiny transformer on `dim`-dimensional states: 16 wide, 2 layers, 2 heads, a
+/// context of at most 12 pairs.
+pub fn tiny(dim: usize, output_dim: usize) -> InContextTransformerConfig {
+    InContextTransformerConfig::new(dim, output_dim)
+        .with_d_model(16)
+        .with_n_layer(2)
+        .with_n_head(2)
+        .with_max_context(12)
+}
+
 /// Values uniform in `[-scale, scale)` from a seeded linear congruential generator.
 pub fn values(seed: u64, n: usize, scale: f32) -> Vec<f32> {
     let mut s = seed | 1;

@@ -2,9 +2,10 @@
 //!
 //! Each array is written to a temporary beside its path (`.NAME.XXXXXX.partial.npy`,
 //! registered with [`crate::interrupt`] so a signal removes it). When every chunk is in,
-//! [`Outputs::commit`] flushes them all to disk, then, with the interruption handler held
+//! [`Outputs::commit`] finishes them all, then, with the interruption handler held
 //! off: removes an existing `--out`, renames `--gamma-out` and `--lyapunov-out` into place,
-//! and `--out` last. Hence the rule: **an `--out` is only ever beside the `--gamma-out` and
+//! and `--out` last, each by `lilad_dataset::atomic::persist` (synced before its rename, its
+//! directory after). Hence the rule: **an `--out` is only ever beside the `--gamma-out` and
 //! `--lyapunov-out` of its own run.** An error or an interruption before the renames leaves
 //! every old file as it was and no temporary; an I/O error during them leaves no `--out`
 //! (its partners may be new), so a present `--out` means a complete set.
@@ -13,7 +14,7 @@ use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
-use lilad_dataset::atomic::{NamedTempFile, temporary_beside};
+use lilad_dataset::atomic::{NamedTempFile, persist, temporary_beside};
 
 use crate::interrupt::{self, Pending};
 
@@ -77,7 +78,6 @@ impl NpyStream {
             .into_inner()
             .map_err(|e| e.into_error())
             .with_context(cannot)?;
-        file.as_file().sync_all().with_context(cannot)?;
         Ok((self.option, self.path, file, self.pending))
     }
 }
@@ -162,7 +162,7 @@ fn rename_out_last(mut files: Vec<(&'static str, PathBuf, NamedTempFile)>) -> Re
         }
     }
     for (option, path, file) in files.into_iter().chain([out]) {
-        file.persist(&path).map_err(|e| e.error).with_context(|| {
+        persist(file, &path).with_context(|| {
             format!(
                 "{option}: cannot move the new {} into place",
                 path.display()
