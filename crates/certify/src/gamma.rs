@@ -9,9 +9,9 @@
 //! ```
 //! - `H(1) < 0`: no attenuation, `gamma = 1`.
 //! - otherwise `H(0) = V(0 | C) - t(x) <= -(B - 2 r) < 0` (`V(0 | C) = 0` exactly), so `H`
-//!   changes sign on `[0, 1]` (the paper's intermediate-value argument) and bisection keeps
+//!   changes sign on `[0, 1]` (the paper's intermediate-value argument) and the search keeps
 //!   `H(lo) < 0 <= H(hi)` until `hi - lo <= tolerance`, returning `lo`: the certified step
-//!   satisfies `V(x_{k+1}) < t(x_k)` strictly.
+//!   satisfies `V(x_{k+1}) < t(x_k)` strictly, evaluated.
 //! - A non-finite `G(x)` or `V` (a state so large that `f32` overflows): the safe step to the
 //!   origin, `gamma = 0` and the next state exactly `0` whatever `G(x)` is, reported in
 //!   [`GammaBatch::fallback`].
@@ -23,10 +23,20 @@
 //! another backend, or the `f64` re-check ([`Precision::F64`]). `B - 2 r = 2 r > 0` keeps `t` positive, which the bisection needs at
 //! states where `V` is `0` or tiny.
 //!
-//! Every state of a batch is bisected together on one encoded context: each bisection step is
-//! one batched query of `V` against the cached context (no per-state loop over the model, no
-//! re-encoding of the prompt). Because every attenuated state halves its bracket at every
-//! step, all of them need the same number of steps, `ceil(log2(1 / tolerance))`.
+//! # The search
+//!
+//! Each point the search evaluates narrows the bracket by the sign of `H` there, so whatever
+//! point is chosen, `H(lo) < 0 <= H(hi)` holds with `V(lo G(x))` evaluated: the choice of
+//! points decides only the cost. The points are those of the ITP method (interpolate,
+//! truncate, project; Oliveira and Takahashi, ACM TOMS 47(1), 2021): the regula falsi
+//! estimate of the root, moved towards the midpoint and projected into a shrinking interval
+//! about it. On a smooth `H` that converges superlinearly, and it never takes more than one
+//! evaluation beyond bisection's `ceil(log2(1 / tolerance))`, whatever `H` is. A state leaves
+//! the search as soon as its bracket is within the tolerance.
+//!
+//! Every state of a batch is searched together on one encoded context: each round is one
+//! batched query of `V` against the cached context, of the states not yet done (no per-state
+//! loop over the model, no re-encoding of the prompt).
 //!
 //! A batch of more than [`GAMMA_CHUNK`] states is cut into chunks of that many, certified in
 //! parallel on the rayon pool: the CPU backends run an element-wise kernel on one thread per
@@ -39,8 +49,8 @@
 //! `[0, 1]` finds *a* root. [`GammaMode::LargestRoot`] first evaluates `H` on the grid
 //! `1 - k / K`, `k = 1..K-1`, takes the bracket below the largest grid point where `H < 0`,
 //! and bisects there; it also runs plain bisection and keeps the larger `gamma`, so it is
-//! never below it. Cost: `K - 1` extra evaluations per state and a second bisection, i.e.
-//! about `K - 1 + 2 ceil(log2(1 / tolerance))` against `ceil(log2(1 / tolerance))`. Between
+//! never below it. Cost: `K - 1` extra evaluations per state and a second search, at most
+//! `K - 1 + 2 (ceil(log2(1 / tolerance)) + 1)` evaluations. Between
 //! grid points it can still miss a narrower interval where `H < 0`; no finite search can
 //! rule that out for a general `V`.
 
@@ -61,10 +71,11 @@ pub const GAMMA_CHUNK: usize = 1024;
 /// How `gamma` is searched for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub enum GammaMode {
-    /// Bisection on `[0, 1]`.
+    /// The search on `[0, 1]` (the ITP method; see the module docs: every step keeps the
+    /// bracket, as bisection's do).
     Bisection,
-    /// Coarse scan from 1 downward over `grid` points, then bisection in the top bracket
-    /// (and never below plain bisection).
+    /// Coarse scan from 1 downward over `grid` points, then the search in the top bracket
+    /// (and never below the search on `[0, 1]`).
     LargestRoot {
         /// Number of grid intervals `K` (at least 2).
         grid: usize,
@@ -98,7 +109,8 @@ impl Precision {
 pub struct CertifyConfig {
     /// Width of the final bracket `hi - lo`.
     pub tolerance: f64,
-    /// Cap on bisection steps (the tolerance needs `ceil(log2(1 / tolerance))`).
+    /// Cap on the search's evaluations of `V` a state (bisection needs
+    /// `ceil(log2(1 / tolerance))`, the search at most one more).
     pub max_iterations: usize,
     /// Relative safety margin: the target is `beta (1 - margin) V(x)`.
     pub margin: f64,
@@ -153,7 +165,7 @@ impl CertifyConfig {
         Ok(())
     }
 
-    /// Bisection steps a bracket of width `width` needs to reach the tolerance.
+    /// Bisection steps a bracket of width `width` needs to reach the tolerance (capped).
     fn steps_for(&self, width: f64) -> usize {
         ((width / self.tolerance).log2().ceil().max(0.0) as usize).min(self.max_iterations)
     }
@@ -196,7 +208,7 @@ pub struct GammaBatch {
     pub attenuated: Vec<bool>,
     /// Whether the safe fallback `gamma = 0` was taken for a non-finite model output.
     pub fallback: Vec<bool>,
-    /// Bisection steps taken (0 where no attenuation was needed).
+    /// Evaluations of `V` the search took (0 where no attenuation was needed).
     pub iterations: Vec<u32>,
     /// `G(x | C)`, `[n, d]`.
     pub prediction: Vec<f32>,
@@ -429,15 +441,36 @@ impl<'a> CertifiedModel<'a> {
         context: &EncodedContext,
         states: &[f32],
     ) -> Result<GammaBatch, CertifyError> {
+        self.gamma_given(context, states, None)
+    }
+
+    /// [`gamma`](Self::gamma) with `V(x | C)` of the states given where known (`[n]`): a
+    /// rollout's previous step evaluated `V` at exactly these `f32` states
+    /// ([`GammaBatch::v_next`]), and a state's `V` is the same bit for bit in any batch, so
+    /// the step need not query it again.
+    pub(crate) fn gamma_given(
+        &self,
+        context: &EncodedContext,
+        states: &[f32],
+        v_state: Option<&[f32]>,
+    ) -> Result<GammaBatch, CertifyError> {
         let d = self.dim();
         // Also rejects non-finite states.
         let n = check_states("states", states, d)?;
+        if let Some(v) = v_state {
+            assert_eq!(v.len(), n, "one known V a state");
+        }
         if n <= GAMMA_CHUNK {
-            return self.gamma_chunk(context, states, n);
+            return self.gamma_chunk(context, states, n, v_state);
         }
         let chunks = states
             .par_chunks(GAMMA_CHUNK * d)
-            .map(|chunk| self.gamma_chunk(context, chunk, chunk.len() / d))
+            .enumerate()
+            .map(|(k, chunk)| {
+                let known =
+                    v_state.map(|v| &v[k * GAMMA_CHUNK..(k * GAMMA_CHUNK + chunk.len() / d)]);
+                self.gamma_chunk(context, chunk, chunk.len() / d, known)
+            })
             .collect::<Result<Vec<_>, _>>()?;
         Ok(GammaBatch::concat(chunks))
     }
@@ -448,10 +481,14 @@ impl<'a> CertifiedModel<'a> {
         context: &EncodedContext,
         states: &[f32],
         n: usize,
+        v_state: Option<&[f32]>,
     ) -> Result<GammaBatch, CertifyError> {
         let d = self.dim();
         let prediction = self.predict(context, states)?;
-        let v_state = self.lyapunov_values(context, states)?;
+        let v_state = match v_state {
+            Some(v) => v.to_vec(),
+            None => self.lyapunov_values(context, states)?,
+        };
         let v_full = self.lyapunov_values(context, &prediction)?;
         let target: Vec<f64> = v_state.iter().map(|&v| self.target(v)).collect();
 
@@ -486,19 +523,28 @@ impl<'a> CertifiedModel<'a> {
             }
         }
         if !todo.is_empty() {
-            let plain = self.bisect(
-                context,
-                &out.prediction,
-                &target,
-                &todo,
-                vec![(0.0, 1.0); todo.len()],
-            )?;
+            // From `[0, 1]`: `V(0 G(x)) = V(0) = 0`, and `V(G(x))` is known.
+            let whole: Vec<Bracket> = todo
+                .iter()
+                .map(|&i| Bracket {
+                    lo: 0.0,
+                    hi: 1.0,
+                    v_lo: 0.0,
+                    v_hi: v_full[i],
+                })
+                .collect();
+            let plain = self.search(context, &out.prediction, &target, &todo, whole)?;
             let result = match self.config.mode {
                 GammaMode::Bisection => plain,
                 GammaMode::LargestRoot { grid } => {
-                    let brackets =
-                        self.top_brackets(context, &out.prediction, &target, &todo, grid)?;
-                    let top = self.bisect(context, &out.prediction, &target, &todo, brackets)?;
+                    let brackets = self.top_brackets(
+                        context,
+                        &out.prediction,
+                        (&target, &v_full),
+                        &todo,
+                        grid,
+                    )?;
+                    let top = self.search(context, &out.prediction, &target, &todo, brackets)?;
                     plain
                         .into_iter()
                         .zip(top)
@@ -533,62 +579,59 @@ impl<'a> CertifiedModel<'a> {
         Ok(out)
     }
 
-    /// Bisects every listed state inside its bracket `(lo, hi)` with `H(lo) < 0 <= H(hi)`.
-    /// Returns `(lo, hi, V(lo G(x)), steps)` per state.
-    fn bisect(
+    /// Searches every listed state inside its bracket with `H(lo) < 0 <= H(hi)` until
+    /// `hi - lo <= tolerance` (the ITP method, see the module docs), querying only the
+    /// states not yet done. Returns `(lo, hi, V(lo G(x)), evaluations)` per state.
+    fn search(
         &self,
         context: &EncodedContext,
         prediction: &[f32],
         target: &[f64],
         todo: &[usize],
-        brackets: Vec<(f64, f64)>,
+        brackets: Vec<Bracket>,
     ) -> Result<Vec<(f64, f64, f32, u32)>, CertifyError> {
-        let width = brackets.iter().map(|(lo, hi)| hi - lo).fold(0.0, f64::max);
-        let steps = self.config.steps_for(width);
-        // V(lo G(x)) at the starting lo: exactly 0 where lo = 0.
-        let starts: Vec<(f64, usize)> =
-            todo.iter().zip(&brackets).map(|(&i, b)| (b.0, i)).collect();
-        let mut v_lo: Vec<f32> = if brackets.iter().all(|b| b.0 == 0.0) {
-            vec![0.0; todo.len()]
-        } else {
-            self.values_at_scaled(context, prediction, &starts)?
-        };
-        let mut brackets = brackets;
-        for _ in 0..steps {
-            let mids: Vec<(f64, usize)> = todo
-                .iter()
-                .zip(&brackets)
-                .map(|(&i, b)| (0.5 * (b.0 + b.1), i))
+        let tolerance = self.config.tolerance;
+        let mut searches: Vec<Itp> = todo
+            .iter()
+            .zip(brackets)
+            .map(|(&i, b)| Itp::new(b, target[i], &self.config))
+            .collect();
+        loop {
+            let active: Vec<usize> = (0..searches.len())
+                .filter(|&k| !searches[k].done(tolerance))
                 .collect();
-            let values = self.values_at_scaled(context, prediction, &mids)?;
-            for (k, ((mid, i), v)) in mids.iter().zip(values).enumerate() {
-                if v.is_finite() && (v as f64) < target[*i] {
-                    brackets[k].0 = *mid;
-                    v_lo[k] = v;
-                } else {
-                    brackets[k].1 = *mid;
-                }
+            if active.is_empty() {
+                break;
+            }
+            let points: Vec<(f64, usize)> = active
+                .iter()
+                .map(|&k| (searches[k].next_point(tolerance), todo[k]))
+                .collect();
+            let values = self.values_at_scaled(context, prediction, &points)?;
+            for ((&k, (g, _)), v) in active.iter().zip(&points).zip(values) {
+                searches[k].update(*g, v);
             }
         }
-        Ok(brackets
+        Ok(searches
             .into_iter()
-            .zip(v_lo)
-            .map(|((lo, hi), v)| (lo, hi, v, steps as u32))
+            .map(|s| (s.b.lo, s.b.hi, s.b.v_lo, s.evaluations))
             .collect())
     }
 
-    /// For each state, the bracket below the largest grid point `1 - k / K` where `H < 0`.
+    /// For each state, the bracket below the largest grid point `1 - k / K` where `H < 0`
+    /// (`v_full`: `V(G(x))`, the value at `1`).
     fn top_brackets(
         &self,
         context: &EncodedContext,
         prediction: &[f32],
-        target: &[f64],
+        (target, v_full): (&[f64], &[f32]),
         todo: &[usize],
         grid: usize,
-    ) -> Result<Vec<(f64, f64)>, CertifyError> {
+    ) -> Result<Vec<Bracket>, CertifyError> {
+        let point = |j: usize| 1.0 - (j + 1) as f64 / grid as f64;
         let points: Vec<(f64, usize)> = todo
             .iter()
-            .flat_map(|&i| (1..grid).map(move |k| (1.0 - k as f64 / grid as f64, i)))
+            .flat_map(|&i| (0..grid - 1).map(move |j| (point(j), i)))
             .collect();
         let values = self.values_at_scaled(context, prediction, &points)?;
         Ok(todo
@@ -601,14 +644,126 @@ impl<'a> CertifiedModel<'a> {
                     .iter()
                     .position(|&v| v.is_finite() && (v as f64) < target[i])
                 {
-                    Some(k) => (
-                        1.0 - (k + 1) as f64 / grid as f64,
-                        1.0 - k as f64 / grid as f64,
-                    ),
-                    None => (0.0, 1.0 / grid as f64),
+                    Some(0) => Bracket {
+                        lo: point(0),
+                        hi: 1.0,
+                        v_lo: row[0],
+                        v_hi: v_full[i],
+                    },
+                    Some(j) => Bracket {
+                        lo: point(j),
+                        hi: point(j - 1),
+                        v_lo: row[j],
+                        v_hi: row[j - 1],
+                    },
+                    None => Bracket {
+                        lo: 0.0,
+                        hi: point(grid - 2),
+                        v_lo: 0.0,
+                        v_hi: row[grid - 2],
+                    },
                 }
             })
             .collect())
+    }
+}
+
+/// A bracket `[lo, hi]` of one state's search, `H(lo) < 0 <= H(hi)`, with `V` at both ends
+/// (`v_hi` may be non-finite, `H(hi)` then counts as `+inf`).
+#[derive(Clone, Copy, Debug)]
+struct Bracket {
+    lo: f64,
+    hi: f64,
+    v_lo: f32,
+    v_hi: f32,
+}
+
+/// `kappa_1` of the ITP method, relative to the first bracket's width.
+const ITP_KAPPA1: f64 = 0.2;
+/// `n_0` of the ITP method: evaluations allowed beyond bisection's count.
+const ITP_N0: u32 = 1;
+
+/// One state's ITP search (interpolate, truncate, project; Oliveira and Takahashi, ACM TOMS
+/// 2021). Each point is the regula falsi estimate, moved towards the midpoint by
+/// `kappa_1 (hi - lo)^2` and then projected into the interval of radius `rho_j` about the
+/// midpoint, `rho_j = (tolerance / 2) 2^(n_max - j) - (hi - lo) / 2`. The projection keeps
+/// the bracket within `tolerance` after `n_max = n_half + n_0` evaluations, `n_half` being
+/// bisection's count, whatever `H` is; on a smooth `H` the interpolation converges
+/// superlinearly and the search stops far sooner.
+#[derive(Clone, Debug)]
+struct Itp {
+    b: Bracket,
+    target: f64,
+    kappa1: f64,
+    n_max: u32,
+    evaluations: u32,
+}
+
+impl Itp {
+    fn new(b: Bracket, target: f64, config: &CertifyConfig) -> Self {
+        let width = b.hi - b.lo;
+        let n_half = config.steps_for(width) as u32;
+        Self {
+            b,
+            target,
+            kappa1: ITP_KAPPA1 / width.max(f64::MIN_POSITIVE),
+            n_max: (n_half + ITP_N0).min(config.max_iterations as u32),
+            evaluations: 0,
+        }
+    }
+
+    /// Whether the bracket is within `tolerance`, or the evaluations are spent.
+    fn done(&self, tolerance: f64) -> bool {
+        self.b.hi - self.b.lo <= tolerance || self.evaluations >= self.n_max
+    }
+
+    /// The next point to evaluate `H` at, strictly inside the bracket.
+    fn next_point(&self, tolerance: f64) -> f64 {
+        let Bracket { lo, hi, v_lo, v_hi } = self.b;
+        let half = 0.5 * (lo + hi);
+        let f_lo = f64::from(v_lo) - self.target;
+        let f_hi = if v_hi.is_finite() {
+            f64::from(v_hi) - self.target
+        } else {
+            f64::INFINITY
+        };
+        // Interpolation: regula falsi (the midpoint where `H(hi)` is not finite).
+        let falsi = if f_hi.is_finite() && f_hi > f_lo {
+            (hi * f_lo - lo * f_hi) / (f_lo - f_hi)
+        } else {
+            half
+        };
+        // Truncation: towards the midpoint by `kappa_1 width^2`.
+        let sigma = if half >= falsi { 1.0 } else { -1.0 };
+        let delta = self.kappa1 * (hi - lo) * (hi - lo);
+        let truncated = if delta <= (half - falsi).abs() {
+            falsi + sigma * delta
+        } else {
+            half
+        };
+        // Projection: within `rho_j` of the midpoint.
+        let exponent = self.n_max.saturating_sub(self.evaluations) as i32;
+        let rho = (0.5 * tolerance * 2f64.powi(exponent) - 0.5 * (hi - lo)).max(0.0);
+        let point = if (truncated - half).abs() <= rho {
+            truncated
+        } else {
+            half - sigma * rho
+        };
+        if point > lo && point < hi {
+            point
+        } else {
+            half
+        }
+    }
+
+    /// Narrows the bracket with `V(g G(x)) = v`.
+    fn update(&mut self, g: f64, v: f32) {
+        self.evaluations += 1;
+        if v.is_finite() && f64::from(v) < self.target {
+            (self.b.lo, self.b.v_lo) = (g, v);
+        } else {
+            (self.b.hi, self.b.v_hi) = (g, v);
+        }
     }
 }
 

@@ -2,7 +2,9 @@
 //!
 //! A certified rollout is `x_{k+1} = gamma(x_k) G(x_k | C)`; a plain (ICL) rollout is
 //! `x_{k+1} = G(x_k | C)`. Rollouts from many initial states advance together: each step is
-//! one batched query of `G` and one batched bisection of `V` against the same encoded context.
+//! one batched query of `G`, one of `V` at the predictions and, where a prediction needs
+//! attenuating, the batched search for `gamma`, against the same encoded context. `V` at a
+//! step's states is the previous step's `V` at its next states, not queried twice.
 //!
 //! The [`Certificate`] does not trust the search: it evaluates `V` afresh at every state of
 //! the finished trajectory (one batched query) and checks the guarantee the search aims at,
@@ -193,8 +195,10 @@ impl CertifiedModel<'_> {
         let mut attenuated = vec![Vec::with_capacity(steps); s];
         let mut fallbacks = vec![0usize; s];
         let mut current = initial_states.to_vec();
+        // `V` at the current states, as the last step's search evaluated it.
+        let mut v_current: Option<Vec<f32>> = None;
         for _ in 0..steps {
-            let batch = self.gamma(context, &current)?;
+            let batch = self.gamma_given(context, &current, v_current.as_deref())?;
             for r in 0..s {
                 trajectories[r].extend_from_slice(&batch.next_states[r * d..(r + 1) * d]);
                 gammas[r].push(batch.gamma[r]);
@@ -202,6 +206,7 @@ impl CertifiedModel<'_> {
                 fallbacks[r] += batch.fallback[r] as usize;
             }
             current = batch.next_states;
+            v_current = Some(batch.v_next);
         }
         // V afresh at every state of every trajectory, in chunks of queries on the pool.
         let all_states = trajectories.concat();

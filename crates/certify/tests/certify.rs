@@ -494,3 +494,67 @@ fn a_batch_of_several_chunks_is_certified_chunk_by_chunk_whatever_the_threads() 
         );
     }
 }
+
+#[test]
+fn a_rollout_is_its_steps_taken_one_at_a_time_with_v_queried_afresh() {
+    // The rollout carries each step's V at the next states into the next step; taking the
+    // steps one at a time with `gamma`, which queries V at the states itself, must give the
+    // same rollout bit for bit, and the certificate's fresh V must equal the search's.
+    for seed in 0..4u64 {
+        let (g, v) = paper_models(seed);
+        let model = CertifiedModel::new(&g, &v, BETA, CertifyConfig::default()).unwrap();
+        let (cx, cy) = context(seed + 50, 6);
+        let ctx = model.encode(&cx, &cy).unwrap();
+        let (s, steps) = (24, 12);
+        // Small states, where the untrained G's offset makes V grow: most steps attenuate.
+        let x0 = lcg(seed + 60, s * D, 0.05);
+        let rollouts = model.rollout(&ctx, &x0, steps).unwrap();
+        let mut current = x0;
+        let mut attenuated = 0;
+        for k in 0..steps {
+            let batch = model.gamma(&ctx, &current).unwrap();
+            for (r, rollout) in rollouts.iter().enumerate() {
+                let next = &batch.next_states[r * D..(r + 1) * D];
+                assert_eq!(
+                    &rollout.states[(k + 1) * D..(k + 2) * D],
+                    next,
+                    "{seed} {r} {k}"
+                );
+                assert_eq!(rollout.gamma[k], batch.gamma[r]);
+                assert_eq!(rollout.lyapunov[k], batch.v_state[r]);
+                assert_eq!(rollout.lyapunov[k + 1], batch.v_next[r]);
+            }
+            attenuated += batch.attenuated.iter().filter(|&&a| a).count();
+            current = batch.next_states;
+        }
+        assert!(attenuated > 0, "seed {seed}: some step must attenuate");
+    }
+}
+
+#[test]
+fn the_search_takes_fewer_evaluations_than_bisection_and_at_most_one_more() {
+    let config = CertifyConfig::default();
+    // Bisection from [0, 1] to the tolerance.
+    let bisection = (1.0 / config.tolerance).log2().ceil() as u32;
+    let (mut total, mut count) = (0u32, 0u32);
+    for seed in 0..6u64 {
+        let (g, v) = paper_models(seed);
+        let model = CertifiedModel::new(&g, &v, BETA, config).unwrap();
+        let (cx, cy) = context(seed + 30, 5);
+        let ctx = model.encode(&cx, &cy).unwrap();
+        let batch = model.gamma(&ctx, &lcg(seed + 40, 64 * D, 0.05)).unwrap();
+        for i in (0..64).filter(|&i| batch.attenuated[i] && !batch.fallback[i]) {
+            let steps = batch.iterations[i];
+            assert!(steps <= bisection + 1, "state {i}: {steps} evaluations");
+            assert!(batch.gamma_upper[i] - batch.gamma[i] <= config.tolerance);
+            total += steps;
+            count += 1;
+        }
+    }
+    assert!(count > 0);
+    let mean = f64::from(total) / f64::from(count);
+    assert!(
+        mean < 0.75 * f64::from(bisection),
+        "{mean} evaluations a state on average"
+    );
+}
