@@ -131,7 +131,7 @@ struct Gamma {
     /// States of the batch that needed bisection.
     attenuated: usize,
     /// Queries of `G` or `V` one call makes: `G(x)`, `V(x)`, `V(G(x))` and one per
-    /// bisection step of each attenuated state.
+    /// evaluation of the search of each attenuated state.
     queries_per_call: u64,
     repeats: u64,
     seconds: f64,
@@ -484,9 +484,13 @@ mod tests {
         let queries = gamma["queries_per_call"].as_u64().unwrap();
         // Near the origin the untrained G's offset makes V grow: every state is attenuated.
         assert_eq!(attenuated, 40);
-        // Each state 3 queries, each attenuated one 17 more: bisection from [0, 1] down to
-        // the default tolerance 1e-5 (2^-17 < 1e-5 < 2^-16).
-        assert_eq!(queries, 40 * (3 + 17));
+        // Each state 3 queries, each attenuated one at least 1 more and at most 18, one past
+        // bisection's 17 from [0, 1] down to the default tolerance 1e-5 (2^-17 < 1e-5 <
+        // 2^-16); on these smooth untrained models fewer than bisection's in all.
+        assert!(
+            queries > 40 * (3 + 1) && queries < 40 * (3 + 17),
+            "{queries} queries"
+        );
         assert!(gamma["states_per_s"].as_f64().unwrap() > 0.0);
         assert!(gamma["share_of_matmul"].as_f64().unwrap() > 0.0);
         assert_eq!(written["matmul"]["n"], 32);
