@@ -67,7 +67,8 @@ pub fn run(args: Args) -> Result<()> {
         write_npy_matrix(&args.out, 2 * d, &values)?;
     } else {
         let text = csv_text(&values, d, &names)?;
-        lilad_trainer::write_atomic(&args.out, text.as_bytes())?;
+        lilad_dataset::atomic::write_atomic(&args.out, text.as_bytes())
+            .with_context(|| format!("writing {}", args.out.display()))?;
     }
     let next = trajectory.state(end);
     eprintln!(

@@ -12,8 +12,8 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use lilad_certify::{CertifyConfig, GammaMode, InContextMethod};
 use lilad_dataset::ContextPairs;
+use lilad_lyapunov::TrainedModel;
 use lilad_tensor::BackendKind;
-use lilad_trainer::TrainedModel;
 use serde::Serialize;
 
 use crate::util::{parse_vector, read_pairs};
@@ -376,7 +376,8 @@ fn certificate_line(certificate: &lilad_certify::Certificate) -> String {
 /// The prediction on stdout, or atomically into `out`.
 fn emit(out: Option<&std::path::Path>, bytes: &[u8]) -> Result<()> {
     match out {
-        Some(path) => Ok(lilad_trainer::write_atomic(path, bytes)?),
+        Some(path) => lilad_dataset::atomic::write_atomic(path, bytes)
+            .with_context(|| format!("writing {}", path.display())),
         None => {
             use std::io::Write;
             let mut stdout = std::io::stdout().lock();

@@ -116,12 +116,12 @@ pub fn parse_precision(text: &str) -> Result<lilad_certify::Precision, String> {
     }
 }
 
-/// Writes `value` as JSON to `path` atomically ([`lilad_trainer::write_atomic`]: a temporary
-/// file beside it, then a rename), so an interrupted run leaves the old file or the new one,
+/// Writes `value` as JSON to `path` atomically ([`lilad_dataset::atomic::write_atomic`]: a
+/// temporary file beside it, synced, then a rename), so an interrupted run leaves the old file or the new one,
 /// never half of one. `option` (the command-line option that named `path`) starts the error.
 pub fn write_json_atomically<T: Serialize>(option: &str, path: &Path, value: &T) -> Result<()> {
     let text = serde_json::to_string_pretty(value)? + "\n";
-    lilad_trainer::write_atomic(path, text.as_bytes()).with_context(|| {
+    lilad_dataset::atomic::write_atomic(path, text.as_bytes()).with_context(|| {
         format!(
             "{option}: cannot write {} (does its folder exist?)",
             path.display()

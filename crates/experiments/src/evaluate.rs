@@ -36,7 +36,7 @@ use lilad_baselines::{CvarModel, MamlModel};
 use lilad_certify::{CertifyConfig, InContextMethod};
 use lilad_dataset::evaluation::{diverged, rollout_errors};
 use lilad_dataset::{ContextPairs, DynamicsMethod, Summary, TaskPool, Trajectory};
-use lilad_trainer::TrainedModel;
+use lilad_lyapunov::TrainedModel;
 use rayon::prelude::*;
 use serde::Serialize;
 
@@ -256,7 +256,7 @@ impl DynamicsMethod for ByReference<'_> {
 /// above it), or a MAML or CVaR run.
 pub fn load_model(dir: &Path, device: &lilad_tensor::Device) -> Result<LoadedModel> {
     for candidate in [dir.to_owned(), dir.join(lilad_trainer::MODEL_DIR)] {
-        if candidate.join(lilad_trainer::TRAINED_FILE).is_file() {
+        if candidate.join(lilad_lyapunov::TRAINED_FILE).is_file() {
             let model = TrainedModel::load(&candidate, device)
                 .with_context(|| format!("{}", dir.display()))?;
             return Ok(LoadedModel::InContext(Box::new(model)));
@@ -278,9 +278,9 @@ pub fn load_model(dir: &Path, device: &lilad_tensor::Device) -> Result<LoadedMod
         "{}: not a trained model: expected {} (ICL or LILAD, a training's output), \
          {}/{} in it, or a MAML/CVaR run with {}",
         dir.display(),
-        lilad_trainer::TRAINED_FILE,
+        lilad_lyapunov::TRAINED_FILE,
         lilad_trainer::MODEL_DIR,
-        lilad_trainer::TRAINED_FILE,
+        lilad_lyapunov::TRAINED_FILE,
         lilad_baselines::CONFIG_FILE
     )
 }
@@ -463,7 +463,7 @@ pub fn write_report(dir: &Path, report: &EvaluationReport, markdown: &str) -> Re
         ("evaluation.csv", &csv),
         ("evaluation.json", json.as_bytes()),
     ] {
-        lilad_trainer::write_atomic(&dir.join(name), bytes)?;
+        crate::files::write_atomic(&dir.join(name), bytes)?;
     }
     Ok(())
 }

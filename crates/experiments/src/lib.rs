@@ -30,6 +30,7 @@ pub mod baselines;
 pub mod evaluate;
 #[cfg(feature = "figures")]
 pub mod figures;
+mod files;
 pub mod lock;
 pub mod manifest;
 mod method;

@@ -15,11 +15,11 @@ use anyhow::{Context, Result};
 use lilad_dataset::{
     BootstrapConfig, Comparison, Evaluation, StressAxis, StressSweep, Summary, compare,
 };
-use lilad_trainer::write_atomic;
 use serde::Serialize;
 
-#[cfg(feature = "figures")]
 use crate::figures::{LineFigure, LinePanel, line_panels};
+#[cfg(feature = "figures")]
+use crate::files::write_atomic;
 use crate::method::Column;
 use crate::table::{CertificateSummary, comparison_cell, paper_system_name};
 

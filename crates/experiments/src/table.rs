@@ -6,9 +6,9 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 use lilad_dataset::{BootstrapConfig, Comparison, Evaluation, Summary, compare};
-use lilad_trainer::write_atomic;
 use serde::{Deserialize, Serialize};
 
+use crate::files::write_atomic;
 use crate::method::{Column, MethodId};
 
 /// The paper's name of a builtin system.

@@ -453,7 +453,7 @@ mod tests {
         };
         assert!(!train(&Warnings::default()).already_done);
         let model = dir.join(lilad_trainer::MODEL_DIR);
-        let trained = model.join(lilad_trainer::TRAINED_FILE);
+        let trained = model.join(lilad_lyapunov::TRAINED_FILE);
         let whole = std::fs::read(&trained).unwrap();
         for damage in ["empty", "truncated", "without weights"] {
             match damage {
@@ -472,7 +472,7 @@ mod tests {
                     && warnings[0].ends_with("; training it again"),
                 "{damage}: {warnings:?}"
             );
-            let reloaded = lilad_trainer::TrainedModel::load(&model, &BackendKind::Flex.device());
+            let reloaded = lilad_lyapunov::TrainedModel::load(&model, &BackendKind::Flex.device());
             assert!(reloaded.unwrap().checked(), "{damage}");
         }
         let observer = Warnings::default();

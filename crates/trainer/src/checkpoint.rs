@@ -47,7 +47,7 @@ struct CheckpointState {
 
 /// Writes `contents` to `path` atomically and durably ([`lilad_dataset::atomic::write_atomic`]:
 /// a temporary file in the same directory, synced, then a rename).
-pub fn write_atomic(path: &Path, contents: &[u8]) -> Result<(), TrainError> {
+pub(crate) fn write_atomic(path: &Path, contents: &[u8]) -> Result<(), TrainError> {
     lilad_dataset::atomic::write_atomic(path, contents).map_err(TrainError::io("writing", path))
 }
 

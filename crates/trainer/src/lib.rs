@@ -8,7 +8,8 @@
 //!   `G` frozen, switching every `K_sw` steps), optionally [`LyapunovFit`] (`V` alone at the
 //!   end, `G` frozen), and validation on held-out tasks.
 //! - [`run`]: a whole run into a directory, with metrics, atomic checkpoints, exact resume and
-//!   the trained model ([`TrainedModel`]).
+//!   the trained model ([`lilad_lyapunov::TrainedModel`], which lives beside the models so
+//!   that inference depends on no trainer item).
 //! - [`shard`]: a step's gradient as the sum of its batch shards' gradients, computed in
 //!   parallel.
 //!
@@ -44,7 +45,7 @@ mod run;
 pub mod shard;
 mod trainer;
 
-pub use checkpoint::{CHECKPOINTS_DIR, replace_dir, write_atomic};
+pub use checkpoint::{CHECKPOINTS_DIR, replace_dir};
 pub use config::{
     DataLoss, LyapunovFit, LyapunovLossConfig, Method, ModelSizes, Profile, Schedule, TrainConfig,
     TrainDefaults, ViolationForm, WarmStart, WarpConfig,
@@ -52,8 +53,6 @@ pub use config::{
 pub use error::TrainError;
 /// The layout of `G`'s matrix, a field of [`ModelSizes`].
 pub use lilad_icl_transformer::MatrixLayout;
-/// The trained bundle lives beside the models, so inference never depends on training.
-pub use lilad_lyapunov::{DYNAMICS_DIR, LYAPUNOV_DIR, TRAINED_FILE, TrainedInfo, TrainedModel};
 pub use loss::{data_loss, violation_loss};
 pub use run::{
     CONFIG_FILE, Event, LOCK_FILE, METRICS_FILE, MODEL_DIR, MetricsRecord, RunOptions, RunOutcome,

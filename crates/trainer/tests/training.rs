@@ -6,12 +6,13 @@ use std::path::Path;
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
 use lilad_dataset::{PoolConfig, PrefixLength, PromptSampler, StateScale, TaskPool};
+use lilad_lyapunov::TrainedModel;
 use lilad_systems::SystemSpec;
 use lilad_tensor::{BackendKind, Tensor, tensor_from_f32, tensor_to_vec};
 use lilad_trainer::{
     CONFIG_FILE, Event, LOCK_FILE, LyapunovFit, LyapunovLossConfig, MatrixLayout, Method,
-    MetricsRecord, Phase, Profile, RunOptions, RunOutcome, TrainConfig, TrainError, TrainedModel,
-    Trainer, ViolationForm, data_loss, read_metrics, run, violation_loss,
+    MetricsRecord, Phase, Profile, RunOptions, RunOutcome, TrainConfig, TrainError, Trainer,
+    ViolationForm, data_loss, read_metrics, run, violation_loss,
 };
 
 /// Every float parameter of a module, in visiting order.
@@ -876,7 +877,7 @@ fn a_warm_start_trains_v_alone_on_the_given_g_then_alternates_from_it() {
     let dynamics = lilad_icl_transformer::InContextTransformer::load(
         root.path()
             .join("icl/model")
-            .join(lilad_trainer::DYNAMICS_DIR),
+            .join(lilad_lyapunov::DYNAMICS_DIR),
         &device(),
     )
     .unwrap();

@@ -20,7 +20,7 @@ const CHECK_BLOCK: usize = 1 << 16;
 /// How the model takes a state in: shifted by its pool's `x*` (when it has one), cast to `f32`,
 /// divided by its state scale.
 pub struct ModelRange<'a> {
-    /// The model's `x*` ([`lilad_trainer::TrainedModel`]'s `info.shift`).
+    /// The model's `x*` ([`lilad_lyapunov::TrainedModel`]'s `info.shift`).
     pub shift: Option<&'a [f64]>,
     /// The model's state scale `s`.
     pub scale: &'a [f32],

@@ -15,8 +15,8 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use lilad_certify::{AdaptedInContext, CertifyConfig, InContextMethod};
 use lilad_dataset::{ContextPairs, TestProtocol};
+use lilad_lyapunov::TrainedModel;
 use lilad_systems::SystemSpec;
-use lilad_trainer::TrainedModel;
 
 use crate::figures::{
     ErrorPanel, HeatmapGroup, HeatmapRow, HeatmapScale, PhaseAnnotations, PhasePanel,

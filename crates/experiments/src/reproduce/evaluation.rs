@@ -9,7 +9,7 @@ use lilad_certify::InContextMethod;
 use lilad_dataset::{
     BootstrapConfig, DynamicsMethod, Evaluation, StressSweep, TestProtocol, evaluate_protocols,
 };
-use lilad_trainer::TrainedModel;
+use lilad_lyapunov::TrainedModel;
 
 use super::plan::SystemModels;
 use super::{Reproduction, SystemRun};

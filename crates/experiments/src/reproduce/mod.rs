@@ -32,8 +32,9 @@ use lilad_certify::{CertifyConfig, Precision};
 use lilad_dataset::{StressSweep, TaskPool, TestProtocol};
 use lilad_systems::SystemSpec;
 use lilad_tensor::BackendKind;
-use lilad_trainer::{Profile, TrainConfig, write_atomic};
+use lilad_trainer::{Profile, TrainConfig};
 
+use crate::files::write_atomic;
 use crate::manifest::{Manifest, ModelEntry, Provenance, Stage};
 use crate::method::{Column, MethodId};
 use crate::observer::{Observer, Stages};

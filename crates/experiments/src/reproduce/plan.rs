@@ -7,12 +7,14 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use lilad_dataset::DynamicsMethod;
+use lilad_lyapunov::TrainedModel;
 use lilad_systems::SystemSpec;
 use lilad_tensor::BackendKind;
-use lilad_trainer::{MODEL_DIR, Method, Profile, TrainConfig, TrainedModel, write_atomic};
+use lilad_trainer::{MODEL_DIR, Method, Profile, TrainConfig};
 
 use super::{Options, Reproduction, SystemRun};
 use crate::baselines::{BaselineConfig, BaselineRun};
+use crate::files::write_atomic;
 use crate::manifest::ModelEntry;
 use crate::method::MethodId;
 use crate::training::train_in_context;
