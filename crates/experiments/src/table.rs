@@ -47,8 +47,10 @@ pub struct PaperRow {
     pub rmse: Vec<Option<[f64; 2]>>,
 }
 
-/// The paper's Table 1 as `data/paper-table1.json` holds it, compiled in.
-const PAPER_TABLE: &str = include_str!("../../../data/paper-table1.json");
+/// The paper's Table 1 as `data/paper-table1.json` holds it, compiled in. The crate includes it
+/// from `crates/experiments/data/`, a symbolic link to the repository's file, so a packaged
+/// crate carries it (as `lilad-systems` carries its systems).
+const PAPER_TABLE: &str = include_str!("../data/paper-table1.json");
 
 impl PaperTable {
     /// The paper's table, compiled in (`data/paper-table1.json`).
