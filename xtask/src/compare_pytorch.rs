@@ -205,9 +205,9 @@ pub(crate) fn torch_missing(python: &Path, why: &str) -> String {
 
 /// Runs the PyTorch reference from our initial weights and parses what it prints.
 fn run_python(args: &Args, sizes: &[StepSize], threads: usize) -> Result<PythonReport> {
-    let weights = TempDir::new()?;
+    let weights = temp_dir()?;
     for &size in sizes {
-        write_weights(&weights.0.join(format!("{}.json", size.key)), size)?;
+        write_weights(&weights.path().join(format!("{}.json", size.key)), size)?;
     }
     let keys: Vec<&str> = sizes.iter().map(|size| size.key).collect();
     let script = workspace_root().join(SCRIPT);
@@ -219,7 +219,7 @@ fn run_python(args: &Args, sizes: &[StepSize], threads: usize) -> Result<PythonR
         .args(["--sizes", &keys.join(",")])
         .args(["--attention", &args.attention])
         .arg("--weights-dir")
-        .arg(&weights.0)
+        .arg(weights.path())
         .stdin(Stdio::null())
         .stderr(Stdio::inherit())
         .output()
@@ -265,22 +265,13 @@ pub(crate) fn write_tensors(
         .with_context(|| format!("cannot write {}", path.display()))
 }
 
-/// A folder of its own under the system's temporary directory, removed on drop.
-pub(crate) struct TempDir(pub(crate) PathBuf);
-
-impl TempDir {
-    pub(crate) fn new() -> Result<Self> {
-        let path =
-            std::env::temp_dir().join(format!("lilad-compare-pytorch-{}", std::process::id()));
-        fs::create_dir_all(&path).with_context(|| format!("cannot create {}", path.display()))?;
-        Ok(Self(path))
-    }
-}
-
-impl Drop for TempDir {
-    fn drop(&mut self) {
-        let _ = fs::remove_dir_all(&self.0);
-    }
+/// A folder of its own under the system's temporary directory for the scripts' inputs, removed
+/// when dropped.
+pub(crate) fn temp_dir() -> Result<tempfile::TempDir> {
+    tempfile::Builder::new()
+        .prefix("lilad-compare-pytorch-")
+        .tempdir()
+        .context("cannot create a temporary folder")
 }
 
 /// Initial weights for the PyTorch reference.

@@ -27,7 +27,7 @@ use lilad_certify::{CertifiedModel, CertifyConfig, EncodedContext};
 use lilad_tensor::BackendKind;
 use serde::{Deserialize, Serialize};
 
-use crate::compare_pytorch::{Args, TempDir, check_torch, script_succeeded, write_tensors};
+use crate::compare_pytorch::{Args, check_torch, script_succeeded, temp_dir, write_tensors};
 use crate::workspace_root;
 use lilad_cli::write_json_atomically;
 use lilad_experiments::manifest::Machine;
@@ -175,12 +175,12 @@ pub fn run(args: &Args, sizes: &[StepSize], threads: usize) -> Result<()> {
         let bench = GammaBench::new(size, BackendKind::Flex);
         let cases =
             pool.install(|| time_ours(&bench, size.key, &CASES, args.budget, args.rollout_steps))?;
-        write_setup(&dir.0, size.key, &bench, &cases)?;
+        write_setup(dir.path(), size.key, &bench, &cases)?;
         benches.push(bench);
         ours.push(cases);
     }
     let keys: Vec<&str> = sizes.iter().map(|size| size.key).collect();
-    let python = run_python(args, &dir.0, &keys, threads, "plain,cached")?;
+    let python = run_python(args, dir.path(), &keys, threads, "plain,cached")?;
     let mut reports = Vec::new();
     for (((&size, bench), ours), theirs) in sizes.iter().zip(&benches).zip(ours).zip(&python.sizes)
     {
@@ -208,7 +208,7 @@ pub fn run(args: &Args, sizes: &[StepSize], threads: usize) -> Result<()> {
 }
 
 /// Checks torch, says which, and makes our thread pool and the folder for the scripts' inputs.
-pub(crate) fn start(args: &Args, threads: usize) -> Result<(rayon::ThreadPool, TempDir)> {
+pub(crate) fn start(args: &Args, threads: usize) -> Result<(rayon::ThreadPool, tempfile::TempDir)> {
     let torch_version = check_torch(&args.python)?;
     eprintln!(
         "ours, then PyTorch {torch_version} ({})",
@@ -218,7 +218,7 @@ pub(crate) fn start(args: &Args, threads: usize) -> Result<(rayon::ThreadPool, T
         .num_threads(threads)
         .build()
         .context("cannot start the thread pool of ours")?;
-    Ok((pool, TempDir::new()?))
+    Ok((pool, temp_dir()?))
 }
 
 /// Our rollouts of `bench` from each count of initial states in `cases`, with their initial

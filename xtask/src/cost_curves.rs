@@ -135,14 +135,14 @@ pub fn run(args: &Args, threads: usize) -> Result<()> {
                 args.curve_steps,
             )
         })?;
-        write_setup(&dir.0, &key, &bench, &cases)?;
-        write_training_weights(&dir.0, point)?;
+        write_setup(dir.path(), &key, &bench, &cases)?;
+        write_training_weights(dir.path(), point)?;
         ours.push((ms, shards, bench, cases));
     }
     let keys: Vec<String> = points.iter().map(Point::key).collect();
     let keys: Vec<&str> = keys.iter().map(String::as_str).collect();
-    let training = run_training(args, &dir.0, &points, threads)?;
-    let rollouts = run_python(args, &dir.0, &keys, threads, "cached")?;
+    let training = run_training(args, dir.path(), &points, threads)?;
+    let rollouts = run_python(args, dir.path(), &keys, threads, "cached")?;
     let mut reports = Vec::new();
     for (((point, (ms, shards, bench, cases)), theirs), rollout) in points
         .iter()
