@@ -102,8 +102,8 @@ fn gamma_throughput(c: &mut Criterion) {
         .sample_size(10)
         .warm_up_time(Duration::from_secs(1))
         .measurement_time(Duration::from_secs(5));
-    // The backend in the name only where the run names backends: the default run keeps the
-    // names its earlier figures have.
+    // The backend in the name only where the run names backends: the default run's names
+    // carry no backend, as the recorded figures' names do (docs/BENCHMARKS.md).
     let named = |name: &str, backend: BackendKind| match backends.as_slice() {
         [BackendKind::Flex] => name.to_owned(),
         _ => format!("{name}/{backend}"),

@@ -12,8 +12,8 @@
 //! ```
 //! A pool made from recorded trajectories ([`crate::recorded`]) says so in its header
 //! (`recorded`: where the data came from, the equilibrium shift, the held-out trajectories and
-//! their lengths); a generated pool has no such field, so its bytes are those of every earlier
-//! build.
+//! their lengths); a generated pool has no such field (it is omitted, not written empty), so a
+//! generated pool's bytes are fixed by its configuration alone.
 //! The header fixes the data length, so a truncated file is caught before any data are read;
 //! the two CRCs catch damaged bytes. Data stream through a fixed-size buffer in both
 //! directions, so reading or writing never holds a second copy of the pool.

@@ -35,8 +35,8 @@ fn save_load_round_trip_gives_identical_outputs() {
     assert_ne!(before, other);
 }
 
-/// A model saved before `matrix_layout` existed has no such field in its `config.json`: it
-/// loads in the rows layout it was trained in and computes what it computed. A model in the
+/// A model whose `config.json` has no `matrix_layout` field loads in the rows layout, the
+/// layout such a configuration describes, and computes what it computed. A model in the
 /// columns layout keeps it through a round trip, and the layouts are different functions of
 /// the same weights (so the comparisons above can fail).
 #[test]

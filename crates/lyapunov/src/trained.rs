@@ -12,8 +12,8 @@
 //! by fixed names under `DIR`, each read once: the bytes checked are the bytes parsed, and
 //! nothing in the JSON names a path.
 //!
-//! `format` ([`BUNDLE_FORMAT`]) tells a bundle that must carry every checksum from one saved
-//! before bundles did: a bundle with a `format` and a checksum missing is an error; one without
+//! `format` ([`BUNDLE_FORMAT`]) tells a bundle that must carry every checksum from one that
+//! need not: a bundle with a `format` and a checksum missing is an error; one without
 //! `format` loads with what it records checked, and [`TrainedModel::unchecked`] names what it
 //! could not check, for the caller to warn of.
 //!
@@ -158,8 +158,8 @@ impl TrainedModel {
 
     /// What [`load`](Self::load) could not check, as a sentence naming the missing check for
     /// the caller to show as a warning: `None` when every model file and `trained.json`'s own
-    /// fields were checked (every bundle of a [`BUNDLE_FORMAT`]), a message for a bundle saved
-    /// before bundles carried all their checksums, and for a model not loaded from disk.
+    /// fields were checked (every bundle of a [`BUNDLE_FORMAT`]), a message for a bundle without a
+    /// `format` that lacks a checksum, and for a model not loaded from disk.
     pub fn unchecked(&self) -> Option<&'static str> {
         match &self.info.checksums {
             None => Some(NO_CHECKSUMS),
@@ -285,8 +285,8 @@ impl TrainedModel {
     }
 }
 
-/// `trained.json` as written: the bundle's format (absent in a bundle saved before it was
-/// recorded) before the description's fields, at the top level of one object.
+/// `trained.json` as written: the bundle's format (omitted when `None`, as a bundle without a
+/// `format` reads) before the description's fields, at the top level of one object.
 #[derive(Serialize)]
 struct Described<'a> {
     #[serde(skip_serializing_if = "Option::is_none")]

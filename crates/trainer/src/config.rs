@@ -82,7 +82,8 @@ pub struct ModelSizes {
     pub fixed_origin: bool,
     /// How `G`'s head fills `M` with `fixed_origin` (docs/models.md): `rows` or `columns`, the
     /// same family of models computed with or without a copy of the head's weight. A file
-    /// without the field gets `rows`, the layout of the models trained before it.
+    /// without the field gets `rows`: a configuration that names no layout describes a model
+    /// in the rows layout.
     #[serde(default)]
     pub matrix_layout: MatrixLayout,
 }

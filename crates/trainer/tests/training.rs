@@ -583,8 +583,8 @@ fn every_profile_is_valid_for_every_builtin_system() {
 }
 
 /// The profiles read `G`'s matrix by columns exactly where the product that applies it without
-/// forming it runs (the state wider than the stream), and a configuration file written before
-/// the field existed reads as rows, the layout its models were trained in.
+/// forming it runs (the state wider than the stream), and a configuration file without the
+/// field reads as rows, the layout such a configuration describes.
 #[test]
 fn the_matrix_layout_is_columns_where_the_state_is_wider_than_the_stream() {
     for name in lilad_systems::BUILTIN_SYSTEMS {
@@ -919,7 +919,7 @@ fn a_warm_start_refuses_a_g_of_other_sizes_or_scale_and_a_late_or_unasked_start(
         lilad_icl_transformer::InContextTransformer::load(
             root.path()
                 .join("icl/model")
-                .join(lilad_trainer::DYNAMICS_DIR),
+                .join(lilad_lyapunov::DYNAMICS_DIR),
             &device(),
         )
         .unwrap()
