@@ -16,7 +16,7 @@
 //! - an `f32` matrix multiply on the same device, the yardstick of that rate.
 //!
 //! The figures print as a table; `--json FILE` also writes them (atomically). The run a GPU
-//! machine makes with it: docs/BENCHMARKS.md, "On a GPU".
+//! machine makes with it: docs/backends.md, "Timing on a GPU".
 
 use std::path::PathBuf;
 use std::time::Instant;
