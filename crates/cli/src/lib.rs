@@ -25,6 +25,49 @@ use std::process::ExitCode;
 
 pub use util::{load_system, write_json_atomically};
 
+/// The command that writes `docs/cli.md` from [`reference_markdown`], as its first line and
+/// the reference test's failure message say.
+pub const REGENERATE_REFERENCE: &str = "cargo run -p lilad-cli -- help-markdown > docs/cli.md";
+
+/// The `lilad` command line: every [`Command`], and the hidden `help-markdown`.
+#[derive(clap::Parser)]
+#[command(
+    name = "lilad",
+    about = "Learning in-context, Lyapunov-stable, adaptive dynamics models",
+    version
+)]
+pub struct Cli {
+    /// What to run.
+    #[command(subcommand)]
+    pub command: Invocation,
+}
+
+/// What `lilad` was asked to run.
+#[derive(clap::Subcommand)]
+pub enum Invocation {
+    /// One of the subcommands shared with `cargo xtask`.
+    #[command(flatten)]
+    Run(Command),
+    /// Print the command-line reference (docs/cli.md) as Markdown.
+    #[command(name = "help-markdown", hide = true)]
+    HelpMarkdown,
+}
+
+/// The command-line reference of `lilad` as Markdown, generated from the clap definitions
+/// ([`Cli`]): every subcommand with its arguments, their help and defaults; hidden ones are
+/// left out. `docs/cli.md` is this text, and a test fails when the two differ.
+pub fn reference_markdown() -> String {
+    use clap::CommandFactory as _;
+    let options = clap_markdown::MarkdownOptions::new()
+        .title("The `lilad` command line".to_owned())
+        .show_footer(false);
+    let body = clap_markdown::help_markdown_command_custom(&Cli::command(), &options);
+    format!(
+        "<!-- Generated from the clap definitions by `lilad help-markdown`: do not edit; \
+         regenerate with `{REGENERATE_REFERENCE}`. -->\n\n{body}"
+    )
+}
+
 /// The subcommands of `lilad` (and of `cargo xtask`).
 #[derive(clap::Subcommand)]
 pub enum Command {

@@ -5,6 +5,7 @@
 use std::process::ExitCode;
 
 use clap::Parser;
+use lilad_cli::{Cli, Invocation};
 
 // Training and bisection allocate and free megabyte-sized tensors at every operation. glibc
 // hands such blocks back to the kernel and the next operation faults them in again, zeroed
@@ -13,17 +14,12 @@ use clap::Parser;
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-#[derive(Parser)]
-#[command(
-    name = "lilad",
-    about = "Learning in-context, Lyapunov-stable, adaptive dynamics models",
-    version
-)]
-struct Cli {
-    #[command(subcommand)]
-    command: lilad_cli::Command,
-}
-
 fn main() -> ExitCode {
-    lilad_cli::exit_code(lilad_cli::run(Cli::parse().command))
+    match Cli::parse().command {
+        Invocation::Run(command) => lilad_cli::exit_code(lilad_cli::run(command)),
+        Invocation::HelpMarkdown => {
+            print!("{}", lilad_cli::reference_markdown());
+            ExitCode::SUCCESS
+        }
+    }
 }
