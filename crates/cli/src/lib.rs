@@ -43,6 +43,8 @@ pub struct Cli {
 }
 
 /// What `lilad` was asked to run.
+// Parsed once per process and moved into `run`: the size of the `Run` variant costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(clap::Subcommand)]
 pub enum Invocation {
     /// One of the subcommands shared with `cargo xtask`.
