@@ -503,7 +503,7 @@ pub struct CsvRow<'a> {
 
 impl CsvRow<'_> {
     /// The line of the file the row is on: 1-based, as an editor counts, the header and
-    /// comment lines included. Counted from the file itself ([`line_at`]): for an error's
+    /// comment lines included. Counted from the file itself (`line_at`): for an error's
     /// message, not for every row.
     pub fn line(&self) -> u64 {
         line_at(self.path, self.byte)
