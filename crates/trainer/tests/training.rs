@@ -6,12 +6,13 @@ use std::path::Path;
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
 use lilad_dataset::{PoolConfig, PrefixLength, PromptSampler, StateScale, TaskPool};
+use lilad_lyapunov::TrainedModel;
 use lilad_systems::SystemSpec;
 use lilad_tensor::{BackendKind, Tensor, tensor_from_f32, tensor_to_vec};
 use lilad_trainer::{
     CONFIG_FILE, Event, LOCK_FILE, LyapunovFit, LyapunovLossConfig, MatrixLayout, Method,
-    MetricsRecord, Phase, Profile, RunOptions, RunOutcome, TrainConfig, TrainError, TrainedModel,
-    Trainer, ViolationForm, data_loss, read_metrics, run, violation_loss,
+    MetricsRecord, Phase, Profile, RunOptions, RunOutcome, TrainConfig, TrainError, Trainer,
+    ViolationForm, data_loss, read_metrics, run, violation_loss,
 };
 
 /// Every float parameter of a module, in visiting order.
@@ -582,8 +583,8 @@ fn every_profile_is_valid_for_every_builtin_system() {
 }
 
 /// The profiles read `G`'s matrix by columns exactly where the product that applies it without
-/// forming it runs (the state wider than the stream), and a configuration file written before
-/// the field existed reads as rows, the layout its models were trained in.
+/// forming it runs (the state wider than the stream), and a configuration file without the
+/// field reads as rows, the layout such a configuration describes.
 #[test]
 fn the_matrix_layout_is_columns_where_the_state_is_wider_than_the_stream() {
     for name in lilad_systems::BUILTIN_SYSTEMS {
@@ -876,7 +877,7 @@ fn a_warm_start_trains_v_alone_on_the_given_g_then_alternates_from_it() {
     let dynamics = lilad_icl_transformer::InContextTransformer::load(
         root.path()
             .join("icl/model")
-            .join(lilad_trainer::DYNAMICS_DIR),
+            .join(lilad_lyapunov::DYNAMICS_DIR),
         &device(),
     )
     .unwrap();
@@ -918,7 +919,7 @@ fn a_warm_start_refuses_a_g_of_other_sizes_or_scale_and_a_late_or_unasked_start(
         lilad_icl_transformer::InContextTransformer::load(
             root.path()
                 .join("icl/model")
-                .join(lilad_trainer::DYNAMICS_DIR),
+                .join(lilad_lyapunov::DYNAMICS_DIR),
             &device(),
         )
         .unwrap()
