@@ -1,13 +1,13 @@
 //! `lilad reproduce-table1` and `lilad stress`: the whole experiment matrix
 //! ([`lilad_experiments::reproduce`]), the table or the stress sweep alone, on stdout at the
-//! end.
+//! end; with `--shard` one shard's trainings alone, with `--status` where every model stands.
 
 use std::path::PathBuf;
 
 use anyhow::{Result, bail};
 use lilad_experiments::MethodId;
 use lilad_experiments::manifest::Provenance;
-use lilad_experiments::reproduce::{Options, reproduce};
+use lilad_experiments::reproduce::{ModelState, Options, PlanStatus, ShardArg, reproduce};
 use lilad_tensor::BackendKind;
 use lilad_trainer::Profile;
 
@@ -76,18 +76,87 @@ pub struct Args {
     /// verdicts differ).
     #[arg(long, default_value = "f32", value_parser = crate::util::parse_precision)]
     recheck: lilad_certify::Precision,
+    /// Train only shard I of N of the plan's models (every seed; a warm-started LILAD with its
+    /// ICL) into the shared results directory, and write no table: once every shard has
+    /// run, the same command without --shard loads the models and writes the tables.
+    /// `slurm`: the shard of this Slurm array task (SLURM_ARRAY_TASK_ID of
+    /// SLURM_ARRAY_TASK_COUNT).
+    #[arg(long, value_name = "I/N|slurm")]
+    shard: Option<ShardArg>,
+    /// List every model of the plan: cached, being trained (by which host and pid), or
+    /// missing, with its shard of --shard's N; trains nothing.
+    #[arg(long)]
+    status: bool,
     #[command(flatten)]
     report: ReportArgs,
 }
 
 impl Args {
-    /// The library's options: the table, the stress sweep or both.
-    fn options(self, table: bool, stress: bool) -> Options {
+    /// The options as command-line arguments, every one spelled out, without `--shard` and
+    /// `--status`: what the batch scripts of `lilad slurm submit` run.
+    pub(crate) fn to_args(&self) -> Vec<String> {
+        let join = |items: Vec<String>| items.join(",");
+        let mut args: Vec<String> = vec![
+            "--profile".into(),
+            self.profile.name().into(),
+            "--backend".into(),
+            self.backend.name().into(),
+            "--systems".into(),
+            join(self.systems.clone()),
+            "--methods".into(),
+            join(self.methods.iter().map(|m| m.to_string()).collect()),
+            "--seeds".into(),
+            self.seeds.to_string(),
+            "--out".into(),
+            self.out.display().to_string(),
+            "--recheck".into(),
+            self.recheck.name().into(),
+            "--log-every".into(),
+            self.report.log_every.to_string(),
+            "--log-secs".into(),
+            self.report.log_secs.to_string(),
+        ];
+        let mut value = |flag: &str, value: Option<String>| {
+            if let Some(value) = value {
+                args.extend([flag.to_string(), value]);
+            }
+        };
+        value("--seed", self.seed.map(|s| s.to_string()));
+        value("--test-tasks", self.test_tasks.map(|t| t.to_string()));
+        value("--jobs", self.jobs.map(|j| j.to_string()));
+        let path = |p: &Option<PathBuf>| p.as_ref().map(|p| p.display().to_string());
+        value("--lilad-config", path(&self.lilad_config));
+        value("--icl-config", path(&self.icl_config));
+        for (flag, on) in [
+            ("--skip-stress", self.skip_stress),
+            ("--force", self.force),
+            ("--lilad-from-scratch", self.lilad_from_scratch),
+            ("--quiet", self.report.quiet),
+        ] {
+            if on {
+                args.push(flag.into());
+            }
+        }
+        args
+    }
+
+    /// The results root, `--out`.
+    pub(crate) fn out(&self) -> &std::path::Path {
+        &self.out
+    }
+
+    /// The library's options: the table, the stress sweep or both, and the shard of
+    /// `--shard` (a Slurm array task's read from its variables).
+    pub(crate) fn options(self, table: bool, stress: bool) -> Result<Options> {
         let command = std::env::args().collect();
         let provenance = std::env::current_dir()
             .map(|dir| Provenance::of_checkout(&dir))
             .unwrap_or_default();
-        Options {
+        let shard = self
+            .shard
+            .map(|shard| shard.resolve(|name| std::env::var(name).ok()))
+            .transpose()?;
+        Ok(Options {
             profile: self.profile,
             backend: self.backend,
             systems: self.systems,
@@ -104,9 +173,10 @@ impl Args {
             recheck: self.recheck,
             table,
             stress,
+            shard,
             command,
             provenance,
-        }
+        })
     }
 }
 
@@ -128,12 +198,25 @@ pub fn run_stress(args: Args) -> Result<()> {
 
 fn run_with(args: Args, table: bool, stress: bool) -> Result<()> {
     let reporter = Reporter::new(&args.report);
-    let options = args.options(table, stress);
+    let status = args.status;
+    let options = args.options(table, stress)?;
+    if status {
+        let shards = options.shard.map_or(1, |s| s.count);
+        let plan = lilad_experiments::reproduce::status(&options, shards).map_err(with_flags)?;
+        print_status(&plan, shards);
+        return Ok(());
+    }
     let outcome = reproduce(&options, &reporter).map_err(with_flags)?;
     match (outcome.table_markdown, outcome.stress_markdown) {
         (Some(table), _) => print!("{table}"),
         (None, Some(stress)) => print!("{stress}"),
-        (None, None) => {}
+        (None, None) => match options.shard {
+            Some(shard) => eprintln!(
+                "shard {shard} trained; once every shard has, run the command again without \
+                 --shard to write the tables"
+            ),
+            None => {}
+        },
     }
     eprintln!(
         "wrote {} in {:.1} min",
@@ -141,6 +224,40 @@ fn run_with(args: Args, table: bool, stress: bool) -> Result<()> {
         outcome.seconds / 60.0
     );
     Ok(())
+}
+
+/// `--status`: a line per model (its shard of `shards` when more than one, its share of the
+/// plan's expected cost), then the counts.
+fn print_status(plan: &PlanStatus, shards: usize) {
+    let total: f64 = plan.models.iter().map(|s| s.model.cost).sum();
+    let (mut cached, mut locked, mut missing) = (0, 0, 0);
+    for status in &plan.models {
+        let model = &status.model;
+        match status.state {
+            ModelState::Cached => cached += 1,
+            ModelState::Locked { .. } => locked += 1,
+            ModelState::Missing { .. } => missing += 1,
+        }
+        let shard = if shards > 1 {
+            format!("shard {}/{shards}  ", status.shard)
+        } else {
+            String::new()
+        };
+        println!(
+            "{shard}{:<6} {:<6} seed {:<3} {:>5.1}% of the cost  {:<32} {}",
+            model.system,
+            model.method.to_string(),
+            model.seed,
+            100.0 * model.cost / total.max(f64::MIN_POSITIVE),
+            status.state.to_string(),
+            model.dir.display()
+        );
+    }
+    println!(
+        "{} models in {} cells: {cached} cached, {locked} being trained, {missing} missing",
+        plan.models.len(),
+        plan.cells
+    );
 }
 
 /// The library names what was wrong in its own words (`LILAD's configuration file`, `system

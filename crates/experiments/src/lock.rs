@@ -5,9 +5,12 @@
 //! waits until the first has finished it, then finds the model there and loads it, instead of
 //! taking the first one's checkpoints for a torn entry. The lock is the operating system's
 //! ([`std::fs::File::lock`]) on a file beside the entry, `<entry>.lock`, so it is released
-//! when its holder exits, however it exits.
+//! when its holder exits, however it exits. The holder writes `<host> <pid>` into the file,
+//! so that `--status` can say who trains an entry ([`holder`]); the words outlive the lock,
+//! and only a held lock makes them current.
 
 use std::fs::{File, OpenOptions, TryLockError};
+use std::io::{Read, Seek, Write};
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
@@ -40,7 +43,53 @@ pub fn lock_entry(dir: &Path, waiting: impl FnOnce()) -> Result<EntryLock> {
             return Err(err).with_context(|| format!("locking {}", path.display()));
         }
     }
-    Ok(EntryLock { _file: file })
+    Ok(held(file))
+}
+
+/// The lock `file`, now held, with this process written into it as its holder. The record is
+/// for people reading `--status`; failing to write it leaves the lock as good.
+fn held(mut file: File) -> EntryLock {
+    let record = format!("{} {}\n", this_host(), std::process::id());
+    let _ = file
+        .set_len(0)
+        .and_then(|()| file.rewind())
+        .and_then(|()| file.write_all(record.as_bytes()));
+    EntryLock { _file: file }
+}
+
+/// This machine's host name (`unknown-host` when the system gives none).
+pub fn this_host() -> String {
+    #[cfg(unix)]
+    let name = nix::unistd::gethostname()
+        .ok()
+        .and_then(|name| name.into_string().ok());
+    #[cfg(not(unix))]
+    let name = std::env::var("COMPUTERNAME").ok();
+    name.unwrap_or_else(|| "unknown-host".into())
+}
+
+/// Who holds the lock of the cache entry `dir`: `None` when no one does (or there is no lock
+/// file), `Some(record)` when another process (or another lock of this one) holds it, with the
+/// `<host> <pid>` its holder wrote, `None` inside when it wrote none yet.
+pub fn holder(dir: &Path) -> Result<Option<Option<String>>> {
+    let path = lock_path(dir);
+    let mut file = match File::open(&path) {
+        Ok(file) => file,
+        Err(err) if err.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(err) => return Err(err).with_context(|| format!("opening {}", path.display())),
+    };
+    match file.try_lock_shared() {
+        Ok(()) => Ok(None),
+        Err(TryLockError::WouldBlock) => {
+            let mut record = String::new();
+            let _ = file.read_to_string(&mut record);
+            let record = record.trim();
+            Ok(Some((!record.is_empty()).then(|| record.to_string())))
+        }
+        Err(TryLockError::Error(err)) => {
+            Err(err).with_context(|| format!("checking the lock {}", path.display()))
+        }
+    }
 }
 
 /// Locks the cache entry `dir` if no one holds it: `None` when another holder has it (another
@@ -48,7 +97,7 @@ pub fn lock_entry(dir: &Path, waiting: impl FnOnce()) -> Result<EntryLock> {
 pub fn try_lock_entry(dir: &Path) -> Result<Option<EntryLock>> {
     let (file, path) = open_lock(dir)?;
     match file.try_lock() {
-        Ok(()) => Ok(Some(EntryLock { _file: file })),
+        Ok(()) => Ok(Some(held(file))),
         Err(TryLockError::WouldBlock) => Ok(None),
         Err(TryLockError::Error(err)) => {
             Err(err).with_context(|| format!("locking {}", path.display()))
@@ -112,5 +161,17 @@ mod tests {
         let taken = try_lock_entry(&entry).unwrap();
         assert!(taken.is_some());
         assert!(try_lock_entry(&entry).unwrap().is_none());
+    }
+
+    #[test]
+    fn a_held_lock_names_its_host_and_pid() {
+        let dir = tempfile::tempdir().unwrap();
+        let entry = dir.path().join("models").join("sp-icl-0123");
+        assert_eq!(holder(&entry).unwrap(), None, "no lock file yet");
+        let held = lock_entry(&entry, || panic!("nobody holds it yet")).unwrap();
+        let record = format!("{} {}", this_host(), std::process::id());
+        assert_eq!(holder(&entry).unwrap(), Some(Some(record)));
+        drop(held);
+        assert_eq!(holder(&entry).unwrap(), None);
     }
 }

@@ -138,6 +138,14 @@ pub fn pool_of_size(
         "{}-{}x{}-seed{}.pool",
         spec.name, tasks, pairs, pool_config.seed
     ));
+    // Shards of one matrix start together: one generates the pool, the others wait, then load.
+    std::fs::create_dir_all(cache).with_context(|| format!("creating {}", cache.display()))?;
+    let _lock = crate::lock::lock_entry(&path, || {
+        observer.note(&format!(
+            "waiting for another process to finish the pool {}",
+            path.display()
+        ));
+    })?;
     match cached_pool(&path, spec, tasks, pairs) {
         Some(Ok(pool)) => {
             observer.line(&format!("{}: pool {} loaded", spec.name, path.display()));

@@ -8,6 +8,11 @@
 //! paired comparisons and the stress sweep, `table1.{md,csv,json}`, `stress.{md,csv,json}`
 //! and the figures under `<out>/<profile>/`; at the end `manifest.json`.
 //!
+//! The matrix splits into shards ([`Shard`], [`train_shard`]): processes on one machine or
+//! on several sharing the results directory each train their shard's models, then a run
+//! without a shard loads them all and writes the tables, the same bytes as a single run's.
+//! [`status`] says where every model stands.
+//!
 //! ```no_run
 //! use lilad_experiments::{MethodId, Silent, reproduce::{Options, reproduce}};
 //!
@@ -23,7 +28,9 @@
 
 mod evaluation;
 mod plan;
+mod shard;
 
+use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -41,6 +48,7 @@ use crate::stress::StressResults;
 use crate::table::{self, PaperTable, SystemResults};
 
 pub use plan::default_jobs;
+pub use shard::{CellModel, ModelState, ModelStatus, Shard, ShardArg, assign, cells, shard_of_models};
 
 /// What [`reproduce`] runs: the plain settings of `cargo xtask reproduce-table1` and `stress`.
 #[derive(Clone, Debug)]
@@ -78,6 +86,10 @@ pub struct Options {
     pub table: bool,
     /// Run the stress sweep (`stress.*`, Figure 3).
     pub stress: bool,
+    /// Train only this shard's cells of the plan ([`shard`](Shard)) into the shared results
+    /// directory, and evaluate nothing: a run without it on the same directory then loads
+    /// every model and writes the tables.
+    pub shard: Option<Shard>,
     /// The command as given, recorded in the manifest.
     pub command: Vec<String>,
     /// The checkout the run comes from, recorded in the manifest.
@@ -108,6 +120,7 @@ impl Options {
             recheck: Precision::F32,
             table: true,
             stress: true,
+            shard: None,
             command: Vec::new(),
             provenance: Provenance::default(),
         }
@@ -159,28 +172,24 @@ pub struct Outcome {
 /// their models trained side by side, then each system evaluated in turn, the tables written
 /// after each (an interrupted run keeps what it finished); at the end Figure 3 and the
 /// manifest.
+///
+/// With [`Options::shard`] it trains that shard's cells alone ([`train_shard`]).
 pub fn reproduce(options: &Options, observer: &dyn Observer) -> Result<Outcome> {
     let started = Instant::now();
     options.check()?;
+    let specs = load_specs(options)?;
+    if let Some(shard) = options.shard {
+        return train_shard(options, shard, &specs, observer, started);
+    }
     let columns = Column::of_methods(&options.methods);
-    let specs = options
-        .systems
-        .iter()
-        .map(|s| SystemSpec::load(s).with_context(|| format!("system `{s}`")))
-        .collect::<Result<Vec<_>>>()?;
     let root = options.root();
     std::fs::create_dir_all(&root).with_context(|| format!("creating {}", root.display()))?;
     let paper = PaperTable::builtin();
     let mut reproduction = Reproduction::new(options, root, specs.len(), observer)?;
-    let jobs = options
-        .jobs
-        .unwrap_or_else(|| default_jobs(options.profile, options.backend));
-    // One job at a time: a round per system, so that only its pool is held. More: one round,
-    // every system's trainings on the workers together.
-    let per_round = if jobs == 1 { 1 } else { specs.len().max(1) };
+    let jobs = jobs(options);
     let mut results = Results::default();
-    for round in specs.chunks(per_round) {
-        let (runs, models) = reproduction.round(round, jobs)?;
+    for round in specs.chunks(per_round(jobs, specs.len())) {
+        let (runs, models) = reproduction.round(round, jobs, None)?;
         for (run, models) in runs.iter().zip(models) {
             let (table, stress) = reproduction.evaluate_system(run, models, &paper)?;
             results.table.extend(table);
@@ -189,6 +198,96 @@ pub fn reproduce(options: &Options, observer: &dyn Observer) -> Result<Outcome> 
         }
     }
     reproduction.finish(started, &results, &paper, &columns)
+}
+
+/// The systems of `options`, loaded.
+fn load_specs(options: &Options) -> Result<Vec<SystemSpec>> {
+    options
+        .systems
+        .iter()
+        .map(|s| SystemSpec::load(s).with_context(|| format!("system `{s}`")))
+        .collect()
+}
+
+/// How many models train at once.
+fn jobs(options: &Options) -> usize {
+    options
+        .jobs
+        .unwrap_or_else(|| default_jobs(options.profile, options.backend))
+}
+
+/// How many of `systems` systems a round holds: with one job at a time a round per system, so
+/// that only its pool is held; with more one round, every system's trainings on the workers
+/// together.
+fn per_round(jobs: usize, systems: usize) -> usize {
+    if jobs == 1 { 1 } else { systems.max(1) }
+}
+
+/// Trains the cells [`assign`] gives `shard` (every seed's, each cell's dependencies with it)
+/// into the shared results directory, and writes no table and no manifest. Only the systems
+/// with a cell in the shard have their pools generated or loaded.
+pub fn train_shard(
+    options: &Options,
+    shard: Shard,
+    specs: &[SystemSpec],
+    observer: &dyn Observer,
+    started: Instant,
+) -> Result<Outcome> {
+    let root = options.root();
+    std::fs::create_dir_all(&root).with_context(|| format!("creating {}", root.display()))?;
+    let mut reproduction = Reproduction::new(options, root, specs.len(), observer)?;
+    let statuses = reproduction.statuses(specs, shard.count)?.models;
+    // A cached model is skipped (unless forced): a resubmitted array trains what is missing.
+    let mine: Vec<&ModelStatus> = statuses
+        .iter()
+        .filter(|s| s.shard == shard.index && (options.force || s.state != ModelState::Cached))
+        .collect();
+    let cost: f64 = mine.iter().map(|s| s.model.cost).sum();
+    let total: f64 = statuses.iter().map(|s| s.model.cost).sum();
+    observer.note(&format!(
+        "shard {shard}: {} of the plan's {} models, {:.0}% of its expected cost",
+        mine.len(),
+        statuses.len(),
+        100.0 * cost / total.max(f64::MIN_POSITIVE)
+    ));
+    let only: BTreeSet<PathBuf> = mine.iter().map(|s| s.model.dir.clone()).collect();
+    let systems: Vec<SystemSpec> = specs
+        .iter()
+        .filter(|spec| mine.iter().any(|s| s.model.system == spec.name))
+        .cloned()
+        .collect();
+    let jobs = jobs(options);
+    for round in systems.chunks(per_round(jobs, systems.len())) {
+        reproduction.round(round, jobs, Some(&only))?;
+    }
+    reproduction.matrix.finish();
+    Ok(Outcome {
+        root: reproduction.root,
+        table_markdown: None,
+        stress_markdown: None,
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// The plan of a run as the shards see it ([`status`]).
+#[derive(Clone, Debug)]
+pub struct PlanStatus {
+    /// Every model, in the plan's order (system by system, seed by seed, the methods in
+    /// order), with where it stands and its shard.
+    pub models: Vec<ModelStatus>,
+    /// How many cells the models make: the most shards that each get one.
+    pub cells: usize,
+}
+
+/// Every model of the plan of `options` with where it stands in the cache and the shard of
+/// `shards` that trains it: what `--status` lists. Reads the cache and its locks; generates
+/// no pool and trains nothing.
+pub fn status(options: &Options, shards: usize) -> Result<PlanStatus> {
+    options.check()?;
+    let specs = load_specs(options)?;
+    let silent = crate::observer::Silent;
+    let reproduction = Reproduction::new(options, options.root(), specs.len(), &silent)?;
+    reproduction.statuses(&specs, shards.max(1))
 }
 
 /// The systems evaluated so far: their table results and stress sweeps.
@@ -208,6 +307,18 @@ impl Results {
             crate::stress::write_tables(root, &self.stress, columns)?;
         }
         Ok(())
+    }
+}
+
+impl SystemRun<'_> {
+    /// What of the system the plan of its models needs.
+    fn configs(&self) -> plan::SystemConfigs<'_> {
+        plan::SystemConfigs {
+            spec: self.spec,
+            spec_json: &self.spec_json,
+            icl: &self.icl_configs,
+            lilad: &self.lilad_configs,
+        }
     }
 }
 
@@ -303,22 +414,76 @@ impl<'r> Reproduction<'r> {
         &mut self,
         specs: &'s [SystemSpec],
         jobs: usize,
+        only: Option<&BTreeSet<PathBuf>>,
     ) -> Result<(Vec<SystemRun<'s>>, Vec<Vec<plan::SystemModels>>)> {
         let runs = specs
             .iter()
             .map(|spec| self.pool_stage(spec))
             .collect::<Result<Vec<_>>>()?;
-        let models = self.train_models(&runs, jobs)?;
+        let models = self.train_models(&runs, jobs, only)?;
         Ok((runs, models))
+    }
+
+    /// The in-context configurations of `spec`, one per training seed: ICL's, then LILAD's.
+    fn in_context_configs(&self, spec: &SystemSpec) -> (Vec<TrainConfig>, Vec<TrainConfig>) {
+        let seeds = 0..self.options.seeds as usize;
+        let icl = seeds.clone().map(|k| self.configs.icl(spec, k)).collect();
+        let lilad = seeds.map(|k| self.configs.lilad(spec, k)).collect();
+        (icl, lilad)
+    }
+
+    /// Every model of the plan of `specs` (no pool needed), where it stands in the cache,
+    /// and the shard of `shards` that trains it ([`shard::cells`], [`assign`]).
+    fn statuses(&self, specs: &[SystemSpec], shards: usize) -> Result<PlanStatus> {
+        let owned = specs
+            .iter()
+            .map(|spec| {
+                let (icl, lilad) = self.in_context_configs(spec);
+                Ok((spec, plan::training_json(spec)?, icl, lilad))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let configs: Vec<plan::SystemConfigs> = owned
+            .iter()
+            .map(|(spec, json, icl, lilad)| plan::SystemConfigs {
+                spec,
+                spec_json: json,
+                icl,
+                lilad,
+            })
+            .collect();
+        let models = self.plan_models(&configs)?;
+        let costs: Vec<f64> = models
+            .iter()
+            .map(|m| m.cost(specs[m.system].dim()))
+            .collect();
+        let after = plan::dependencies(&models);
+        let cell_count = cells(&after).len();
+        let shards = shard_of_models(&costs, &after, shards);
+        let mut statuses = Vec::with_capacity(models.len());
+        for ((model, cost), shard) in models.iter().zip(costs).zip(shards) {
+            statuses.push(ModelStatus {
+                model: CellModel {
+                    system: specs[model.system].name.clone(),
+                    seed: model.seed + 1,
+                    method: model.method,
+                    dir: model.dir.clone(),
+                    cost,
+                    selected: model.selected,
+                },
+                state: plan::model_state(model)?,
+                shard,
+            });
+        }
+        Ok(PlanStatus {
+            models: statuses,
+            cells: cell_count,
+        })
     }
 
     /// The pool stage: the system's configurations, its training pool (generated into
     /// `<out>/pools/`, or loaded from there) and its test protocols.
     fn pool_stage<'s>(&mut self, spec: &'s SystemSpec) -> Result<SystemRun<'s>> {
-        let seeds = 0..self.options.seeds as usize;
-        let icl_configs: Vec<TrainConfig> =
-            seeds.clone().map(|k| self.configs.icl(spec, k)).collect();
-        let lilad_configs: Vec<TrainConfig> = seeds.map(|k| self.configs.lilad(spec, k)).collect();
+        let (icl_configs, lilad_configs) = self.in_context_configs(spec);
         // Every seed's pool and context are the first's: only the seed differs.
         let lilad_config = &lilad_configs[0];
         self.matrix.start(&spec.name, "pool");

@@ -1,7 +1,7 @@
 //! The trainings of a run: each model's configuration, its place in the cache (a hash of
 //! what determines it), the order the jobs start in, and the jobs run on the workers.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -18,43 +18,100 @@ use crate::method::MethodId;
 use crate::training::train_in_context;
 use crate::workers::Workers;
 
-/// One model to train (or load from the cache): which, where it goes, and what the manifest
-/// records of it.
-struct TrainingJob<'a> {
-    /// Its place in the order planned: system by system, seed by seed, the methods in order.
-    planned: usize,
-    /// Index of its system in the round's [`SystemRun`]s.
-    system: usize,
+/// What of a system the plan of its models needs: its definition and the in-context
+/// configurations, not its pool.
+pub(super) struct SystemConfigs<'a> {
+    pub spec: &'a SystemSpec,
+    /// [`training_json`] of `spec`.
+    pub spec_json: &'a str,
+    /// ICL's and LILAD's configurations, one per training seed.
+    pub icl: &'a [TrainConfig],
+    pub lilad: &'a [TrainConfig],
+}
+
+impl SystemConfigs<'_> {
+    /// How many tasks of the pool the models train on: the pool's, less the in-context
+    /// validation tasks ([`lilad_dataset::TaskPool::train_validation_split`]).
+    fn train_tasks(&self) -> usize {
+        let config = &self.lilad[0];
+        config.pool_tasks.saturating_sub(config.validation_tasks)
+    }
+}
+
+/// One model of the plan: which, where it is cached, what the manifest records of it. Known
+/// before any pool is generated, so that `--status` and the shards need none.
+pub(super) struct PlannedModel<'a> {
+    /// Index of its system in the plan's [`SystemConfigs`].
+    pub system: usize,
     /// Index of its training seed (0: the first).
-    seed: usize,
-    method: MethodId,
-    /// A warm-started LILAD's: the ICL model whose `G` it starts from (a job of its own,
+    pub seed: usize,
+    pub method: MethodId,
+    /// Whether the run selected the method (a warm-started LILAD's ICL may be unselected).
+    pub selected: bool,
+    /// A warm-started LILAD's: the ICL model whose `G` it starts from (a model of its own,
     /// which this one waits for).
-    start_from: Option<PathBuf>,
-    what: JobKind<'a>,
+    pub start_from: Option<PathBuf>,
+    what: ModelKind<'a>,
     /// The configuration as the manifest records it.
     config: serde_json::Value,
     hash: String,
-    dir: PathBuf,
+    pub dir: PathBuf,
 }
 
-/// What a [`TrainingJob`] trains.
-enum JobKind<'a> {
+/// What a [`PlannedModel`] trains.
+enum ModelKind<'a> {
     /// ICL or LILAD, through [`train_in_context`].
     InContext(&'a TrainConfig),
     /// MAML or CVaR.
-    Baseline {
-        baseline: BaselineConfig,
-        run: BaselineRun<'a>,
-    },
+    Baseline(BaselineConfig),
+}
+
+/// The work of one training step relative to the in-context unit: a baseline's MLP on a
+/// pair costs about this fraction of a transformer's parameter on a token (both measured at
+/// the quick profile on the AVX2 VM of docs/BENCHMARKS.md).
+const BASELINE_WORK: f64 = 0.4;
+/// A LILAD step against an ICL step of the same sizes: `G`'s phase, `V`'s (its network and
+/// three groups of queries) and their share, as measured at the quick profile.
+const LILAD_WORK: f64 = 4.5;
+/// Seconds of one core of that VM per unit of work at the quick profile's sizes, the unit of
+/// [`PlannedModel::cost`] (larger models do more work a second: the unit compares models).
+const SECONDS_PER_WORK: f64 = 1.6e-8;
+
+impl PlannedModel<'_> {
+    /// The expected cost of training it: its steps times the work of a step, which grows with
+    /// the batch, the context, the model's width and depth and the state's dimension `dim`.
+    pub fn cost(&self, dim: usize) -> f64 {
+        let work = match &self.what {
+            ModelKind::InContext(config) => {
+                let m = &config.model;
+                let per_token = m.n_layer * m.d_model * m.d_model + dim * m.d_model;
+                let per_step = (config.batch_tasks * (m.context + 1) * per_token) as f64;
+                let method = if self.method == MethodId::Lilad {
+                    LILAD_WORK
+                } else {
+                    1.0
+                };
+                config.max_steps() as f64 * per_step * method
+            }
+            ModelKind::Baseline(baseline) => baseline.training_work(dim) * BASELINE_WORK,
+        };
+        work * SECONDS_PER_WORK
+    }
+}
+
+/// One model to train (or load from the cache) in this run.
+struct TrainingJob<'a> {
+    /// Its place in the order planned: system by system, seed by seed, the methods in order.
+    planned: usize,
+    model: PlannedModel<'a>,
 }
 
 impl TrainingJob<'_> {
     /// The stage's name: `train <method>`, with its seed after the first (`train icl (seed 2)`).
     fn stage(&self) -> String {
-        match self.seed {
-            0 => format!("train {}", self.method),
-            k => format!("train {} (seed {})", self.method, k + 1),
+        match self.model.seed {
+            0 => format!("train {}", self.model.method),
+            k => format!("train {} (seed {})", self.model.method, k + 1),
         }
     }
 
@@ -75,14 +132,48 @@ impl TrainingJob<'_> {
         };
         let method = order
             .iter()
-            .position(|&m| m == self.method)
+            .position(|&m| m == self.model.method)
             .unwrap_or(usize::MAX);
         (
             method,
-            std::cmp::Reverse(runs[self.system].spec.dim()),
-            self.seed,
+            std::cmp::Reverse(runs[self.model.system].spec.dim()),
+            self.model.seed,
         )
     }
+}
+
+/// For each model of `models`, the index of the model it starts from (a warm-started LILAD's
+/// ICL), when that one is among them.
+pub(super) fn dependencies(models: &[PlannedModel]) -> Vec<Option<usize>> {
+    models
+        .iter()
+        .map(|model| {
+            let from = model.start_from.as_ref()?;
+            models
+                .iter()
+                .position(|other| other.dir.join(MODEL_DIR) == *from)
+        })
+        .collect()
+}
+
+/// Where the model of `dir` stands in the cache: finished (an in-context run's `model/`, a
+/// baseline's configuration file, each written last and atomically), locked by a process
+/// training it, or missing.
+pub(super) fn model_state(model: &PlannedModel) -> Result<super::shard::ModelState> {
+    use super::shard::ModelState;
+    let dir = &model.dir;
+    let finished = match model.what {
+        ModelKind::InContext(_) => dir.join(MODEL_DIR).is_dir(),
+        ModelKind::Baseline(_) => dir.join(lilad_baselines::CONFIG_FILE).is_file(),
+    };
+    if finished {
+        return Ok(ModelState::Cached);
+    }
+    if let Some(holder) = crate::lock::holder(dir)? {
+        return Ok(ModelState::Locked { holder });
+    }
+    let resumable = dir.join(lilad_trainer::CHECKPOINTS_DIR).is_dir();
+    Ok(ModelState::Missing { resumable })
 }
 
 /// A trained model, as a [`TrainingJob`] returns it.
@@ -299,6 +390,7 @@ impl<'r> Reproduction<'r> {
     /// finished in `<root>/models/<system>-<method>-<hash>/`, `jobs` at a time on the cores
     /// ([`Workers`]), the longest first ([`TrainingJob::start_order`]), a warm-started LILAD
     /// after the ICL it starts from; records each in the manifest, in the systems' order.
+    /// With `only`, the models of those cache entries alone (a shard's).
     ///
     /// Each training gives the numbers it gives alone: none draws from a generator another
     /// touches, and none depends on how many threads it gets.
@@ -306,6 +398,7 @@ impl<'r> Reproduction<'r> {
         &mut self,
         runs: &[SystemRun],
         jobs: usize,
+        only: Option<&BTreeSet<PathBuf>>,
     ) -> Result<Vec<Vec<SystemModels>>> {
         let splits: Vec<Vec<usize>> = runs
             .iter()
@@ -314,59 +407,83 @@ impl<'r> Reproduction<'r> {
                 run.pool.train_validation_split(validation).0
             })
             .collect();
-        let mut planned = self.plan_training(runs, &splits)?;
-        let warm = planned.iter().any(|job| job.start_from.is_some());
+        let configs: Vec<SystemConfigs> = runs.iter().map(SystemRun::configs).collect();
+        let models = self.plan_models(&configs)?;
+        let mut planned: Vec<TrainingJob> = models
+            .into_iter()
+            .filter(|model| only.is_none_or(|only| only.contains(&model.dir)))
+            .enumerate()
+            .map(|(planned, model)| TrainingJob { planned, model })
+            .collect();
+        for job in &planned {
+            forget_if_forced(&job.model.dir, self.options.force)?;
+        }
+        let warm = planned.iter().any(|job| job.model.start_from.is_some());
         planned.sort_by_key(|job| job.start_order(runs, warm));
         // A warm-started LILAD waits for the ICL whose G it starts from.
         let after: Vec<Option<usize>> = planned
             .iter()
             .map(|job| {
-                let from = job.start_from.as_ref()?;
+                let from = job.model.start_from.as_ref()?;
                 planned
                     .iter()
-                    .position(|other| other.dir.join(MODEL_DIR) == *from)
+                    .position(|other| other.model.dir.join(MODEL_DIR) == *from)
             })
             .collect();
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         let workers = Workers::new(jobs, planned.len(), cores);
-        let done = workers.run_after(&after, |i| self.train_job(&planned[i], runs))?;
+        let done = workers.run_after(&after, |i| self.train_job(&planned[i], runs, &splits))?;
         Ok(self.collect_models(runs, planned, done))
     }
 
     /// One job on a worker: the model trained or loaded, its stage reported, its training
     /// time kept beside it.
-    fn train_job(&self, job: &TrainingJob, runs: &[SystemRun]) -> Result<Done> {
-        let run = &runs[job.system];
+    fn train_job(
+        &self,
+        job: &TrainingJob,
+        runs: &[SystemRun],
+        splits: &[Vec<usize>],
+    ) -> Result<Done> {
+        let model = &job.model;
+        let run = &runs[model.system];
         let stage = job.stage();
         // Another process on the same results directory trains this entry once, not beside it.
-        let _lock = crate::lock::lock_entry(&job.dir, || {
+        let _lock = crate::lock::lock_entry(&model.dir, || {
             self.observer.note(&format!(
                 "waiting for another process to finish {}",
-                job.dir.display()
+                model.dir.display()
             ));
         })?;
         self.matrix.start(&run.spec.name, &stage);
         let t = Instant::now();
-        let trained = match &job.what {
-            JobKind::InContext(config) => Trained::InContext(Box::new(train_in_context(
+        let trained = match &model.what {
+            ModelKind::InContext(config) => Trained::InContext(Box::new(train_in_context(
                 run.spec,
                 config,
                 &run.pool,
                 self.options.backend,
-                &job.dir,
-                job.start_from.as_deref(),
+                &model.dir,
+                model.start_from.as_deref(),
                 true,
                 self.observer,
             )?)),
-            JobKind::Baseline { baseline, run } => {
-                let (method, reused) = baseline.train(run)?;
+            ModelKind::Baseline(baseline) => {
+                let baseline_run = BaselineRun {
+                    system: &run.spec.name,
+                    pool: &run.pool,
+                    train_tasks: &splits[model.system],
+                    dir: model.dir.clone(),
+                    backend: self.options.backend,
+                    progress: self.observer,
+                };
+                let (method, reused) = baseline.train(&baseline_run)?;
                 Trained::Baseline { method, reused }
             }
         };
         let seconds = t.elapsed().as_secs_f64();
         self.matrix.done(&run.spec.name, &stage, seconds);
         // Kept beside the model as soon as it is done, for a rerun that reuses it.
-        let training_seconds = training_seconds(&job.dir, trained.reused(), seconds)?;
+        let training_seconds = training_seconds(&model.dir, trained.reused(), seconds)?;
         Ok(Done {
             trained,
             seconds,
@@ -390,47 +507,47 @@ impl<'r> Reproduction<'r> {
             .map(|_| (0..seeds).map(|_| SystemModels::default()).collect())
             .collect();
         for (job, done) in finished {
-            let system = &runs[job.system].spec.name;
-            self.record_stage(system, &job.stage(), done.seconds);
+            let stage = job.stage();
+            let model = job.model;
+            let system = &runs[model.system].spec.name;
+            self.record_stage(system, &stage, done.seconds);
             self.models.push(ModelEntry {
                 system: system.clone(),
-                method: job.method.to_string(),
-                seed: job.seed + 1,
-                dir: job.dir,
-                config_hash: job.hash,
-                config: job.config,
+                method: model.method.to_string(),
+                seed: model.seed + 1,
+                dir: model.dir,
+                config_hash: model.hash,
+                config: model.config,
                 reused: done.trained.reused(),
                 training_seconds: done.training_seconds,
             });
-            let entry = &mut models[job.system][job.seed];
+            let entry = &mut models[model.system][model.seed];
             match done.trained {
                 Trained::InContext(outcome) => {
-                    entry.in_context.insert(job.method, outcome.model);
+                    entry.in_context.insert(model.method, outcome.model);
                 }
                 Trained::Baseline { method, .. } => {
-                    entry.baselines.insert(job.method, method);
+                    entry.baselines.insert(model.method, method);
                 }
             }
         }
         models
     }
 
-    /// The models to train, system by system and seed by seed: ICL and LILAD, then MAML and
-    /// CVaR on the system's training tasks (`splits`), those selected; when forced their
-    /// cached directories are removed first.
-    fn plan_training<'a>(
+    /// The models of `systems`, system by system and seed by seed: ICL and LILAD, then MAML
+    /// and CVaR, those selected (and a warm-started LILAD's ICL).
+    pub(super) fn plan_models<'a>(
         &self,
-        runs: &'a [SystemRun],
-        splits: &'a [Vec<usize>],
-    ) -> Result<Vec<TrainingJob<'a>>>
+        systems: &[SystemConfigs<'a>],
+    ) -> Result<Vec<PlannedModel<'a>>>
     where
         'r: 'a,
     {
         let mut planned = Vec::new();
-        for (system, run) in runs.iter().enumerate() {
+        for (system, configs) in systems.iter().enumerate() {
             for seed in 0..self.options.seeds as usize {
-                self.plan_in_context(run, system, seed, &mut planned)?;
-                self.plan_baselines(run, system, seed, &splits[system], &mut planned)?;
+                self.plan_in_context(configs, system, seed, &mut planned)?;
+                self.plan_baselines(configs, system, seed, &mut planned)?;
             }
         }
         Ok(planned)
@@ -441,21 +558,21 @@ impl<'r> Reproduction<'r> {
     /// covers that ICL's.
     fn plan_in_context<'a>(
         &self,
-        run: &'a SystemRun,
+        configs: &SystemConfigs<'a>,
         system: usize,
         seed: usize,
-        planned: &mut Vec<TrainingJob<'a>>,
+        planned: &mut Vec<PlannedModel<'a>>,
     ) -> Result<()> {
-        let spec = run.spec;
-        let lilad = &run.lilad_configs[seed];
-        let icl = &run.icl_configs[seed];
+        let spec = configs.spec;
+        let lilad = &configs.lilad[seed];
+        let icl = &configs.icl[seed];
         let warm = self.methods.contains(&MethodId::Lilad) && lilad.warm_start.is_some();
         let backend = self.options.backend.name();
-        let icl_hash = config_hash(&[&icl.to_toml(), &run.spec_json, backend]);
+        let icl_hash = config_hash(&[&icl.to_toml(), configs.spec_json, backend]);
         let icl_dir = self.model_dir(spec, MethodId::Icl, &icl_hash);
         for (method, config) in [(MethodId::Icl, icl), (MethodId::Lilad, lilad)] {
-            let needed = self.methods.contains(&method) || (method == MethodId::Icl && warm);
-            if !needed {
+            let selected = self.methods.contains(&method);
+            if !selected && !(method == MethodId::Icl && warm) {
                 continue;
             }
             let start_from = (method == MethodId::Lilad && warm).then(|| icl_dir.join(MODEL_DIR));
@@ -463,48 +580,42 @@ impl<'r> Reproduction<'r> {
                 // The G it starts from is part of what the model is.
                 Some(_) => config_hash(&[
                     &config.to_toml(),
-                    &run.spec_json,
+                    configs.spec_json,
                     backend,
                     &format!("G from icl-{icl_hash}"),
                 ]),
-                None => config_hash(&[&config.to_toml(), &run.spec_json, backend]),
+                None => config_hash(&[&config.to_toml(), configs.spec_json, backend]),
             };
-            let dir = self.model_dir(spec, method, &hash);
-            forget_if_forced(&dir, self.options.force)?;
-            planned.push(TrainingJob {
-                planned: planned.len(),
+            planned.push(PlannedModel {
                 system,
                 seed,
                 method,
+                selected,
                 start_from,
-                what: JobKind::InContext(config),
+                what: ModelKind::InContext(config),
                 config: serde_json::to_value(config)?,
+                dir: self.model_dir(spec, method, &hash),
                 hash,
-                dir,
             });
         }
         Ok(())
     }
 
-    /// MAML and CVaR of one system under training seed `seed` on its training tasks `split`,
-    /// those selected, appended to `planned`. A baseline's hash covers the pool, split and
-    /// context it shares with the in-context models ([`shared_with_baselines`]).
+    /// MAML and CVaR of one system under training seed `seed`, those selected, appended to
+    /// `planned`. A baseline's hash covers the pool, split and context it shares with the
+    /// in-context models ([`shared_with_baselines`]).
     fn plan_baselines<'a>(
         &self,
-        run: &'a SystemRun,
+        configs: &SystemConfigs<'a>,
         system: usize,
         seed: usize,
-        split: &'a [usize],
-        planned: &mut Vec<TrainingJob<'a>>,
-    ) -> Result<()>
-    where
-        'r: 'a,
-    {
-        let spec = run.spec;
+        planned: &mut Vec<PlannedModel<'a>>,
+    ) -> Result<()> {
+        let spec = configs.spec;
+        let options = self.options;
         for &method in &self.methods {
-            let options = self.options;
             let Some(baseline) =
-                BaselineConfig::of(method, options.profile, options.seed, split.len())
+                BaselineConfig::of(method, options.profile, options.seed, configs.train_tasks())
             else {
                 continue;
             };
@@ -512,33 +623,20 @@ impl<'r> Reproduction<'r> {
             let config = serde_json::to_value(&baseline)?;
             let hash = config_hash(&[
                 &config.to_string(),
-                &run.spec_json,
+                configs.spec_json,
                 options.backend.name(),
-                &shared_with_baselines(&run.lilad_configs[0]),
+                &shared_with_baselines(&configs.lilad[0]),
             ]);
-            let dir = self.model_dir(spec, method, &hash);
-            forget_if_forced(&dir, options.force)?;
-            let baseline_run = BaselineRun {
-                system: &spec.name,
-                pool: &run.pool,
-                train_tasks: split,
-                dir: dir.clone(),
-                backend: options.backend,
-                progress: self.observer,
-            };
-            planned.push(TrainingJob {
-                planned: planned.len(),
+            planned.push(PlannedModel {
                 system,
                 seed,
                 method,
+                selected: true,
                 start_from: None,
-                what: JobKind::Baseline {
-                    baseline,
-                    run: baseline_run,
-                },
+                what: ModelKind::Baseline(baseline),
                 config,
+                dir: self.model_dir(spec, method, &hash),
                 hash,
-                dir,
             });
         }
         Ok(())
