@@ -17,6 +17,7 @@ mod predict;
 pub mod report;
 mod reproduce;
 mod simulate;
+mod slurm;
 mod systems;
 mod train;
 mod util;
@@ -55,6 +56,8 @@ pub enum Command {
     /// The stress sweep alone: every method with the initial states scaled, the contexts cut
     /// or noisy, over a longer horizon (the models of reproduce-table1, trained or cached).
     Stress(reproduce::Args),
+    /// Run the reproduce-table1 matrix on a Slurm cluster: a job array of shards, then the tables.
+    Slurm(slurm::Args),
 }
 
 /// Runs `command`.
@@ -72,6 +75,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Evaluate(args) => evaluate::run(args),
         Command::ReproduceTable1(args) => reproduce::run(args),
         Command::Stress(args) => reproduce::run_stress(args),
+        Command::Slurm(args) => slurm::run(args),
     }
 }
 

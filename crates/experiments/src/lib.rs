@@ -5,6 +5,8 @@
 //!   the job plan and the model cache, the trainings side by side ([`workers`]), every
 //!   evaluation, the paired comparisons and the stress sweep, then `table1.{md,csv,json}`,
 //!   `stress.{md,csv,json}`, the figures and the manifest.
+//!   [`reproduce::train_shard`] trains one shard of the matrix, [`reproduce::status`] says
+//!   where each model stands, [`slurm`] hands the shards to Slurm as a job array.
 //! - [`table`] and [`stress`]: those tables from the evaluations.
 //! - [`training`]: pools from the cache, ICL and LILAD runs into cache entries or a run
 //!   directory; [`baselines`]: MAML, CVaR and stable-linear as the table runs them.
@@ -35,6 +37,7 @@ pub mod manifest;
 mod method;
 mod observer;
 pub mod reproduce;
+pub mod slurm;
 pub mod stress;
 pub mod table;
 pub mod training;
