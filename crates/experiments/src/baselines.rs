@@ -141,22 +141,22 @@ impl BaselineConfig {
         self
     }
 
-    /// The work of the whole training on states of dimension `dim`: steps times pairs a step
-    /// times the MLP's weights (times the inner steps and the meta-step for MAML), the
-    /// expected cost the shards are balanced by.
-    pub fn training_work(&self, dim: usize) -> f64 {
+    /// The work of the whole training, the expected cost the shards are balanced by: steps
+    /// times pairs a step times the MLP's hidden weights (times the inner steps and the
+    /// meta-step for MAML).
+    pub fn training_work(&self) -> f64 {
         let weights = |mlp: &lilad_baselines::MlpConfig| -> usize {
-            let mut widths = vec![dim];
-            widths.extend(&mlp.hidden);
-            widths.push(dim);
-            widths.windows(2).map(|w| w[0] * w[1]).sum()
+            let products: usize = mlp.hidden.windows(2).map(|w| w[0] * w[1]).sum();
+            products + mlp.hidden.iter().sum::<usize>()
         };
         match self {
             Self::Maml(c) => {
                 let pairs = c.tasks_per_batch * (c.support_pairs + c.query_pairs);
                 (c.steps * pairs * weights(&c.mlp) * (c.inner_steps + 2)) as f64
             }
-            Self::Cvar(c) => (c.steps * c.tasks_per_batch * c.pairs_per_task * weights(&c.mlp)) as f64,
+            Self::Cvar(c) => {
+                (c.steps * c.tasks_per_batch * c.pairs_per_task * weights(&c.mlp)) as f64
+            }
         }
     }
 

@@ -48,7 +48,9 @@ use crate::stress::StressResults;
 use crate::table::{self, PaperTable, SystemResults};
 
 pub use plan::default_jobs;
-pub use shard::{CellModel, ModelState, ModelStatus, Shard, ShardArg, assign, cells, shard_of_models};
+pub use shard::{
+    CellModel, ModelState, ModelStatus, Shard, ShardArg, assign, cells, shard_of_models,
+};
 
 /// What [`reproduce`] runs: the plain settings of `cargo xtask reproduce-table1` and `stress`.
 #[derive(Clone, Debug)]
@@ -456,7 +458,7 @@ impl<'r> Reproduction<'r> {
             .iter()
             .map(|m| m.cost(specs[m.system].dim()))
             .collect();
-        let after = plan::dependencies(&models);
+        let after = plan::dependencies(&models.iter().collect::<Vec<_>>());
         let cell_count = cells(&after).len();
         let shards = shard_of_models(&costs, &after, shards);
         let mut statuses = Vec::with_capacity(models.len());

@@ -66,34 +66,40 @@ enum ModelKind<'a> {
     Baseline(BaselineConfig),
 }
 
-/// The work of one training step relative to the in-context unit: a baseline's MLP on a
-/// pair costs about this fraction of a transformer's parameter on a token (both measured at
-/// the quick profile on the AVX2 VM of docs/BENCHMARKS.md).
-const BASELINE_WORK: f64 = 0.4;
-/// A LILAD step against an ICL step of the same sizes: `G`'s phase, `V`'s (its network and
-/// three groups of queries) and their share, as measured at the quick profile.
-const LILAD_WORK: f64 = 4.5;
-/// Seconds of one core of that VM per unit of work at the quick profile's sizes, the unit of
+/// The cost model the shards are balanced by, fitted to the quick profile's 20 trainings
+/// on the AVX2 VM of docs/BENCHMARKS.md (one core each): a transformer step costs its tokens
+/// times `n_layer d_model^2 + STATE_WORK dim d_model` units, a LILAD step `LILAD_V_WORK`
+/// times the transformer's share more (its `V` network and three groups of queries, whatever
+/// the state's dimension), a baseline step its pairs times the MLP's hidden weights (the
+/// state's dimension barely shows at these widths) times `BASELINE_WORK`.
+const STATE_WORK: f64 = 3.0;
+/// See [`STATE_WORK`].
+const LILAD_V_WORK: f64 = 3.6;
+/// See [`STATE_WORK`].
+const BASELINE_WORK: f64 = 0.36;
+/// Seconds of one core of that VM per unit at the quick profile's sizes, the unit of
 /// [`PlannedModel::cost`] (larger models do more work a second: the unit compares models).
-const SECONDS_PER_WORK: f64 = 1.6e-8;
+const SECONDS_PER_WORK: f64 = 1.78e-8;
 
 impl PlannedModel<'_> {
-    /// The expected cost of training it: its steps times the work of a step, which grows with
-    /// the batch, the context, the model's width and depth and the state's dimension `dim`.
+    /// The expected cost of training it ([`STATE_WORK`]): its steps times the work of a step,
+    /// which grows with the batch, the context, the model's width and depth and the state's
+    /// dimension `dim`.
     pub fn cost(&self, dim: usize) -> f64 {
         let work = match &self.what {
             ModelKind::InContext(config) => {
                 let m = &config.model;
-                let per_token = m.n_layer * m.d_model * m.d_model + dim * m.d_model;
-                let per_step = (config.batch_tasks * (m.context + 1) * per_token) as f64;
-                let method = if self.method == MethodId::Lilad {
-                    LILAD_WORK
+                let transformer = (m.n_layer * m.d_model * m.d_model) as f64;
+                let state = STATE_WORK * (dim * m.d_model) as f64;
+                let v = if self.method == MethodId::Lilad {
+                    LILAD_V_WORK * transformer
                 } else {
-                    1.0
+                    0.0
                 };
-                config.max_steps() as f64 * per_step * method
+                let tokens = (config.batch_tasks * (m.context + 1)) as f64;
+                config.max_steps() as f64 * tokens * (transformer + state + v)
             }
-            ModelKind::Baseline(baseline) => baseline.training_work(dim) * BASELINE_WORK,
+            ModelKind::Baseline(baseline) => baseline.training_work() * BASELINE_WORK,
         };
         work * SECONDS_PER_WORK
     }
@@ -144,7 +150,7 @@ impl TrainingJob<'_> {
 
 /// For each model of `models`, the index of the model it starts from (a warm-started LILAD's
 /// ICL), when that one is among them.
-pub(super) fn dependencies(models: &[PlannedModel]) -> Vec<Option<usize>> {
+pub(super) fn dependencies(models: &[&PlannedModel]) -> Vec<Option<usize>> {
     models
         .iter()
         .map(|model| {
@@ -421,15 +427,7 @@ impl<'r> Reproduction<'r> {
         let warm = planned.iter().any(|job| job.model.start_from.is_some());
         planned.sort_by_key(|job| job.start_order(runs, warm));
         // A warm-started LILAD waits for the ICL whose G it starts from.
-        let after: Vec<Option<usize>> = planned
-            .iter()
-            .map(|job| {
-                let from = job.model.start_from.as_ref()?;
-                planned
-                    .iter()
-                    .position(|other| other.model.dir.join(MODEL_DIR) == *from)
-            })
-            .collect();
+        let after = dependencies(&planned.iter().map(|job| &job.model).collect::<Vec<_>>());
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         let workers = Workers::new(jobs, planned.len(), cores);
         let done = workers.run_after(&after, |i| self.train_job(&planned[i], runs, &splits))?;
