@@ -140,6 +140,17 @@ impl Args {
         args
     }
 
+    /// `--shard` or `--status` when given: flags of one process, not of a job array.
+    pub(crate) fn per_process_flag(&self) -> Option<&'static str> {
+        if self.shard.is_some() {
+            Some("--shard")
+        } else if self.status {
+            Some("--status")
+        } else {
+            None
+        }
+    }
+
     /// The results root, `--out`.
     pub(crate) fn out(&self) -> &std::path::Path {
         &self.out
@@ -210,13 +221,14 @@ fn run_with(args: Args, table: bool, stress: bool) -> Result<()> {
     match (outcome.table_markdown, outcome.stress_markdown) {
         (Some(table), _) => print!("{table}"),
         (None, Some(stress)) => print!("{stress}"),
-        (None, None) => match options.shard {
-            Some(shard) => eprintln!(
-                "shard {shard} trained; once every shard has, run the command again without \
-                 --shard to write the tables"
-            ),
-            None => {}
-        },
+        (None, None) => {
+            if let Some(shard) = options.shard {
+                eprintln!(
+                    "shard {shard} trained; once every shard has, run the command again without \
+                     --shard to write the tables"
+                );
+            }
+        }
     }
     eprintln!(
         "wrote {} in {:.1} min",

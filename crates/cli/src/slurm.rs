@@ -67,6 +67,12 @@ pub fn run(args: Args) -> Result<()> {
 /// `lilad slurm submit`: the scripts under `<out>/<profile>/slurm/`, then the array and the
 /// assembling job, their ids and how to watch them.
 fn submit(args: SubmitArgs) -> Result<()> {
+    if let Some(flag) = args.reproduce.per_process_flag() {
+        anyhow::bail!(
+            "{flag}: `slurm submit` gives each array task its shard (--shard slurm); leave the \
+             flag out, and run `reproduce-table1 --status` to see where the models stand"
+        );
+    }
     let passed = args.reproduce.to_args();
     let out = args.reproduce.out().to_path_buf();
     let options = args.reproduce.options(true, true)?;
@@ -89,7 +95,11 @@ fn submit(args: SubmitArgs) -> Result<()> {
     let scripts = slurm::scripts(&program, &workdir, &passed, &root, &slurm_options)?;
     if args.dry_run {
         println!("# {}\n{}", scripts.array_path().display(), scripts.array);
-        println!("# {}\n{}", scripts.assemble_path().display(), scripts.assemble);
+        println!(
+            "# {}\n{}",
+            scripts.assemble_path().display(),
+            scripts.assemble
+        );
         println!("# submitted with (dry run: nothing written or submitted)");
         for command in scripts.commands() {
             println!("{command}");
@@ -103,7 +113,10 @@ fn submit(args: SubmitArgs) -> Result<()> {
          after it succeeds",
         submitted.array, submitted.assemble
     );
-    println!("watch:  squeue -j {},{}", submitted.array, submitted.assemble);
+    println!(
+        "watch:  squeue -j {},{}",
+        submitted.array, submitted.assemble
+    );
     println!("logs:   {}", scripts.dir.join("logs").display());
     println!(
         "models: {} reproduce-table1 {} --status --shard 1/{tasks}",

@@ -32,23 +32,26 @@ fn reproduce(out: &Path, extra: &[&str]) -> Output {
     args.extend(["--out", out.to_str().unwrap()]);
     args.extend(extra);
     let output = lilad(&args);
-    assert!(
-        output.status.success(),
-        "{args:?}: {}",
-        stderr(&output)
-    );
+    assert!(output.status.success(), "{args:?}: {}", stderr(&output));
     output
 }
 
 /// The tables a run wrote under `<out>/smoke/` that are there.
 fn tables(out: &Path) -> Vec<(String, Vec<u8>)> {
-    ["table1.md", "table1.csv", "table1.json", "stress.md", "stress.csv", "stress.json"]
-        .iter()
-        .filter_map(|name| {
-            let bytes = std::fs::read(out.join("smoke").join(name)).ok()?;
-            Some((name.to_string(), bytes))
-        })
-        .collect()
+    [
+        "table1.md",
+        "table1.csv",
+        "table1.json",
+        "stress.md",
+        "stress.csv",
+        "stress.json",
+    ]
+    .iter()
+    .filter_map(|name| {
+        let bytes = std::fs::read(out.join("smoke").join(name)).ok()?;
+        Some((name.to_string(), bytes))
+    })
+    .collect()
 }
 
 #[test]
@@ -64,7 +67,10 @@ fn shard_flags_out_of_range_are_errors_naming_the_flag() {
         let output = lilad(&["reproduce-table1", "--shard", shard, "--out", out]);
         assert!(!output.status.success(), "{shard}");
         let err = stderr(&output);
-        assert!(err.contains("--shard") && err.contains(wanted), "{shard}: {err}");
+        assert!(
+            err.contains("--shard") && err.contains(wanted),
+            "{shard}: {err}"
+        );
         assert!(!err.contains("panicked"), "{err}");
     }
     let output = Command::new(env!("CARGO_BIN_EXE_lilad"))
@@ -94,8 +100,14 @@ fn shards_then_the_assembling_run_write_the_single_process_tables() {
     let status = reproduce(sharded.path(), &["--status", "--shard", "1/2"]);
     let listing = stdout(&status);
     // ICL and LILAD of each system share a cell; MAML is a cell of its own.
-    assert!(listing.contains("6 models in 4 cells: 0 cached, 0 being trained, 6 missing"), "{listing}");
-    assert!(listing.contains("shard 1/2") && listing.contains("shard 2/2"), "{listing}");
+    assert!(
+        listing.contains("6 models in 4 cells: 0 cached, 0 being trained, 6 missing"),
+        "{listing}"
+    );
+    assert!(
+        listing.contains("shard 1/2") && listing.contains("shard 2/2"),
+        "{listing}"
+    );
     let shard_of = |system: &str, method: &str| -> String {
         let line = listing
             .lines()
@@ -128,7 +140,10 @@ fn shards_then_the_assembling_run_write_the_single_process_tables() {
     }
     assert!(tables(sharded.path()).is_empty(), "a shard writes no table");
     let listing = stdout(&reproduce(sharded.path(), &["--status"]));
-    assert!(listing.contains("6 cached, 0 being trained, 0 missing"), "{listing}");
+    assert!(
+        listing.contains("6 cached, 0 being trained, 0 missing"),
+        "{listing}"
+    );
 
     let assembled = reproduce(sharded.path(), &[]);
     let single_tables = tables(single.path());
@@ -200,10 +215,21 @@ fn dry_run_scripts_hold_the_array_the_dependency_and_every_option() {
     ] {
         assert!(text.contains(wanted), "{wanted} in\n{text}");
     }
-    assert!(!dir.path().join("smoke").exists(), "a dry run writes nothing");
+    assert!(
+        !dir.path().join("smoke").exists(),
+        "a dry run writes nothing"
+    );
+
+    let output = submit(dir.path(), &["--shard", "1/2", "--dry-run"], None);
+    assert!(!output.status.success());
+    assert!(stderr(&output).contains("--shard: `slurm submit` gives each array task"));
 
     let output = submit(dir.path(), &["--tasks", "3", "--dry-run"], None);
-    assert!(stdout(&output).contains("#SBATCH --array=0-2\n"), "{}", stdout(&output));
+    assert!(
+        stdout(&output).contains("#SBATCH --array=0-2\n"),
+        "{}",
+        stdout(&output)
+    );
 }
 
 #[test]
@@ -252,7 +278,11 @@ impl LocalSlurm {
             .env("SLURM_CONF", &self.conf)
             .output()
             .unwrap();
-        assert!(output.status.success(), "{tool} {args:?}: {}", stderr(&output));
+        assert!(
+            output.status.success(),
+            "{tool} {args:?}: {}",
+            stderr(&output)
+        );
         stdout(&output)
     }
 
@@ -282,7 +312,15 @@ fn the_smoke_matrix_through_slurm_writes_the_single_process_tables() {
     let sharded = tempfile::tempdir().unwrap();
     let mut command = Command::new(env!("CARGO_BIN_EXE_lilad"));
     command
-        .args(["slurm", "submit", "--profile", "smoke", "--quiet", "--tasks", "3"])
+        .args([
+            "slurm",
+            "submit",
+            "--profile",
+            "smoke",
+            "--quiet",
+            "--tasks",
+            "3",
+        ])
         .args(["--out", sharded.path().to_str().unwrap()])
         .env("SLURM_CONF", &cluster.conf);
     let output = command.output().unwrap();

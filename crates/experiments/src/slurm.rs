@@ -60,7 +60,10 @@ impl Scripts {
     /// on the array (`$ARRAY_JOB`), as a person would type them.
     pub fn commands(&self) -> [String; 2] {
         [
-            format!("ARRAY_JOB=$(sbatch --parsable {})", self.array_path().display()),
+            format!(
+                "ARRAY_JOB=$(sbatch --parsable {})",
+                self.array_path().display()
+            ),
             format!(
                 "sbatch --parsable --dependency=afterok:$ARRAY_JOB {}",
                 self.assemble_path().display()
@@ -252,7 +255,12 @@ fn run_sbatch(sbatch: &Path, extra: &[&str], script: &Path) -> Result<String> {
     }
     // `--parsable` prints `id` or `id;cluster`.
     let stdout = String::from_utf8_lossy(&output.stdout);
-    let id = stdout.trim().split(';').next().unwrap_or_default().to_string();
+    let id = stdout
+        .trim()
+        .split(';')
+        .next()
+        .unwrap_or_default()
+        .to_string();
     if id.is_empty() {
         bail!(
             "{} {} printed no job id",
