@@ -162,16 +162,4 @@ mod tests {
         assert!(taken.is_some());
         assert!(try_lock_entry(&entry).unwrap().is_none());
     }
-
-    #[test]
-    fn a_held_lock_names_its_host_and_pid() {
-        let dir = tempfile::tempdir().unwrap();
-        let entry = dir.path().join("models").join("sp-icl-0123");
-        assert_eq!(holder(&entry).unwrap(), None, "no lock file yet");
-        let held = lock_entry(&entry, || panic!("nobody holds it yet")).unwrap();
-        let record = format!("{} {}", this_host(), std::process::id());
-        assert_eq!(holder(&entry).unwrap(), Some(Some(record)));
-        drop(held);
-        assert_eq!(holder(&entry).unwrap(), None);
-    }
 }

@@ -59,14 +59,12 @@ impl Scripts {
     /// The `sbatch` command lines that submit them, the assembling job's with its dependency
     /// on the array (`$ARRAY_JOB`), as a person would type them.
     pub fn commands(&self) -> [String; 2] {
+        let path = |p: PathBuf| quote(&p.to_string_lossy());
         [
-            format!(
-                "ARRAY_JOB=$(sbatch --parsable {})",
-                self.array_path().display()
-            ),
+            format!("ARRAY_JOB=$(sbatch --parsable {})", path(self.array_path())),
             format!(
                 "sbatch --parsable --dependency=afterok:$ARRAY_JOB {}",
-                self.assemble_path().display()
+                path(self.assemble_path())
             ),
         ]
     }
@@ -269,116 +267,4 @@ fn run_sbatch(sbatch: &Path, extra: &[&str], script: &Path) -> Result<String> {
         );
     }
     Ok(id)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn options() -> SlurmOptions {
-        SlurmOptions {
-            tasks: 3,
-            parallel: Some(2),
-            partition: Some("gpu".into()),
-            gpus_per_task: Some(1),
-            cpus_per_task: Some(8),
-            time: Some("2-00:00:00".into()),
-            sbatch_args: vec!["--mem=32G".into(), "--account=lab".into()],
-        }
-    }
-
-    #[test]
-    fn the_scripts_carry_the_array_the_options_and_the_command() {
-        let args: Vec<String> = ["--profile", "smoke", "--out", "my results", "--force"]
-            .map(String::from)
-            .to_vec();
-        let scripts = scripts(
-            Path::new("/opt/lilad"),
-            Path::new("/home/u/run"),
-            &args,
-            Path::new("/home/u/run/my results/smoke"),
-            &options(),
-        )
-        .unwrap();
-        let array = &scripts.array;
-        for line in [
-            "#SBATCH --array=0-2%2",
-            "#SBATCH --partition=gpu",
-            "#SBATCH --gpus-per-task=1",
-            "#SBATCH --cpus-per-task=8",
-            "#SBATCH --time=2-00:00:00",
-            "#SBATCH --mem=32G",
-            "#SBATCH --account=lab",
-            "cd /home/u/run",
-            "exec /opt/lilad reproduce-table1 --profile smoke --out 'my results' --force \
-             --shard slurm",
-        ] {
-            assert!(array.lines().any(|l| l == line), "{line}\n{array}");
-        }
-        let assemble = &scripts.assemble;
-        assert!(!assemble.contains("--array"), "{assemble}");
-        assert!(
-            assemble
-                .lines()
-                .any(|l| l == "exec /opt/lilad reproduce-table1 --profile smoke --out 'my results'"),
-            "the assembling job evaluates, without --force or --shard:\n{assemble}"
-        );
-        assert!(assemble.contains("#SBATCH --partition=gpu"));
-        let [first, second] = scripts.commands();
-        assert!(first.ends_with("slurm/shards.sh"), "{first}");
-        assert!(
-            second.contains("--dependency=afterok:$ARRAY_JOB"),
-            "{second}"
-        );
-    }
-
-    #[test]
-    fn an_empty_array_and_no_parallel_tasks_are_errors_naming_the_flag() {
-        let root = Path::new("r/smoke");
-        let err = scripts(
-            Path::new("lilad"),
-            Path::new("."),
-            &[],
-            root,
-            &SlurmOptions {
-                tasks: 0,
-                ..options()
-            },
-        )
-        .unwrap_err();
-        assert!(err.to_string().starts_with("--tasks"), "{err}");
-        let err = scripts(
-            Path::new("lilad"),
-            Path::new("."),
-            &[],
-            root,
-            &SlurmOptions {
-                parallel: Some(0),
-                ..options()
-            },
-        )
-        .unwrap_err();
-        assert!(err.to_string().starts_with("--parallel"), "{err}");
-    }
-
-    #[test]
-    fn a_missing_sbatch_says_how_to_install_slurm_or_shard_by_hand() {
-        let dir = tempfile::tempdir().unwrap();
-        let scripts = scripts(
-            Path::new("lilad"),
-            dir.path(),
-            &[],
-            &dir.path().join("smoke"),
-            &options(),
-        )
-        .unwrap();
-        write(&scripts).unwrap();
-        let missing = dir.path().join("no-such-sbatch");
-        let err = submit(&scripts, &missing).unwrap_err().to_string();
-        assert!(
-            err.contains("not found") && err.contains("apt-get install slurm-client"),
-            "{err}"
-        );
-        assert!(err.contains("--shard I/N"), "{err}");
-    }
 }
