@@ -570,7 +570,9 @@ impl<'r> Reproduction<'r> {
         let icl_dir = self.model_dir(spec, MethodId::Icl, &icl_hash);
         for (method, config) in [(MethodId::Icl, icl), (MethodId::Lilad, lilad)] {
             let selected = self.methods.contains(&method);
-            if !selected && !(method == MethodId::Icl && warm) {
+            // A warm-started LILAD needs its ICL, selected or not.
+            let needed = selected || (method == MethodId::Icl && warm);
+            if !needed {
                 continue;
             }
             let start_from = (method == MethodId::Lilad && warm).then(|| icl_dir.join(MODEL_DIR));
