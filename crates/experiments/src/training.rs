@@ -327,6 +327,25 @@ pub fn train_run(
     resume: bool,
     observer: &dyn Observer,
 ) -> Result<RunOutcome, TrainError> {
+    train_run_stoppable(
+        label, config, pool, start, backend, dir, resume, observer, None,
+    )
+}
+
+/// [`train_run`] that ends with [`TrainError::Stopped`] once `stop` is set (checked before
+/// every step), its directory left to resume from its latest checkpoint.
+#[allow(clippy::too_many_arguments)]
+pub fn train_run_stoppable(
+    label: &str,
+    config: &TrainConfig,
+    pool: &TaskPool,
+    start: RunStart,
+    backend: BackendKind,
+    dir: &Path,
+    resume: bool,
+    observer: &dyn Observer,
+    stop: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
+) -> Result<RunOutcome, TrainError> {
     let device = backend.autodiff_device();
     let mut counter = observer.training(label, config.max_steps());
     let mut last_validation = String::new();
@@ -335,6 +354,7 @@ pub fn train_run(
         dir: dir.to_owned(),
         resume,
         stop_after: None,
+        stop,
         beta_source: start.beta_source,
         initial_dynamics: start.initial_dynamics,
     };

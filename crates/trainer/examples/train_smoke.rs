@@ -67,6 +67,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 dir: icl_dir.clone(),
                 resume: false,
                 stop_after: None,
+                stop: None,
                 beta_source: None,
                 initial_dynamics: None,
             };
@@ -91,6 +92,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         dir: dir.clone(),
         resume: false,
         stop_after: None,
+        stop: None,
         beta_source: None,
         initial_dynamics,
     };

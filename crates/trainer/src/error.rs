@@ -77,6 +77,20 @@ pub enum TrainError {
         /// What is wrong.
         message: String,
     },
+    /// The run was asked to stop ([`RunOptions::stop`](crate::RunOptions)) before it finished.
+    #[error(
+        "{}: training stopped at step {step} as asked; resume the run to continue it from {}",
+        path.display(),
+        checkpoint.as_ref().map_or("the start (no checkpoint written yet)".to_string(), |p| p.display().to_string())
+    )]
+    Stopped {
+        /// The run directory.
+        path: PathBuf,
+        /// The steps done when it stopped.
+        step: u64,
+        /// The latest checkpoint, where a resumed run continues.
+        checkpoint: Option<PathBuf>,
+    },
     /// The loss became NaN or infinite.
     #[error(
         "step {step}: the {what} became {value}; the run stopped. The last good checkpoint is {}; lower the learning rate or enable grad_clip and resume from it",

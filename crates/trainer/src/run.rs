@@ -16,6 +16,8 @@
 use std::fs::{self, File, OpenOptions, TryLockError};
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use burn::module::Module;
@@ -90,6 +92,10 @@ pub struct RunOptions {
     pub resume: bool,
     /// Stop after this many steps of this call (for tests of interrupted runs).
     pub stop_after: Option<u64>,
+    /// Checked before every step: once set, the run ends with [`TrainError::Stopped`],
+    /// leaving its directory to resume from its latest checkpoint (a caller's interruption,
+    /// such as Ctrl-C in a host language that owns the signal).
+    pub stop: Option<Arc<AtomicBool>>,
     /// Where `beta` came from when it is not the system's own, recorded in the model's
     /// `trained.json` ([`TrainedInfo::beta_source`]).
     pub beta_source: Option<String>,
@@ -165,6 +171,17 @@ fn run_on_this_thread(
     });
     let mut ran = 0;
     while !trainer.is_done() {
+        if options
+            .stop
+            .as_ref()
+            .is_some_and(|stop| stop.load(Ordering::Relaxed))
+        {
+            return Err(TrainError::Stopped {
+                path: dir.clone(),
+                step: trainer.step_index(),
+                checkpoint: last_checkpoint,
+            });
+        }
         if options.stop_after.is_some_and(|limit| ran >= limit) {
             return Err(TrainError::Checkpoint {
                 path: dir.clone(),

@@ -303,6 +303,7 @@ fn options(dir: &Path, resume: bool, stop_after: Option<u64>) -> RunOptions {
         dir: dir.to_owned(),
         resume,
         stop_after,
+        stop: None,
         beta_source: None,
         initial_dynamics: None,
     }
