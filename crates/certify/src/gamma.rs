@@ -71,6 +71,27 @@ pub enum GammaMode {
     },
 }
 
+/// `bisection`, or `largest-root` with an optional grid size (`largest-root:16`, 16 by
+/// default): the spelling of the command line and of the Python package.
+impl std::str::FromStr for GammaMode {
+    type Err = String;
+
+    fn from_str(text: &str) -> Result<Self, String> {
+        let usage = "expected `bisection` or `largest-root[:K]` with K >= 2 grid intervals";
+        match text.split_once(':') {
+            None if text == "bisection" => Ok(GammaMode::Bisection),
+            None if text == "largest-root" => Ok(GammaMode::LargestRoot { grid: 16 }),
+            Some(("largest-root", grid)) => match grid.parse::<usize>() {
+                Ok(grid) if grid >= 2 => Ok(GammaMode::LargestRoot { grid }),
+                _ => Err(format!(
+                    "`{text}`: the grid `{grid}` is not a whole number >= 2; {usage}"
+                )),
+            },
+            _ => Err(format!("`{text}`: {usage}")),
+        }
+    }
+}
+
 /// The precision of the `V` a certificate's verdict rests on.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -81,6 +102,19 @@ pub enum Precision {
     /// `V` re-evaluated in `f64` on the CPU from the same weights, at every state of every
     /// certified rollout.
     F64,
+}
+
+/// `f32` or `f64`.
+impl std::str::FromStr for Precision {
+    type Err = String;
+
+    fn from_str(text: &str) -> Result<Self, String> {
+        match text {
+            "f32" => Ok(Precision::F32),
+            "f64" => Ok(Precision::F64),
+            _ => Err(format!("`{text}`: expected `f32` or `f64`")),
+        }
+    }
 }
 
 impl Precision {

@@ -92,28 +92,13 @@ pub fn read_pairs(path: &Path) -> Result<Pairs> {
 /// Parses `--gamma-mode`: `bisection`, or `largest-root` with an optional grid size
 /// (`largest-root:16`, 16 by default).
 pub fn parse_gamma_mode(text: &str) -> Result<lilad_certify::GammaMode, String> {
-    let usage = "expected `bisection` or `largest-root[:K]` with K >= 2 grid intervals";
-    match text.split_once(':') {
-        None if text == "bisection" => Ok(lilad_certify::GammaMode::Bisection),
-        None if text == "largest-root" => Ok(lilad_certify::GammaMode::LargestRoot { grid: 16 }),
-        Some(("largest-root", grid)) => match grid.parse::<usize>() {
-            Ok(grid) if grid >= 2 => Ok(lilad_certify::GammaMode::LargestRoot { grid }),
-            _ => Err(format!(
-                "`{text}`: the grid `{grid}` is not a whole number >= 2; {usage}"
-            )),
-        },
-        _ => Err(format!("`{text}`: {usage}")),
-    }
+    text.parse()
 }
 
 /// `--recheck`: `f32` (the certificate on `V` as the models run) or `f64` (every state's `V`
 /// re-evaluated in double precision on the CPU, the verdict on those values).
 pub fn parse_precision(text: &str) -> Result<lilad_certify::Precision, String> {
-    match text {
-        "f32" => Ok(lilad_certify::Precision::F32),
-        "f64" => Ok(lilad_certify::Precision::F64),
-        _ => Err(format!("`{text}`: expected `f32` or `f64`")),
-    }
+    text.parse()
 }
 
 /// Writes `value` as JSON to `path` atomically ([`lilad_trainer::write_atomic`]: a temporary
