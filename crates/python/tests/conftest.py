@@ -19,7 +19,7 @@ SHIFT = np.array([0.4, -0.25])
 
 def run_cli(*args: str | os.PathLike[str], cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
     """`lilad ARGS`, failing the test with its stderr when it fails."""
-    command = [os.fspath(lilad_binary()), *map(os.fspath, args)]
+    command = [os.fspath(lilad_binary()), *(os.fspath(a) for a in args)]
     result = subprocess.run(command, capture_output=True, text=True, cwd=cwd)
     if result.returncode != 0:
         pytest.fail(f"{' '.join(command)} failed ({result.returncode}):\n{result.stderr}")

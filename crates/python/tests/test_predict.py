@@ -47,7 +47,9 @@ def test_batch_equals_x0_file(which: str, sp_lilad: Path, shifted_lilad: Path, t
     np.save(tmp_path / "context.npy", context)
     np.save(tmp_path / "x0.npy", x0)
     certified = which.startswith("lilad")
-    extra = ["--gamma-out", tmp_path / "gamma.npy", "--lyapunov-out", tmp_path / "v.npy"] if certified else []
+    extra: list[str | Path] = (
+        ["--gamma-out", tmp_path / "gamma.npy", "--lyapunov-out", tmp_path / "v.npy"] if certified else []
+    )
     summary = json.loads(run_cli(
         "predict", "--model", model_dir, "--context", tmp_path / "context.npy",
         "--x0-file", tmp_path / "x0.npy", "--steps", str(STEPS), "--out", tmp_path / "states.npy",

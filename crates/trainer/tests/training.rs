@@ -400,6 +400,51 @@ fn a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one() {
     assert!(again.already_done);
 }
 
+/// A run whose stop flag is set (by an observer here, by Ctrl-C in the Python package) ends
+/// before its next step with [`TrainError::Stopped`] naming the checkpoint, and resumes to the
+/// weights of an uninterrupted run.
+#[test]
+fn a_stopped_run_names_its_checkpoint_and_resumes_exactly() {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+
+    let (pool, beta) = pendulum_pool(12, 100);
+    let config = tiny(Method::Icl, 8);
+    let root = tempfile::tempdir().unwrap();
+    let (whole, split) = (root.path().join("whole"), root.path().join("split"));
+    let reference = run_quietly(&config, &pool, beta, &options(&whole, false, None))
+        .unwrap()
+        .model;
+
+    let stop = Arc::new(AtomicBool::new(false));
+    let stopped = RunOptions {
+        stop: Some(Arc::clone(&stop)),
+        ..options(&split, false, None)
+    };
+    let err = run(&config, &pool, beta, device(), &stopped, &mut |e| {
+        if let Event::Step(record) = e
+            && record.step.step == 6
+        {
+            stop.store(true, Ordering::Relaxed);
+        }
+    })
+    .unwrap_err();
+    match &err {
+        TrainError::Stopped {
+            step, checkpoint, ..
+        } => {
+            assert_eq!(*step, 7);
+            assert!(checkpoint.is_some(), "{err}");
+        }
+        other => panic!("not a stop: {other}"),
+    }
+    assert!(err.to_string().contains("training stopped at step 7 as asked"), "{err}");
+    let resumed = run_quietly(&config, &pool, beta, &options(&split, true, None))
+        .unwrap()
+        .model;
+    assert!(parameters(&reference.dynamics) == parameters(&resumed.dynamics));
+}
+
 fn with_fit(config: &TrainConfig, stop_at_violation: Option<f64>) -> TrainConfig {
     TrainConfig {
         lyapunov_fit: Some(LyapunovFit {
