@@ -22,6 +22,10 @@ pub enum BackendKind {
     /// machine's drivers offer.
     #[cfg(feature = "wgpu")]
     Wgpu,
+    /// burn's CUDA backend (cargo feature `cuda`): an NVIDIA GPU through its driver, the first
+    /// one unless `CUDA_VISIBLE_DEVICES` says otherwise (as Slurm's `--gpus-per-task` sets it).
+    #[cfg(feature = "cuda")]
+    Cuda,
 }
 
 impl BackendKind {
@@ -32,12 +36,14 @@ impl BackendKind {
         BackendKind::Flex,
         #[cfg(feature = "wgpu")]
         BackendKind::Wgpu,
+        #[cfg(feature = "cuda")]
+        BackendKind::Cuda,
     ];
 
     /// The GPU backends and the cargo feature each needs, compiled in or not: a name from here
     /// that is not in [`ALL`](Self::ALL) gets a hint to rebuild, not "unknown".
     pub const GPU_FEATURES: &'static [(&'static str, &'static str)] =
-        &[("wgpu", "lilad-tensor/wgpu")];
+        &[("wgpu", "lilad-tensor/wgpu"), ("cuda", "lilad-tensor/cuda")];
 
     /// The CPU backends (always compiled in).
     pub const CPU: &'static [BackendKind] = &[BackendKind::Ndarray, BackendKind::Flex];
@@ -59,6 +65,8 @@ impl BackendKind {
             BackendKind::Flex => "flex",
             #[cfg(feature = "wgpu")]
             BackendKind::Wgpu => "wgpu",
+            #[cfg(feature = "cuda")]
+            BackendKind::Cuda => "cuda",
         }
     }
 
@@ -70,6 +78,8 @@ impl BackendKind {
             BackendKind::Flex => Device::flex(),
             #[cfg(feature = "wgpu")]
             BackendKind::Wgpu => Device::wgpu(burn::tensor::DeviceKind::DefaultDevice),
+            #[cfg(feature = "cuda")]
+            BackendKind::Cuda => Device::cuda(0),
         }
     }
 

@@ -25,7 +25,7 @@ use super::composed::{
 use super::kernels::adam::AdamCoefficients;
 
 /// The fused operations (see the module's documentation).
-#[backend_extension(Flex, NdArray, Cube: cfg(feature = "wgpu"), Autodiff)]
+#[backend_extension(Flex, NdArray, Cube: cfg(any(feature = "wgpu", feature = "cuda")), Autodiff)]
 pub trait FusedOps: Backend + LinearNode {
     /// The exact GELU, `x Phi(x)`.
     fn fused_gelu(x: FloatTensor<Self>) -> FloatTensor<Self> {
@@ -188,7 +188,7 @@ pub trait FusedOps: Backend + LinearNode {
 
 impl FusedOps for NdArray {}
 
-#[cfg(feature = "wgpu")]
+#[cfg(any(feature = "wgpu", feature = "cuda"))]
 impl FusedOps for burn::backend::Cube {}
 
 /// How a backend records the linear layer on an autodiff device: as burn records it, or as one
@@ -208,7 +208,7 @@ pub trait LinearNode: Backend {
 
 impl LinearNode for NdArray {}
 
-#[cfg(feature = "wgpu")]
+#[cfg(any(feature = "wgpu", feature = "cuda"))]
 impl LinearNode for burn::backend::Cube {}
 
 impl LinearNode for burn::backend::Dispatch {}
