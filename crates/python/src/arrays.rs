@@ -39,9 +39,10 @@ pub fn read(object: &Bound<'_, PyAny>, argument: &str) -> PyResult<Values> {
     let shape = array.shape().to_vec();
     let values = if dtype.is_equiv_to(&numpy::dtype::<f64>(object.py())) {
         let array: PyReadonlyArrayDyn<'_, f64> = object.extract()?;
+        // `as_slice` is the memory order, which is the logical order only for C order.
         match array.as_slice() {
-            Ok(slice) => slice.to_vec(),
-            Err(_) => array.as_array().iter().copied().collect(),
+            Ok(slice) if array.is_c_contiguous() => slice.to_vec(),
+            _ => array.as_array().iter().copied().collect(),
         }
     } else if dtype.is_equiv_to(&numpy::dtype::<f32>(object.py())) {
         let array: PyReadonlyArrayDyn<'_, f32> = object.extract()?;

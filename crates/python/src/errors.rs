@@ -5,8 +5,8 @@
 //! `FileNotFoundError`; every other error is a `ValueError`: what the library refuses is the
 //! caller's input, never a crash.
 
-use pyo3::exceptions::{PyFileNotFoundError, PyValueError};
 use pyo3::PyErr;
+use pyo3::exceptions::{PyFileNotFoundError, PyValueError};
 
 /// `err` as the exception Python raises.
 pub fn to_py(err: anyhow::Error) -> PyErr {

@@ -205,8 +205,8 @@ impl Adapted {
         work: impl FnOnce(&lilad_certify::AdaptedInContext<'_>) -> anyhow::Result<T>,
     ) -> anyhow::Result<T> {
         let model = self.model.as_ref();
-        let method =
-            InContextMethod::new(model, model.info.method.name(), self.certify).in_recorded_coordinates();
+        let method = InContextMethod::new(model, model.info.method.name(), self.certify)
+            .in_recorded_coordinates();
         let adapted = method.adapt_in_context(ContextPairs {
             x: &self.x,
             y: &self.y,
@@ -306,7 +306,8 @@ impl Rolled {
             self.states.extend_from_slice(&rollout.states);
             if let Some(c) = rollout.certified {
                 self.gamma.extend_from_slice(&c.gamma);
-                self.lyapunov.extend(c.lyapunov.iter().map(|&v| f64::from(v)));
+                self.lyapunov
+                    .extend(c.lyapunov.iter().map(|&v| f64::from(v)));
                 if let Some(values) = &c.lyapunov_f64 {
                     self.lyapunov_f64
                         .get_or_insert_with(Vec::new)

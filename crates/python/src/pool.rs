@@ -230,7 +230,9 @@ impl Pool {
         dt: Option<f64>,
         allow_offset: bool,
     ) -> PyResult<(Self, Vec<String>)> {
-        let set = py.detach(|| TrajectorySet::read_dir(&directory)).or_raise()?;
+        let set = py
+            .detach(|| TrajectorySet::read_dir(&directory))
+            .or_raise()?;
         let name = name.unwrap_or_else(|| directory_name(&directory));
         let options = Recorded {
             name: &name,
@@ -332,7 +334,9 @@ impl Pool {
     fn save(&self, py: Python<'_>, path: PathBuf) -> PyResult<()> {
         if let Some(dir) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir)
-                .map_err(|err| anyhow::Error::new(err).context(format!("creating {}", dir.display())))
+                .map_err(|err| {
+                    anyhow::Error::new(err).context(format!("creating {}", dir.display()))
+                })
                 .or_raise()?;
         }
         py.detach(|| self.pool.save(&path)).or_raise()?;
@@ -389,7 +393,12 @@ impl Pool {
     /// Next states `[M, N, d]`.
     #[getter]
     fn next_states(&self, py: Python<'_>) -> PyResult<Py<PyAny>> {
-        let values = self.pool.next_states().iter().map(|&v| f64::from(v)).collect();
+        let values = self
+            .pool
+            .next_states()
+            .iter()
+            .map(|&v| f64::from(v))
+            .collect();
         arrays::array(py, values, &self.shape())
     }
 

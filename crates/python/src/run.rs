@@ -26,7 +26,7 @@ pub fn interruptible<T: Send>(
     work: impl FnOnce() -> T + Send,
 ) -> PyResult<T> {
     let (done, finished) = mpsc::channel();
-    let (result, interrupt) = py.detach(|| {
+    let (result, interrupt) = py.detach(move || {
         std::thread::scope(|scope| {
             scope.spawn(move || {
                 // The receiver outlives the scope: the send cannot fail.

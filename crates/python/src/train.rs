@@ -119,10 +119,12 @@ pub fn train(
     let mut config = match (&config, &source) {
         (Some(path), _) => TrainConfig::from_toml_file(path).or_raise()?,
         (None, Source::System(spec)) => profile_config(spec.dim(), &spec.train),
-        (None, Source::Pool(pool, _)) => {
-            fit_to_pool(profile_config(pool.dim(), &TrainDefaults::default()), pool, &observer)
-                .or_raise()?
-        }
+        (None, Source::Pool(pool, _)) => fit_to_pool(
+            profile_config(pool.dim(), &TrainDefaults::default()),
+            pool,
+            &observer,
+        )
+        .or_raise()?,
     };
     if config.method != method {
         return Err(value_error(format!(

@@ -79,5 +79,5 @@ def test_unknown_system_and_method(tmp_path: Path) -> None:
         lilad.simulate("nosuch", [0.0, 0.0], 3)
     with pytest.raises(ValueError, match="^method: `maml` is a baseline"):
         lilad.train("sp", "maml", "smoke", out=tmp_path)
-    with pytest.raises(ValueError, match="^x0: "):
+    with pytest.raises(ValueError, match="^x0 needs 2 values for system `sp`, got 3"):
         lilad.simulate("sp", [0.0, 0.0, 0.0], 3)

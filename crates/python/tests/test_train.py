@@ -27,7 +27,8 @@ def test_train_equals_lilad_train(sp_lilad: Path, work: Path, tmp_path: Path) ->
     # A finished run is found, not trained again.
     again = lilad.train("sp", "lilad", "smoke", out=tmp_path / "run", pools=work / "pools",
                         show_progress=False)
-    assert again.info == model.info
+    assert again.path == model.path
+    assert checksums(tmp_path / "run" / "model") == checksums(sp_lilad / "model")
 
 
 def test_a_stopped_run_resumes(work: Path, tmp_path: Path) -> None:
@@ -50,7 +51,7 @@ def test_a_stopped_run_resumes(work: Path, tmp_path: Path) -> None:
                         show_progress=False)
     reference = lilad.train("sp", "icl", "smoke", out=tmp_path / "whole", pools=work / "pools",
                             show_progress=False)
-    assert model.info["checksums"] == reference.info["checksums"]
+    assert checksums(out / "model") == checksums(tmp_path / "whole" / "model")
 
 
 def test_evaluate_equals_lilad_evaluate(shifted_pool: Path, shifted_lilad: Path, tmp_path: Path) -> None:

@@ -438,7 +438,11 @@ fn a_stopped_run_names_its_checkpoint_and_resumes_exactly() {
         }
         other => panic!("not a stop: {other}"),
     }
-    assert!(err.to_string().contains("training stopped at step 7 as asked"), "{err}");
+    assert!(
+        err.to_string()
+            .contains("training stopped at step 7 as asked"),
+        "{err}"
+    );
     let resumed = run_quietly(&config, &pool, beta, &options(&split, true, None))
         .unwrap()
         .model;
