@@ -5,14 +5,40 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
+
 import lilad
 from conftest import run_cli
 
 
-def checksums(model_dir: Path) -> dict[str, str]:
-    info = json.loads((model_dir / "trained.json").read_text())
-    sums: dict[str, str] = info["checksums"]
-    return sums
+def losses(run: Path) -> list[tuple[int, float, float]]:
+    """Each step's loss and data loss, as metrics.jsonl records them."""
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    return [(r["step"], r["loss"], r["data_loss"]) for r in rows]
+
+
+def same_weights(a: Path, b: Path) -> bool:
+    """Whether two model directories hold the same weights: their rollouts agree bit for bit.
+    (The weight files themselves differ in the parameters' random identifiers, so their
+    checksums do too.)"""
+    truth = lilad.simulate("sp", np.array([0.9, -0.3]), 24)
+    context = np.hstack([truth[:-1], truth[1:]])
+    x0 = np.random.default_rng(1).uniform(-1.0, 1.0, (16, 2))
+    pa = lilad.load(a).adapt(context).predict(x0, 20)
+    pb = lilad.load(b).adapt(context).predict(x0, 20)
+    arrays = [(pa.states, pb.states), (pa.gamma, pb.gamma), (pa.V, pb.V)]
+    return all(
+        (x is None and y is None)
+        or (x is not None and y is not None and np.array_equal(x.view(np.uint64), y.view(np.uint64)))
+        for x, y in arrays
+    )
+
+
+def info(model_dir: Path) -> dict[str, object]:
+    """trained.json without the checksums."""
+    data: dict[str, object] = json.loads((model_dir / "trained.json").read_text())
+    data.pop("checksums")
+    return data
 
 
 def test_train_equals_lilad_train(sp_lilad: Path, work: Path, tmp_path: Path) -> None:
@@ -20,15 +46,17 @@ def test_train_equals_lilad_train(sp_lilad: Path, work: Path, tmp_path: Path) ->
     model = lilad.train("sp", "lilad", "smoke", out=tmp_path / "run", pools=work / "pools",
                         progress=events.append)
     assert model.method == "lilad" and model.path == tmp_path / "run" / "model"
-    assert checksums(tmp_path / "run" / "model") == checksums(sp_lilad / "model")
-    assert checksums(tmp_path / "run" / "icl" / "model") == checksums(sp_lilad / "icl" / "model")
+    for sub in ["", "icl"]:
+        ours, theirs = tmp_path / "run" / sub, sp_lilad / sub
+        assert losses(ours) == losses(theirs), sub
+        assert info(ours / "model") == info(theirs / "model"), sub
+        assert same_weights(ours / "model", theirs / "model"), sub
     updates = [e for e in events if e.kind == "update" and e.label == "sp-lilad"]
     assert updates and updates[-1].position == updates[-1].total
     # A finished run is found, not trained again.
     again = lilad.train("sp", "lilad", "smoke", out=tmp_path / "run", pools=work / "pools",
                         show_progress=False)
     assert again.path == model.path
-    assert checksums(tmp_path / "run" / "model") == checksums(sp_lilad / "model")
 
 
 def test_a_stopped_run_resumes(work: Path, tmp_path: Path) -> None:
@@ -51,7 +79,8 @@ def test_a_stopped_run_resumes(work: Path, tmp_path: Path) -> None:
                         show_progress=False)
     reference = lilad.train("sp", "icl", "smoke", out=tmp_path / "whole", pools=work / "pools",
                             show_progress=False)
-    assert checksums(out / "model") == checksums(tmp_path / "whole" / "model")
+    assert losses(out) == losses(tmp_path / "whole")
+    assert same_weights(out / "model", tmp_path / "whole" / "model")
 
 
 def test_evaluate_equals_lilad_evaluate(shifted_pool: Path, shifted_lilad: Path, tmp_path: Path) -> None:
