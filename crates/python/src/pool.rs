@@ -185,6 +185,12 @@ fn trajectory(object: &Bound<'_, PyAny>, argument: &str, name: String) -> PyResu
     Ok(trajectory)
 }
 
+/// Tasks as Python hands them over: `(task name, [(trajectory name, array [T, d])])`.
+type TaskArrays<'py> = Vec<(String, Vec<(String, Bound<'py, PyAny>)>)>;
+
+/// Held-out tasks as Python receives them: `(task name, [(trajectory name, array [T, d])])`.
+type HeldOut = Vec<(String, Vec<(String, Py<PyAny>)>)>;
+
 #[pymethods]
 impl Pool {
     /// `lilad generate`: the system's pool, its `[pool]` sizes unless given.
@@ -255,7 +261,7 @@ impl Pool {
     #[pyo3(signature = (tasks, source, name, shift=None, holdout=None, seed=0, pairs_per_task=None, dt=None, allow_offset=false))]
     #[allow(clippy::too_many_arguments)]
     fn from_arrays<'py>(
-        tasks: Vec<(String, Vec<(String, Bound<'py, PyAny>)>)>,
+        tasks: TaskArrays<'py>,
         source: String,
         name: String,
         shift: Option<Vec<f64>>,
@@ -413,7 +419,7 @@ impl Pool {
 
     /// The held-out tasks: `(task, [(trajectory, array [T, d])])`, in the pool's
     /// coordinates (after the shift).
-    fn held_out(&self, py: Python<'_>) -> PyResult<Vec<(String, Vec<(String, Py<PyAny>)>)>> {
+    fn held_out(&self, py: Python<'_>) -> PyResult<HeldOut> {
         self.pool
             .held_out()
             .iter()

@@ -25,7 +25,7 @@ use crate::run::{PyObserver, interruptible};
 
 /// What to train on: a system's generated pool, or a pool (with its file, if any).
 enum Source<'a> {
-    System(SystemSpec),
+    System(Box<SystemSpec>),
     Pool(&'a TaskPool, Option<PathBuf>),
 }
 
@@ -101,7 +101,7 @@ pub fn train(
     let stop = Arc::new(AtomicBool::new(false));
     let observer = PyObserver::new(progress, Arc::clone(&stop));
     let source = match (system, pool) {
-        (Some(system), None) => Source::System(SystemSpec::load(system).or_raise()?),
+        (Some(system), None) => Source::System(Box::new(SystemSpec::load(system).or_raise()?)),
         (None, Some(pool)) => Source::Pool(&pool.pool, pool.file()),
         _ => {
             return Err(value_error(
