@@ -185,6 +185,12 @@ fn trajectory(object: &Bound<'_, PyAny>, argument: &str, name: String) -> PyResu
     Ok(trajectory)
 }
 
+/// Tasks as Python hands them over: `(task name, [(trajectory name, array [T, d])])`.
+type TaskArrays<'py> = Vec<(String, Vec<(String, Bound<'py, PyAny>)>)>;
+
+/// Held-out tasks as Python receives them: `(task name, [(trajectory name, array [T, d])])`.
+type HeldOut = Vec<(String, Vec<(String, Py<PyAny>)>)>;
+
 #[pymethods]
 impl Pool {
     /// `lilad generate`: the system's pool, its `[pool]` sizes unless given.
@@ -230,7 +236,9 @@ impl Pool {
         dt: Option<f64>,
         allow_offset: bool,
     ) -> PyResult<(Self, Vec<String>)> {
-        let set = py.detach(|| TrajectorySet::read_dir(&directory)).or_raise()?;
+        let set = py
+            .detach(|| TrajectorySet::read_dir(&directory))
+            .or_raise()?;
         let name = name.unwrap_or_else(|| directory_name(&directory));
         let options = Recorded {
             name: &name,
@@ -253,7 +261,7 @@ impl Pool {
     #[pyo3(signature = (tasks, source, name, shift=None, holdout=None, seed=0, pairs_per_task=None, dt=None, allow_offset=false))]
     #[allow(clippy::too_many_arguments)]
     fn from_arrays<'py>(
-        tasks: Vec<(String, Vec<(String, Bound<'py, PyAny>)>)>,
+        tasks: TaskArrays<'py>,
         source: String,
         name: String,
         shift: Option<Vec<f64>>,
@@ -332,7 +340,9 @@ impl Pool {
     fn save(&self, py: Python<'_>, path: PathBuf) -> PyResult<()> {
         if let Some(dir) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir)
-                .map_err(|err| anyhow::Error::new(err).context(format!("creating {}", dir.display())))
+                .map_err(|err| {
+                    anyhow::Error::new(err).context(format!("creating {}", dir.display()))
+                })
                 .or_raise()?;
         }
         py.detach(|| self.pool.save(&path)).or_raise()?;
@@ -389,7 +399,12 @@ impl Pool {
     /// Next states `[M, N, d]`.
     #[getter]
     fn next_states(&self, py: Python<'_>) -> PyResult<Py<PyAny>> {
-        let values = self.pool.next_states().iter().map(|&v| f64::from(v)).collect();
+        let values = self
+            .pool
+            .next_states()
+            .iter()
+            .map(|&v| f64::from(v))
+            .collect();
         arrays::array(py, values, &self.shape())
     }
 
@@ -404,7 +419,7 @@ impl Pool {
 
     /// The held-out tasks: `(task, [(trajectory, array [T, d])])`, in the pool's
     /// coordinates (after the shift).
-    fn held_out(&self, py: Python<'_>) -> PyResult<Vec<(String, Vec<(String, Py<PyAny>)>)>> {
+    fn held_out(&self, py: Python<'_>) -> PyResult<HeldOut> {
         self.pool
             .held_out()
             .iter()
