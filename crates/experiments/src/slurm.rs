@@ -200,7 +200,7 @@ pub fn write(scripts: &Scripts) -> Result<()> {
         (scripts.array_path(), &scripts.array),
         (scripts.assemble_path(), &scripts.assemble),
     ] {
-        lilad_trainer::write_atomic(&path, text.as_bytes())?;
+        crate::files::write_atomic(&path, text.as_bytes())?;
         #[cfg(unix)]
         {
             use std::os::unix::fs::PermissionsExt;

@@ -10,8 +10,8 @@ use std::sync::Arc;
 
 use lilad_certify::{CertifyConfig, GammaMode, InContextMethod, Precision};
 use lilad_dataset::ContextPairs;
+use lilad_lyapunov::TrainedModel;
 use lilad_tensor::BackendKind;
-use lilad_trainer::TrainedModel;
 use pyo3::prelude::*;
 
 use crate::arrays;

@@ -198,7 +198,7 @@ impl Plan<'_> {
         &self,
         observer: &dyn Observer,
         stop: &Arc<AtomicBool>,
-    ) -> anyhow::Result<(lilad_trainer::TrainedModel, PathBuf)> {
+    ) -> anyhow::Result<(lilad_lyapunov::TrainedModel, PathBuf)> {
         let generated;
         let (pool, defaults, fitted) = match &self.source {
             Source::System(spec) => {
