@@ -31,7 +31,7 @@ pub struct Args {
         long,
         value_enum,
         value_delimiter = ',',
-        default_value = "icl,maml,cvar,stable-linear,lilad"
+        default_value = "icl,icl-matched,maml,cvar,stable-linear,lilad"
     )]
     methods: Vec<MethodId>,
     /// Seed of every training run (default: each profile's).

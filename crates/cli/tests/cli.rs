@@ -738,7 +738,7 @@ fn the_table_is_the_same_whatever_number_of_models_train_at_once() {
     // The manifest lists the models in the systems' order whichever finished first.
     let expected: Vec<String> = ["sp", "dp"]
         .iter()
-        .flat_map(|s| ["icl", "lilad", "maml", "cvar"].map(|m| format!("{s}-{m}")))
+        .flat_map(|s| ["icl", "icl-matched", "lilad", "maml", "cvar"].map(|m| format!("{s}-{m}")))
         .collect();
     assert_eq!(models, expected);
     assert_eq!(models_side_by_side, expected);
@@ -1014,7 +1014,7 @@ fn smoke_sp_args(dir: &Path) -> Vec<&str> {
         "--systems",
         "sp",
         "--methods",
-        "icl,lilad,stable-linear",
+        "icl,icl-matched,lilad,stable-linear",
         "--out",
         dir.to_str().unwrap(),
         "--skip-stress",
@@ -1050,7 +1050,8 @@ fn one_seed_is_the_default_table_and_more_seeds_reuse_the_first_seeds_models() {
         !table.contains("(seeds "),
         "one seed has no spread: {table}"
     );
-    assert!(table.contains("| LILAD vs ICL |"), "{table}");
+    assert!(table.contains("| LILAD vs ICL (matched) |"), "{table}");
+    assert!(!table.contains("| LILAD vs ICL (short) |"), "{table}");
 
     // Three seeds in the first run's directory: seed 1's models come from its cache.
     let (three, json3, manifest) = smoke_sp(dir.path(), &["--seeds", "3"]);
@@ -1073,11 +1074,17 @@ fn one_seed_is_the_default_table_and_more_seeds_reuse_the_first_seeds_models() {
         methods,
         [1, 2, 3]
             .into_iter()
-            .flat_map(|s| [("icl".to_string(), s), ("lilad".to_string(), s)])
+            .flat_map(|s| ["icl", "icl-matched", "lilad"].map(|m| (m.to_string(), s)))
             .collect::<Vec<_>>()
     );
     let system = &json3["systems"][0];
-    for method in ["icl", "lilad", "lilad-uncertified", "stable-linear"] {
+    for method in [
+        "icl",
+        "icl-matched",
+        "lilad",
+        "lilad-uncertified",
+        "stable-linear",
+    ] {
         let seeds = system["evaluations"][method].as_array().unwrap();
         assert_eq!(seeds.len(), 3, "{method}");
         assert_eq!(

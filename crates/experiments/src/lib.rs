@@ -24,7 +24,7 @@
 //!
 //! let columns = Column::of_methods(&[MethodId::Icl, MethodId::Lilad]);
 //! let titles: Vec<&str> = columns.iter().map(|c| c.title()).collect();
-//! assert_eq!(titles, ["ICL", "LILAD", "LILAD (G uncertified)"]);
+//! assert_eq!(titles, ["ICL (short)", "LILAD", "LILAD (G uncertified)"]);
 //! assert_eq!("stable-linear".parse::<MethodId>(), Ok(MethodId::StableLinear));
 //! ```
 

@@ -12,8 +12,14 @@ use serde::{Deserialize, Serialize};
 #[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 #[serde(rename_all = "kebab-case")]
 pub enum MethodId {
-    /// In-context learning: `G` trained on the data term alone.
+    /// In-context learning: `G` trained on the data term alone, for the profile's ICL steps
+    /// (fewer than LILAD's `G` takes: the *short* ICL).
     Icl,
+    /// The matched ICL: `G` trained on the data term alone for exactly the steps LILAD's `G`
+    /// takes, from the same start, on the same prompts and learning rates (the trainer's
+    /// `TrainConfig::matched_icl`). The comparison that isolates LILAD's Lyapunov term and
+    /// certificate.
+    IclMatched,
     /// Model-agnostic meta-learning on an MLP.
     Maml,
     /// Nested-CVaR regression on an MLP.
@@ -26,18 +32,20 @@ pub enum MethodId {
 
 impl MethodId {
     /// Every method, in the paper's column order.
-    pub const ALL: [MethodId; 5] = [
+    pub const ALL: [MethodId; 6] = [
         Self::Icl,
+        Self::IclMatched,
         Self::Maml,
         Self::Cvar,
         Self::StableLinear,
         Self::Lilad,
     ];
 
-    /// The name: `icl`, `maml`, `cvar`, `stable-linear`, `lilad`.
+    /// The name: `icl`, `icl-matched`, `maml`, `cvar`, `stable-linear`, `lilad`.
     pub fn name(self) -> &'static str {
         match self {
             Self::Icl => "icl",
+            Self::IclMatched => "icl-matched",
             Self::Maml => "maml",
             Self::Cvar => "cvar",
             Self::StableLinear => "stable-linear",
@@ -50,10 +58,11 @@ impl MethodId {
         Column::from(self).title()
     }
 
-    /// The trained bundle's tag of an in-context method (ICL, LILAD); `None` for the others.
+    /// The trained bundle's tag of an in-context method (either ICL, LILAD); `None` for the
+    /// others.
     pub fn in_context(self) -> Option<lilad_trainer::Method> {
         match self {
-            Self::Icl => Some(lilad_trainer::Method::Icl),
+            Self::Icl | Self::IclMatched => Some(lilad_trainer::Method::Icl),
             Self::Lilad => Some(lilad_trainer::Method::Lilad),
             _ => None,
         }
@@ -101,8 +110,10 @@ impl FromStr for MethodId {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Column {
-    /// ICL.
+    /// ICL, the short one.
     Icl,
+    /// The matched ICL.
+    IclMatched,
     /// MAML.
     Maml,
     /// CVaR.
@@ -128,7 +139,8 @@ impl Column {
     /// The title in tables.
     pub fn title(self) -> &'static str {
         match self {
-            Self::Icl => "ICL",
+            Self::Icl => "ICL (short)",
+            Self::IclMatched => "ICL (matched)",
             Self::Maml => "MAML",
             Self::Cvar => "CVaR",
             Self::StableLinear => "Stable-Linear",
@@ -137,10 +149,21 @@ impl Column {
         }
     }
 
+    /// The title of the paper's Table 1 column it sits beside: the short ICL is the paper's
+    /// ICL (each trains the ICL of its profile); the matched ICL and the diagnostic have none.
+    pub fn paper_title(self) -> Option<&'static str> {
+        match self {
+            Self::Icl => Some("ICL"),
+            Self::IclMatched | Self::LiladUncertified => None,
+            other => Some(other.title()),
+        }
+    }
+
     /// The method of a method's column; `None` for the diagnostic.
     pub fn method(self) -> Option<MethodId> {
         match self {
             Self::Icl => Some(MethodId::Icl),
+            Self::IclMatched => Some(MethodId::IclMatched),
             Self::Maml => Some(MethodId::Maml),
             Self::Cvar => Some(MethodId::Cvar),
             Self::StableLinear => Some(MethodId::StableLinear),
@@ -187,6 +210,7 @@ impl From<MethodId> for Column {
     fn from(method: MethodId) -> Self {
         match method {
             MethodId::Icl => Self::Icl,
+            MethodId::IclMatched => Self::IclMatched,
             MethodId::Maml => Self::Maml,
             MethodId::Cvar => Self::Cvar,
             MethodId::StableLinear => Self::StableLinear,
@@ -227,7 +251,7 @@ mod tests {
         }
         let err = "lilac".parse::<MethodId>().unwrap_err();
         assert!(
-            err.contains("choose from icl,maml,cvar,stable-linear,lilad"),
+            err.contains("choose from icl,icl-matched,maml,cvar,stable-linear,lilad"),
             "{err}"
         );
         let mut columns: Vec<Column> = Column::all().collect();

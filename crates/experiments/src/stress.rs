@@ -56,7 +56,8 @@ pub struct CellResults {
     pub truth_converged: (usize, usize),
     /// Every method's score, keyed by method (table column).
     pub methods: BTreeMap<Column, CellScore>,
-    /// LILAD's MAE against ICL's, paired, with its interval (when both ran).
+    /// LILAD's MAE against ICL's, paired, with its interval (when both ran): the matched
+    /// ICL's where it ran ([`crate::table::reference_icl`]), the comparison naming which.
     pub lilad_vs_icl: Option<Comparison>,
 }
 
@@ -107,6 +108,8 @@ pub fn results(
         let seeds = evaluations.get(&method)?;
         Some(seeds.iter().map(|s| s[protocol].clone()).collect())
     };
+    let evaluated: Vec<Column> = evaluations.keys().copied().collect();
+    let reference = crate::table::reference_icl(&evaluated);
     let cells = sweep
         .cells
         .iter()
@@ -120,7 +123,7 @@ pub fn results(
                 .collect();
             let lilad_vs_icl = match (
                 of_protocol(Column::Lilad, cell.protocol),
-                of_protocol(Column::Icl, cell.protocol),
+                of_protocol(reference, cell.protocol),
             ) {
                 (Some(lilad), Some(icl)) => Some(compare(&lilad, &icl, bootstrap)?),
                 _ => None,
@@ -194,16 +197,18 @@ pub fn markdown(results: &[StressResults], columns: &[Column]) -> String {
     out
 }
 
-/// One system's MAE table: each method's MAE per cell and LILAD's paired difference to ICL.
+/// One system's MAE table: each method's MAE per cell and LILAD's paired difference to the
+/// reference ICL ([`crate::table::reference_icl`]).
 fn mae_table(out: &mut String, system: &StressResults, columns: &[Column], header: &[&str]) {
     let _ = writeln!(
         out,
-        "| axis | value | {} | LILAD vs ICL (MAE) |",
+        "| axis | value | {} | LILAD vs {} (MAE) |",
         header
             .iter()
             .map(|h| format!("{h} MAE"))
             .collect::<Vec<_>>()
-            .join(" | ")
+            .join(" | "),
+        crate::table::reference_icl(columns).title()
     );
     let _ = writeln!(out, "|---|---|{}---|", "---|".repeat(columns.len()));
     for cell in &system.cells {
@@ -400,7 +405,7 @@ pub fn write_tables(root: &Path, results: &[StressResults], columns: &[Column]) 
     )?;
     write_atomic(&root.join("stress.csv"), csv(results, columns)?.as_bytes())?;
     let json = serde_json::json!({
-        "metrics": "per cell and method, over every seed's rollouts: MAE over steps 1..=horizon and all coordinates (mean and population std), diverged and converged rollouts, LILAD's certificates; LILAD against ICL paired over tasks (and seeds)",
+        "metrics": "per cell and method, over every seed's rollouts: MAE over steps 1..=horizon and all coordinates (mean and population std), diverged and converged rollouts, LILAD's certificates; LILAD against ICL paired over tasks (and seeds): the matched ICL, trained as long as LILAD's G, where it ran",
         "systems": results,
     });
     write_atomic(

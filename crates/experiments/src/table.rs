@@ -68,7 +68,8 @@ impl PaperTable {
     /// The paper's `[mean, std]` for a system, metric and column, if reported.
     pub fn value(&self, system: &str, metric: Metric, method: Column) -> Option<[f64; 2]> {
         let row = self.systems.get(&paper_system_name(system))?;
-        let column = self.methods.iter().position(|m| m == method.title())?;
+        let title = method.paper_title()?;
+        let column = self.methods.iter().position(|m| m == title)?;
         let values = match metric {
             Metric::Mae => &row.mae,
             Metric::Rmse => &row.rmse,
@@ -129,6 +130,20 @@ pub struct SystemResults {
     pub truth_converged: (usize, usize),
     /// The same test tasks and contexts from initial states outside the training box.
     pub out_of_box: OutOfBox,
+    /// The steps each in-context model trained, keyed by method: what LILAD costs over the
+    /// matched ICL, in steps (the wall times are the manifest's, `training_seconds`).
+    pub training: BTreeMap<Column, TrainingSteps>,
+}
+
+/// The steps an in-context model trained.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct TrainingSteps {
+    /// Data-loss steps of `G`, those of the ICL a warm start begins from included (every
+    /// seed's: they are the configuration's).
+    pub dynamics: u64,
+    /// Steps of `V` under each seed (LILAD's warm start, its alternation's `V` phases and the
+    /// fit, which may stop early); zero for ICL.
+    pub lyapunov: Vec<u64>,
 }
 
 impl SystemResults {
@@ -161,23 +176,35 @@ pub fn pooled(evaluations: &SeedEvaluations) -> BTreeMap<Column, Evaluation> {
         .collect()
 }
 
-/// The pairs a table compares, `(A, B)` for "A against B", of those among `columns`: every
-/// method against ICL, LILAD against every other method, and two diagnostics: LILAD's `G`
-/// uncertified against ICL (what training did to `G`) and LILAD against it (what the
-/// certificate costs or gains).
+/// The ICL the comparisons among `columns` are against: the matched ICL where it is there
+/// (its `G` trained as long as LILAD's), the short ICL otherwise.
+pub fn reference_icl(columns: &[Column]) -> Column {
+    if columns.contains(&Column::IclMatched) {
+        Column::IclMatched
+    } else {
+        Column::Icl
+    }
+}
+
+/// The pairs a table compares, `(A, B)` for "A against B", of those among `columns`, with
+/// `R` the [`reference_icl`]: every other method against `R` (the short ICL too, which is
+/// what the extra steps of `G` give), LILAD against every method but the short ICL (whose
+/// `G` trained less), and two diagnostics: LILAD's `G` uncertified against `R` (what the
+/// Lyapunov term did to `G`) and LILAD against it (what the certificate costs or gains).
 pub fn comparison_pairs(columns: &[Column]) -> Vec<(Column, Column)> {
+    let reference = reference_icl(columns);
     let mut pairs: Vec<(Column, Column)> = Vec::new();
-    for m in MethodId::ALL {
-        if m != MethodId::Icl {
-            pairs.push((m.into(), Column::Icl));
+    for m in MethodId::ALL.map(Column::from) {
+        if m != reference {
+            pairs.push((m, reference));
         }
     }
-    for m in MethodId::ALL {
-        if m != MethodId::Icl && m != MethodId::Lilad {
-            pairs.push((Column::Lilad, m.into()));
+    for m in MethodId::ALL.map(Column::from) {
+        if ![Column::Icl, Column::IclMatched, Column::Lilad].contains(&m) {
+            pairs.push((Column::Lilad, m));
         }
     }
-    pairs.push((Column::LiladUncertified, Column::Icl));
+    pairs.push((Column::LiladUncertified, reference));
     pairs.push((Column::Lilad, Column::LiladUncertified));
     pairs.retain(|(a, b)| columns.contains(a) && columns.contains(b));
     pairs
@@ -349,9 +376,56 @@ pub fn markdown(results: &[SystemResults], paper: &PaperTable, methods: &[Column
         );
     }
     certificates_markdown(&mut out, results);
+    training_markdown(&mut out, results, methods);
     out_of_box_markdown(&mut out, results, methods);
     comparisons_markdown(&mut out, results);
     out
+}
+
+/// The steps of each in-context model: `G`'s data-loss steps, and `V`'s (the mean over seeds).
+fn training_markdown(out: &mut String, results: &[SystemResults], methods: &[Column]) {
+    let columns: Vec<Column> = methods
+        .iter()
+        .copied()
+        .filter(|m| results.iter().any(|r| r.training.contains_key(m)))
+        .collect();
+    if columns.is_empty() {
+        return;
+    }
+    let header: Vec<String> = columns
+        .iter()
+        .map(|m| match m {
+            Column::Lilad => format!("{} (G; V)", m.title()),
+            _ => m.title().to_string(),
+        })
+        .collect();
+    let _ = writeln!(
+        out,
+        "\nTraining steps of the in-context models: data-loss steps of `G`, and for LILAD the \
+         steps of `V` (mean over seeds; the wall times are in `manifest.json`):\n"
+    );
+    let _ = writeln!(out, "| Env | {} |", header.join(" | "));
+    let _ = writeln!(out, "|---|{}", "---|".repeat(columns.len()));
+    for system in results {
+        let cells: Vec<String> = columns
+            .iter()
+            .map(|m| match system.training.get(m) {
+                None => "—".into(),
+                Some(steps) if *m == Column::Lilad => {
+                    let seeds = steps.lyapunov.len().max(1) as f64;
+                    let v = steps.lyapunov.iter().sum::<u64>() as f64 / seeds;
+                    format!("{}; {v:.0}", steps.dynamics)
+                }
+                Some(steps) => steps.dynamics.to_string(),
+            })
+            .collect();
+        let _ = writeln!(
+            out,
+            "| {} | {} |",
+            paper_system_name(&system.system),
+            cells.join(" | ")
+        );
+    }
 }
 
 /// The spread of a method's per-seed means of `metric`, `(seeds min–max)`; `None` for one seed.
@@ -862,6 +936,7 @@ mod tests {
             evaluations,
             comparisons: vec![],
             beyond_paper: vec![],
+            training: BTreeMap::new(),
             truth_converged: (2, 2),
             out_of_box: OutOfBox {
                 scale: 2.5,
@@ -926,6 +1001,7 @@ mod tests {
             evaluations: in_box,
             comparisons: vec![],
             beyond_paper: vec![],
+            training: BTreeMap::new(),
             truth_converged: (2, 2),
             out_of_box: OutOfBox {
                 scale: 2.5,
@@ -967,6 +1043,86 @@ mod tests {
         assert!(
             csv.contains("out_of_box,sp,2,MAE,icl,inf,NaN,,,0,1,1,inf,inf,,,,,\n"),
             "{csv}"
+        );
+    }
+
+    /// With the matched ICL evaluated, every comparison with an ICL is with it, and LILAD is
+    /// never compared with the short ICL; without it, the short ICL is the reference.
+    #[test]
+    fn comparisons_are_against_the_matched_icl_where_it_was_evaluated() {
+        let all: Vec<Column> = Column::all().collect();
+        let pairs = comparison_pairs(&all);
+        for (a, b) in &pairs {
+            assert_ne!((*a, *b), (Column::Lilad, Column::Icl));
+            assert_ne!(*b, Column::Icl, "{a} vs {b}");
+        }
+        for wanted in [
+            (Column::Lilad, Column::IclMatched),
+            (Column::LiladUncertified, Column::IclMatched),
+            (Column::Icl, Column::IclMatched),
+            (Column::Maml, Column::IclMatched),
+            (Column::Lilad, Column::Maml),
+            (Column::Lilad, Column::LiladUncertified),
+        ] {
+            assert!(pairs.contains(&wanted), "{wanted:?} in {pairs:?}");
+        }
+        let short = [Column::Icl, Column::Lilad, Column::LiladUncertified];
+        assert_eq!(
+            comparison_pairs(&short),
+            vec![
+                (Column::Lilad, Column::Icl),
+                (Column::LiladUncertified, Column::Icl),
+                (Column::Lilad, Column::LiladUncertified)
+            ]
+        );
+        assert_eq!(reference_icl(&short), Column::Icl);
+        // The short ICL sits beside the paper's ICL; the matched one beside nothing.
+        let paper = paper();
+        assert!(paper.value("sp", Metric::Mae, Column::Icl).is_some());
+        assert!(paper.value("sp", Metric::Mae, Column::IclMatched).is_none());
+    }
+
+    /// The training-steps table: `G`'s steps per method, LILAD's `V` steps as the seeds' mean.
+    #[test]
+    fn the_training_steps_are_a_table_of_their_own() {
+        let mut evaluations = SeedEvaluations::new();
+        evaluations.insert(Column::Icl, vec![evaluation("icl", &[0.1])]);
+        let mut results = vec![SystemResults {
+            system: "sp".into(),
+            dim: 2,
+            converged_radius: 0.1,
+            seeds: 2,
+            evaluations: evaluations.clone(),
+            comparisons: vec![],
+            beyond_paper: vec![],
+            truth_converged: (1, 1),
+            out_of_box: OutOfBox {
+                scale: 2.5,
+                scaled: vec![],
+                truth_converged: (1, 1),
+                evaluations,
+                comparisons: vec![],
+            },
+            training: BTreeMap::new(),
+        }];
+        let steps = |dynamics, lyapunov: &[u64]| TrainingSteps {
+            dynamics,
+            lyapunov: lyapunov.to_vec(),
+        };
+        let training = &mut results[0].training;
+        training.insert(Column::Icl, steps(4000, &[0, 0]));
+        training.insert(Column::IclMatched, steps(5000, &[0, 0]));
+        training.insert(Column::Lilad, steps(5000, &[1700, 2000]));
+        let columns = [
+            Column::Icl,
+            Column::IclMatched,
+            Column::Lilad,
+            Column::LiladUncertified,
+        ];
+        let md = markdown(&results, &paper(), &columns);
+        assert!(
+            md.contains("| Env | ICL (short) | ICL (matched) | LILAD (G; V) |\n|---|---|---|---|\n| SP | 4000 | 5000 | 5000; 1850 |"),
+            "{md}"
         );
     }
 }

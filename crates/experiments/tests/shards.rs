@@ -83,20 +83,20 @@ proptest! {
     fn every_cell_lands_in_exactly_one_shard(
         systems in 1usize..6,
         seeds in 1usize..5,
-        methods in 1usize..5,
+        methods in 1usize..=6,
         warm in any::<bool>(),
         count in 1usize..=100,
         costs in proptest::collection::vec(0.0f64..1e6, 100),
     ) {
         // The plan's shape: system by system, seed by seed, the methods in order, a
-        // warm-started LILAD after its ICL.
+        // warm-started LILAD and matched ICL after their ICL.
         let methods = &MethodId::ALL[..methods];
         let mut after = Vec::new();
         for _ in 0..systems * seeds {
             let mut icl = None;
             for &method in methods {
                 after.push(match method {
-                    MethodId::Lilad if warm => icl,
+                    MethodId::Lilad | MethodId::IclMatched if warm => icl,
                     _ => None,
                 });
                 if method == MethodId::Icl {

@@ -408,8 +408,8 @@ fn method_id(name: &str) -> PyResult<MethodId> {
         .find(|m| m.name() == name)
         .ok_or_else(|| {
             value_error(format!(
-                "methods: unknown method `{name}`: expected icl, maml, cvar, stable-linear or \
-                 lilad"
+                "methods: unknown method `{name}`: expected icl, icl-matched, maml, cvar, \
+                 stable-linear or lilad"
             ))
         })
 }

@@ -255,6 +255,13 @@ pub struct TrainConfig {
     /// table trains both from their seeded initialisation, as the paper does).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub warm_start: Option<WarmStart>,
+    /// ICL on LILAD's schedule, the *matched* ICL ([`matched_icl`](Self::matched_icl)): the
+    /// steps this schedule gives `V` (a warm start's, the alternation's `V` phases, a fit's)
+    /// are skipped, so `G` takes exactly the steps LILAD's `G` takes, with their prompts and
+    /// learning rates. With `lambda = 0`, LILAD's `G` is this `G`, bit for bit. A file without
+    /// it trains every step.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub lilad_schedule: bool,
     /// Tasks in the training pool (the last `validation_tasks` of them are held out).
     pub pool_tasks: usize,
     /// Pairs per pool task.
@@ -314,6 +321,21 @@ impl TrainConfig {
             };
         }
         self
+    }
+
+    /// The matched ICL of a LILAD configuration: the same `G`, trained on the data term
+    /// alone for exactly the steps LILAD's `G` takes ([`lilad_schedule`](Self::lilad_schedule)),
+    /// from the same start (a warm start's trained `G`, or the seeded one). What LILAD's
+    /// Lyapunov term changes is then LILAD against this ICL: both `G`s have had the same
+    /// prompts, learning rates and number of data-loss steps.
+    pub fn matched_icl(lilad: &TrainConfig) -> Self {
+        Self {
+            method: Method::Icl,
+            lambda: 0.0,
+            lyapunov_fit: None,
+            lilad_schedule: true,
+            ..lilad.clone()
+        }
     }
 
     /// The configuration of `profile` with LILAD's `G` and `V` both trained from their seeded
@@ -392,6 +414,7 @@ impl TrainConfig {
                 stop_at_violation: Some(0.03),
             }),
             warm_start: None,
+            lilad_schedule: false,
             pool_tasks: 100,
             pairs_per_task: 2000,
             validation_tasks: 10,
@@ -591,11 +614,21 @@ impl TrainConfig {
                 );
             }
         }
+        if self.lilad_schedule && self.method != Method::Icl {
+            return bad(
+                "lilad_schedule",
+                "only ICL runs on LILAD's schedule (LILAD trains V in the steps it skips); \
+                 remove it for LILAD"
+                    .into(),
+            );
+        }
         if let Some(warm) = &self.warm_start {
-            if self.method != Method::Lilad {
+            if self.method != Method::Lilad && !self.lilad_schedule {
                 return bad(
                     "warm_start",
-                    "only LILAD starts from a trained G; remove the table for ICL".into(),
+                    "only LILAD, or ICL on LILAD's schedule (lilad_schedule = true), starts from \
+                     a trained G; remove the table for ICL"
+                        .into(),
                 );
             }
             if warm.lyapunov_steps >= self.steps {
@@ -691,12 +724,22 @@ impl TrainConfig {
     /// With a [`WarmStart`], its first `lyapunov_steps` steps train `V` and the cycles count
     /// from the step after them.
     pub fn is_lyapunov_step(&self, step: u64) -> bool {
+        self.method == Method::Lilad && self.is_lyapunov_slot(step)
+    }
+
+    /// Whether ICL on LILAD's schedule ([`lilad_schedule`](Self::lilad_schedule)) skips step
+    /// `k`: the steps LILAD's schedule gives `V`. Always false otherwise.
+    pub fn skips_step(&self, step: u64) -> bool {
+        self.method == Method::Icl && self.lilad_schedule && self.is_lyapunov_slot(step)
+    }
+
+    /// Whether LILAD's schedule gives step `k` to `V`, whatever the method.
+    fn is_lyapunov_slot(&self, step: u64) -> bool {
         let lyapunov_steps = self.lyapunov_switch_every.unwrap_or(self.switch_every);
         let warm = self.warm_start_steps();
-        self.method == Method::Lilad
-            && (step < warm
-                || step >= self.steps
-                || (step - warm) % (self.switch_every + lyapunov_steps) >= self.switch_every)
+        step < warm
+            || step >= self.steps
+            || (step - warm) % (self.switch_every + lyapunov_steps) >= self.switch_every
     }
 
     /// Steps of `V` alone at the start ([`WarmStart::lyapunov_steps`], 0 without one).
@@ -710,6 +753,17 @@ impl TrainConfig {
         let warm = self.warm_start_steps();
         let span = self.steps - warm;
         self.dynamics.at(k.clamp(warm, self.steps - 1) - warm, span)
+    }
+
+    /// The steps that train `G` with the data term: every step of an ICL run, the `G` phases
+    /// of LILAD's alternation (and of the matched ICL's, which skips the rest).
+    pub fn dynamics_steps(&self) -> u64 {
+        if self.method == Method::Icl && !self.lilad_schedule {
+            return self.steps;
+        }
+        (0..self.steps)
+            .filter(|&k| !self.is_lyapunov_slot(k))
+            .count() as u64
     }
 
     /// The most steps a run takes: the alternation's `steps` and the [`LyapunovFit`]'s.

@@ -188,6 +188,7 @@ fn run_on_this_thread(
                 message: format!("stopped after {ran} steps as asked"),
             });
         }
+        let before = trainer.step_index();
         let record = timed_step(&mut trainer, last_checkpoint.as_ref())?;
         ran += 1;
         let done = trainer.step_index();
@@ -197,7 +198,10 @@ fn run_on_this_thread(
         if trainer.is_done() && done < config.max_steps() {
             observer(Event::FitStopped { steps: done });
         }
-        if done.is_multiple_of(config.checkpoint_every) || trainer.is_done() {
+        // A schedule that skips steps may jump over a multiple: passing one counts.
+        if crate::trainer::crosses_multiple(before, done, config.checkpoint_every)
+            || trainer.is_done()
+        {
             metrics
                 .flush()
                 .map_err(TrainError::io("writing", &metrics_path))?;

@@ -104,14 +104,30 @@ pub struct Trainer<'p> {
     pub(crate) lyapunov: Option<LyapunovModel>,
     pub(crate) dynamics_optim: ModuleOptimizer,
     pub(crate) lyapunov_optim: Option<ModuleOptimizer>,
-    /// The next step to run.
+    /// The next step to run. Never a step the schedule skips ([`TrainConfig::skips_step`]).
     pub(crate) step: u64,
+    /// The step run last by this trainer (`None` before its first): with skipped steps after
+    /// it, `step` may lie further on.
+    pub(crate) ran: Option<u64>,
     /// Whether the [`crate::config::LyapunovFit`] met its target and ended the run early.
     pub(crate) fit_done: bool,
     /// A warm-started run whose `G` has not been given yet ([`Trainer::start_from`]).
     pub(crate) needs_dynamics: bool,
     train_prompts: PromptSampler<'p>,
     validation_prompts: PromptSampler<'p>,
+}
+
+/// Whether a multiple of `every` lies in `(from, to]`: going from step index `from` to `to`
+/// passed one.
+pub(crate) fn crosses_multiple(from: u64, to: u64, every: u64) -> bool {
+    to / every > from / every
+}
+
+/// The first step a run of `config` runs (past the steps its schedule skips).
+fn first_step(config: &TrainConfig) -> u64 {
+    (0..config.max_steps())
+        .find(|&k| !config.skips_step(k))
+        .unwrap_or(config.max_steps())
 }
 
 /// Validation prompts come from their own stream, so they never coincide with training batches.
@@ -178,7 +194,7 @@ impl<'p> Trainer<'p> {
         };
         let (train_ids, validation_ids) = pool.train_validation_split(config.validation_tasks);
         let length = PrefixLength::Fixed(prompt_pairs);
-        Ok(Self {
+        let mut trainer = Self {
             train_prompts: PromptSampler::new(pool, config.batch_tasks, length, config.seed)
                 .with_tasks(train_ids),
             validation_prompts: PromptSampler::new(
@@ -196,10 +212,21 @@ impl<'p> Trainer<'p> {
             beta,
             device,
             step: 0,
+            ran: None,
             fit_done: false,
             needs_dynamics: config.warm_start.is_some(),
             config,
-        })
+        };
+        trainer.skip_unscheduled();
+        Ok(trainer)
+    }
+
+    /// Moves `step` past the steps the schedule skips ([`TrainConfig::skips_step`]), so the
+    /// next step is one that runs and a run whose remaining steps are all skipped is done.
+    fn skip_unscheduled(&mut self) {
+        while self.step < self.config.max_steps() && self.config.skips_step(self.step) {
+            self.step += 1;
+        }
     }
 
     /// Starts a warm-started run ([`WarmStart`](crate::WarmStart)) from `dynamics`, a trained
@@ -224,7 +251,7 @@ impl<'p> Trainer<'p> {
                     .into(),
             ));
         }
-        if self.step > 0 {
+        if self.ran.is_some() || self.step > first_step(&self.config) {
             return Err(bad(format!(
                 "a trained G replaces the initial one only before the first step (this run is at \
                  step {})",
@@ -269,14 +296,18 @@ impl<'p> Trainer<'p> {
     /// Whether the run validates after the step just done ([`step_index`](Self::step_index)
     /// steps): every `validate_every` steps, at the end of the alternation, every
     /// `lyapunov_fit.validate_every` steps of the fit, and at the end.
+    ///
+    /// Where the schedule skipped steps after the one just run, a multiple of
+    /// `validate_every` among them counts as reached.
     pub fn validation_due(&self) -> bool {
         let done = self.step;
+        let ran = self.ran.unwrap_or(done.saturating_sub(1));
         let steps = self.config.steps;
         let in_fit =
             self.config.lyapunov_fit.as_ref().is_some_and(|fit| {
                 done >= steps && (done - steps).is_multiple_of(fit.validate_every)
             });
-        (done <= steps && done.is_multiple_of(self.config.validate_every))
+        (ran < steps && crosses_multiple(ran, done.min(steps), self.config.validate_every))
             || in_fit
             || self.is_done()
     }
@@ -348,7 +379,9 @@ impl<'p> Trainer<'p> {
                         .step(metrics.lr_dynamics, self.dynamics.clone(), grads);
             }
         }
+        self.ran = Some(self.step);
         self.step += 1;
+        self.skip_unscheduled();
         Ok(metrics)
     }
 

@@ -1084,3 +1084,129 @@ fn a_resumed_warm_start_ends_with_the_weights_of_an_uninterrupted_one() {
             == parameters(resumed.lyapunov.as_ref().unwrap())
     );
 }
+
+/// The matched ICL of `lilad` with `lambda = 0` and its runs: `G` takes the steps LILAD's `G`
+/// takes, on their prompts and learning rates, and nothing else.
+#[test]
+fn the_matched_icl_is_lilads_g_with_lambda_zero_bit_for_bit() {
+    let (pool, beta) = pendulum_pool(12, 100);
+    let root = tempfile::tempdir().unwrap();
+    let icl = root.path().join("icl");
+    icl_model(&pool, beta, &icl);
+    // From the seeded G (Algorithm 1) and from a trained one (the warm start), each with a
+    // fit after the alternation, which the matched ICL skips too.
+    for (name, mut lilad) in [("scratch", tiny(Method::Lilad, 14)), ("warm", warm(14, 4))] {
+        lilad.lambda = 0.0;
+        lilad.lyapunov_fit = with_fit(&lilad, None).lyapunov_fit;
+        let matched = TrainConfig::matched_icl(&lilad);
+        matched.validate().unwrap();
+        let start = lilad.warm_start.is_some().then(|| icl.join("model"));
+        let train = |config: &TrainConfig, dir: &str| {
+            let mut options = options(&root.path().join(name).join(dir), false, None);
+            options.initial_dynamics = start.clone();
+            run_quietly(config, &pool, beta, &options).unwrap().model
+        };
+        let lilad_model = train(&lilad, "lilad");
+        let matched_model = train(&matched, "matched");
+        assert!(matched_model.lyapunov.is_none(), "{name}");
+        assert!(
+            parameters(&lilad_model.dynamics) == parameters(&matched_model.dynamics),
+            "{name}: the matched ICL's G is LILAD's G with lambda = 0"
+        );
+        // It ran LILAD's G steps, each once, at LILAD's learning rates, and no other step.
+        let g_steps = |dir: &str| -> Vec<(u64, f64)> {
+            read_metrics(&root.path().join(name).join(dir))
+                .unwrap()
+                .iter()
+                .filter(|r| r.step.phase == Phase::Dynamics)
+                .map(|r| (r.step.step, r.step.lr_dynamics))
+                .collect()
+        };
+        let matched_records = read_metrics(&root.path().join(name).join("matched")).unwrap();
+        assert_eq!(matched_records.len(), g_steps("matched").len(), "{name}");
+        assert_eq!(g_steps("matched"), g_steps("lilad"), "{name}");
+        assert_eq!(
+            g_steps("matched").len() as u64,
+            matched.dynamics_steps(),
+            "{name}"
+        );
+        assert!(matched.dynamics_steps() < lilad.steps, "{name}");
+    }
+}
+
+/// A matched ICL stopped part-way resumes to the weights of an uninterrupted run: the
+/// checkpoints its skipped steps jump over are still written.
+#[test]
+fn a_matched_icl_resumes_exactly_across_the_steps_it_skips() {
+    let (pool, beta) = pendulum_pool(12, 100);
+    let root = tempfile::tempdir().unwrap();
+    let icl = root.path().join("icl");
+    icl_model(&pool, beta, &icl);
+    let mut matched = TrainConfig::matched_icl(&warm(24, 4));
+    matched.checkpoint_every = 3;
+    let with_start = |dir: &Path, resume: bool, stop_after: Option<u64>| {
+        let mut options = options(dir, resume, stop_after);
+        options.initial_dynamics = Some(icl.join("model"));
+        options
+    };
+    let (whole, split) = (root.path().join("whole"), root.path().join("split"));
+    let reference = run_quietly(&matched, &pool, beta, &with_start(&whole, false, None))
+        .unwrap()
+        .model;
+    let ran = read_metrics(&whole).unwrap().len() as u64;
+    assert_eq!(ran, matched.dynamics_steps());
+    let err = run_quietly(
+        &matched,
+        &pool,
+        beta,
+        &with_start(&split, false, Some(ran / 2)),
+    )
+    .unwrap_err();
+    assert!(matches!(err, TrainError::Checkpoint { .. }), "{err}");
+    let mut first = None;
+    let resumed = run(
+        &matched,
+        &pool,
+        beta,
+        device(),
+        &with_start(&split, true, None),
+        &mut |e| {
+            if let Event::Started { first_step, .. } = e {
+                first = Some(first_step);
+            }
+        },
+    )
+    .unwrap()
+    .model;
+    let first = first.unwrap();
+    assert!(
+        first > 4 && !matched.skips_step(first),
+        "resumed at {first}"
+    );
+    assert!(parameters(&reference.dynamics) == parameters(&resumed.dynamics));
+    let steps = |dir: &Path| -> Vec<u64> {
+        read_metrics(dir)
+            .unwrap()
+            .iter()
+            .map(|r| r.step.step)
+            .collect()
+    };
+    assert_eq!(steps(&split), steps(&whole));
+}
+
+#[test]
+fn only_icl_runs_on_lilads_schedule() {
+    let mut lilad = tiny(Method::Lilad, 12);
+    lilad.lilad_schedule = true;
+    let err = lilad.validate().unwrap_err().to_string();
+    assert!(err.contains("lilad_schedule"), "{err}");
+    // A matched ICL's configuration reads back from its TOML; a plain one has no such key.
+    let matched = TrainConfig::matched_icl(&warm(12, 4));
+    let toml = matched.to_toml();
+    assert!(toml.contains("lilad_schedule = true"), "{toml}");
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("matched.toml");
+    std::fs::write(&path, &toml).unwrap();
+    assert_eq!(TrainConfig::from_toml_file(&path).unwrap(), matched);
+    assert!(!tiny(Method::Icl, 12).to_toml().contains("lilad_schedule"));
+}

@@ -28,8 +28,8 @@ use crate::observer::Observer;
 /// Arrows per side of the vector-field grid.
 const FIELD_GRID: usize = 15;
 
-/// Draws the figures `spec` has (Figure 1 for `sp`, Figure 2 for `pde`) when both ICL and LILAD
-/// were trained.
+/// Draws the figures `spec` has (Figure 1 for `sp`, Figure 2 for `pde`) when an ICL and LILAD
+/// were trained: LILAD beside the matched ICL, or the short ICL when it is the only one.
 pub fn draw(
     spec: &SystemSpec,
     protocol: &TestProtocol,
@@ -37,8 +37,11 @@ pub fn draw(
     root: &Path,
     progress: &dyn Observer,
 ) -> Result<()> {
-    let (Some(icl), Some(lilad)) = (trained.get(&MethodId::Icl), trained.get(&MethodId::Lilad))
-    else {
+    // LILAD beside the ICL whose G trained as long as its own where there is one.
+    let icl = [MethodId::IclMatched, MethodId::Icl]
+        .into_iter()
+        .find_map(|m| Some((m, trained.get(&m)?)));
+    let (Some(icl), Some(lilad)) = (icl, trained.get(&MethodId::Lilad)) else {
         return Ok(());
     };
     let figures = root.join("figures");
@@ -113,7 +116,7 @@ fn as_points(states: &[f64]) -> Vec<[f64; 2]> {
 fn figure1(
     spec: &SystemSpec,
     protocol: &TestProtocol,
-    icl: &TrainedModel,
+    (icl_method_id, icl): (MethodId, &TrainedModel),
     lilad: &TrainedModel,
     stem: &Path,
 ) -> Result<Vec<String>> {
@@ -125,7 +128,7 @@ fn figure1(
         .collect();
     // Each model's context is encoded once, for its rollouts and its vector field.
     let (icl_method, lilad_method) = (
-        method_of(icl, MethodId::Icl.name()),
+        method_of(icl, icl_method_id.name()),
         method_of(lilad, MethodId::Lilad.name()),
     );
     let icl_adapted = icl_method.adapt_in_context(context(protocol, task))?;
@@ -160,7 +163,7 @@ fn figure1(
     };
     let panels = vec![
         PhasePanel {
-            title: "ICL".into(),
+            title: icl_method_id.title().into(),
             field: model_field(&icl_adapted)?,
             rollouts: icl_rollouts.iter().map(|r| as_points(r)).collect(),
         },
@@ -192,7 +195,10 @@ fn figure1(
             title: "Error against the truth".into(),
             y_label: "mean |x_t - x_t true| over the rollouts".into(),
             series: vec![
-                ("ICL".into(), mean_error(&icl_rollouts, &truth_states)),
+                (
+                    icl_method_id.title().into(),
+                    mean_error(&icl_rollouts, &truth_states),
+                ),
                 ("LILAD".into(), mean_error(&lilad_rollouts, &truth_states)),
             ],
         }),
@@ -271,7 +277,7 @@ fn figure2_title(step: usize, dt: f64) -> String {
 fn figure2(
     spec: &SystemSpec,
     protocol: &TestProtocol,
-    icl: &TrainedModel,
+    (icl_method_id, icl): (MethodId, &TrainedModel),
     lilad: &TrainedModel,
     stem: &Path,
 ) -> Result<Vec<String>> {
@@ -308,7 +314,7 @@ fn figure2(
     let lilad_states =
         model_rollouts(lilad, MethodId::Lilad.name(), protocol, task, start, steps)?.remove(0);
     let icl_states =
-        model_rollouts(icl, MethodId::Icl.name(), protocol, task, start, steps)?.remove(0);
+        model_rollouts(icl, icl_method_id.name(), protocol, task, start, steps)?.remove(0);
     let row = |label: &str, frames: Vec<Vec<f64>>| HeatmapRow {
         label: label.into(),
         frames,
@@ -318,7 +324,7 @@ fn figure2(
             rows: vec![
                 row("Ground truth", frames(truth)),
                 row("LILAD", frames(&lilad_states)),
-                row("ICL", frames(&icl_states)),
+                row(icl_method_id.title(), frames(&icl_states)),
             ],
             scale: HeatmapScale::Diverging,
             bar_label: "state".into(),

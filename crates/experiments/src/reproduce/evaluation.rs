@@ -50,7 +50,7 @@ impl Reproduction<'_> {
         let table = match self.options.table {
             true => {
                 self.figures(run, &in_context[0])?;
-                Some(self.system_results(run, paper, evaluations)?)
+                Some(self.system_results(run, paper, evaluations, &in_context)?)
             }
             false => None,
         };
@@ -90,7 +90,7 @@ impl Reproduction<'_> {
             for seed in 0..seeds {
                 let in_context;
                 let evaluated: &dyn DynamicsMethod = match method {
-                    MethodId::Icl | MethodId::Lilad => {
+                    MethodId::Icl | MethodId::IclMatched | MethodId::Lilad => {
                         let model = &trained[seed][&method];
                         in_context = InContextMethod::new(model, method.name(), self.certify);
                         &in_context
@@ -215,6 +215,7 @@ impl Reproduction<'_> {
         run: &SystemRun,
         paper: &PaperTable,
         evaluations: Evaluations,
+        trained: &[BTreeMap<MethodId, TrainedModel>],
     ) -> Result<SystemResults> {
         let spec = run.spec;
         let paper_row = paper.systems.get(&table::paper_system_name(&spec.name));
@@ -236,7 +237,7 @@ impl Reproduction<'_> {
             system: spec.name.clone(),
             dim: spec.dim(),
             converged_radius: spec.converged_radius,
-            seeds: run.lilad_configs.len(),
+            seeds: run.in_context.lilad.len(),
             comparisons: compare(&evaluations.in_box)?,
             evaluations: evaluations.in_box,
             beyond_paper,
@@ -248,6 +249,46 @@ impl Reproduction<'_> {
                 comparisons: compare(&evaluations.out_of_box)?,
                 evaluations: evaluations.out_of_box,
             },
+            training: self.training_steps(run, trained),
         })
+    }
+
+    /// The steps each selected in-context model trained ([`table::TrainingSteps`]): `G`'s
+    /// from its configuration (a warm start's counting the ICL it starts from), LILAD's `V` steps from each seed's trained model (its fit
+    /// may end early).
+    fn training_steps(
+        &self,
+        run: &SystemRun,
+        trained: &[BTreeMap<MethodId, TrainedModel>],
+    ) -> BTreeMap<Column, table::TrainingSteps> {
+        let configs = &run.in_context;
+        let mut steps = BTreeMap::new();
+        for &method in &self.methods {
+            let (config, lyapunov): (_, Vec<u64>) = match method {
+                MethodId::Icl => (&configs.icl[0], vec![0; trained.len()]),
+                MethodId::IclMatched => (&configs.matched[0], vec![0; trained.len()]),
+                MethodId::Lilad => {
+                    let config = &configs.lilad[0];
+                    let v = trained
+                        .iter()
+                        .filter_map(|models| models.get(&method))
+                        .map(|model| model.info.steps.saturating_sub(config.dynamics_steps()))
+                        .collect();
+                    (config, v)
+                }
+                _ => continue,
+            };
+            // A warm start's G has the short ICL's steps behind it.
+            let before = match config.warm_start {
+                Some(_) if method != MethodId::Icl => configs.icl[0].dynamics_steps(),
+                _ => 0,
+            };
+            let dynamics = before + config.dynamics_steps();
+            steps.insert(
+                Column::from(method),
+                table::TrainingSteps { dynamics, lyapunov },
+            );
+        }
+        steps
     }
 }

@@ -319,8 +319,7 @@ impl SystemRun<'_> {
         plan::SystemConfigs {
             spec: self.spec,
             spec_json: &self.spec_json,
-            icl: &self.icl_configs,
-            lilad: &self.lilad_configs,
+            seeds: &self.in_context,
         }
     }
 }
@@ -332,9 +331,8 @@ struct SystemRun<'s> {
     /// What of the system's definition training depends on, as JSON
     /// ([`plan::training_json`]), part of every model's configuration hash.
     spec_json: String,
-    /// ICL's and LILAD's configurations, one per training seed.
-    icl_configs: Vec<TrainConfig>,
-    lilad_configs: Vec<TrainConfig>,
+    /// The in-context methods' configurations, one per training seed.
+    in_context: plan::InContextSeeds,
     pool: TaskPool,
     /// The test protocol from initial states in the training box.
     protocol: TestProtocol,
@@ -428,11 +426,16 @@ impl<'r> Reproduction<'r> {
     }
 
     /// The in-context configurations of `spec`, one per training seed: ICL's, then LILAD's.
-    fn in_context_configs(&self, spec: &SystemSpec) -> (Vec<TrainConfig>, Vec<TrainConfig>) {
+    fn in_context_configs(&self, spec: &SystemSpec) -> plan::InContextSeeds {
         let seeds = 0..self.options.seeds as usize;
         let icl = seeds.clone().map(|k| self.configs.icl(spec, k)).collect();
-        let lilad = seeds.map(|k| self.configs.lilad(spec, k)).collect();
-        (icl, lilad)
+        let lilad: Vec<TrainConfig> = seeds.map(|k| self.configs.lilad(spec, k)).collect();
+        let matched = lilad.iter().map(TrainConfig::matched_icl).collect();
+        plan::InContextSeeds {
+            icl,
+            lilad,
+            matched,
+        }
     }
 
     /// Every model of the plan of `specs` (no pool needed), where it stands in the cache,
@@ -441,17 +444,19 @@ impl<'r> Reproduction<'r> {
         let owned = specs
             .iter()
             .map(|spec| {
-                let (icl, lilad) = self.in_context_configs(spec);
-                Ok((spec, plan::training_json(spec)?, icl, lilad))
+                Ok((
+                    spec,
+                    plan::training_json(spec)?,
+                    self.in_context_configs(spec),
+                ))
             })
             .collect::<Result<Vec<_>>>()?;
         let configs: Vec<plan::SystemConfigs> = owned
             .iter()
-            .map(|(spec, json, icl, lilad)| plan::SystemConfigs {
+            .map(|(spec, json, seeds)| plan::SystemConfigs {
                 spec,
                 spec_json: json,
-                icl,
-                lilad,
+                seeds,
             })
             .collect();
         let models = self.plan_models(&configs)?;
@@ -486,9 +491,9 @@ impl<'r> Reproduction<'r> {
     /// The pool stage: the system's configurations, its training pool (generated into
     /// `<out>/pools/`, or loaded from there) and its test protocols.
     fn pool_stage<'s>(&mut self, spec: &'s SystemSpec) -> Result<SystemRun<'s>> {
-        let (icl_configs, lilad_configs) = self.in_context_configs(spec);
+        let in_context = self.in_context_configs(spec);
         // Every seed's pool and context are the first's: only the seed differs.
-        let lilad_config = &lilad_configs[0];
+        let lilad_config = &in_context.lilad[0];
         self.matrix.start(&spec.name, "pool");
         let t = Instant::now();
         let pool = crate::training::pool_of_size(
@@ -511,8 +516,7 @@ impl<'r> Reproduction<'r> {
         Ok(SystemRun {
             spec,
             spec_json: plan::training_json(spec)?,
-            icl_configs,
-            lilad_configs,
+            in_context,
             pool,
             protocol,
             out_of_box,

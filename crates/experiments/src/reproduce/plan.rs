@@ -20,22 +20,30 @@ use crate::method::MethodId;
 use crate::training::train_in_context;
 use crate::workers::Workers;
 
+/// The in-context methods' configurations of one system, one per training seed.
+pub(super) struct InContextSeeds {
+    /// ICL's: the profile's (the *short* ICL, where LILAD's `G` trains longer).
+    pub icl: Vec<TrainConfig>,
+    /// LILAD's; its pool and context sizes are every method's.
+    pub lilad: Vec<TrainConfig>,
+    /// The matched ICL of each LILAD ([`TrainConfig::matched_icl`]).
+    pub matched: Vec<TrainConfig>,
+}
+
 /// What of a system the plan of its models needs: its definition and the in-context
 /// configurations, not its pool.
 pub(super) struct SystemConfigs<'a> {
     pub spec: &'a SystemSpec,
     /// [`training_json`] of `spec`.
     pub spec_json: &'a str,
-    /// ICL's and LILAD's configurations, one per training seed.
-    pub icl: &'a [TrainConfig],
-    pub lilad: &'a [TrainConfig],
+    pub seeds: &'a InContextSeeds,
 }
 
 impl SystemConfigs<'_> {
     /// How many tasks of the pool the models train on: the pool's, less the in-context
     /// validation tasks ([`lilad_dataset::TaskPool::train_validation_split`]).
     fn train_tasks(&self) -> usize {
-        let config = &self.lilad[0];
+        let config = &self.seeds.lilad[0];
         config.pool_tasks.saturating_sub(config.validation_tasks)
     }
 }
@@ -99,7 +107,13 @@ impl PlannedModel<'_> {
                     0.0
                 };
                 let tokens = (config.batch_tasks * (m.context + 1)) as f64;
-                config.max_steps() as f64 * tokens * (transformer + state + v)
+                // ICL's steps are all G's; the matched ICL skips LILAD's V steps.
+                let steps = if self.method == MethodId::Lilad {
+                    config.max_steps()
+                } else {
+                    config.dynamics_steps()
+                };
+                steps as f64 * tokens * (transformer + state + v)
             }
             ModelKind::Baseline(baseline) => baseline.training_work() * BASELINE_WORK,
         };
@@ -125,18 +139,19 @@ impl TrainingJob<'_> {
 
     /// The order the jobs start in, the longest first so that the last to start are short
     /// and the workers end close together: by method, LILAD (several times ICL's cost), ICL,
-    /// MAML (about twice CVaR's), CVaR, except that ICL comes first when LILAD starts from its
-    /// `G` (`warm`); within a method, systems of more state dimensions (longer steps) first.
+    /// the matched ICL, MAML (about twice CVaR's), CVaR, except that ICL comes first when
+    /// LILAD and the matched ICL start from its `G` (`warm`); within a method, systems of more
+    /// state dimensions (longer steps) first.
     fn start_order(
         &self,
         runs: &[SystemRun],
         warm: bool,
     ) -> (usize, std::cmp::Reverse<usize>, usize) {
-        use MethodId::{Cvar, Icl, Lilad, Maml};
+        use MethodId::{Cvar, Icl, IclMatched, Lilad, Maml};
         let order = if warm {
-            [Icl, Lilad, Maml, Cvar]
+            [Icl, Lilad, IclMatched, Maml, Cvar]
         } else {
-            [Lilad, Icl, Maml, Cvar]
+            [Lilad, Icl, IclMatched, Maml, Cvar]
         };
         let method = order
             .iter()
@@ -411,7 +426,7 @@ impl<'r> Reproduction<'r> {
         let splits: Vec<Vec<usize>> = runs
             .iter()
             .map(|run| {
-                let validation = run.lilad_configs[0].validation_tasks;
+                let validation = run.in_context.lilad[0].validation_tasks;
                 run.pool.train_validation_split(validation).0
             })
             .collect();
@@ -553,9 +568,9 @@ impl<'r> Reproduction<'r> {
         Ok(planned)
     }
 
-    /// ICL and LILAD of one system under training seed `seed`, appended to `planned`. A
-    /// warm-started LILAD needs the ICL model of its seed, selected or not, and its hash
-    /// covers that ICL's.
+    /// ICL, LILAD and the matched ICL of one system under training seed `seed`, those
+    /// selected, appended to `planned`. A warm-started LILAD and its matched ICL need the ICL
+    /// model of their seed, selected or not, and their hashes cover that ICL's.
     fn plan_in_context<'a>(
         &self,
         configs: &SystemConfigs<'a>,
@@ -564,20 +579,28 @@ impl<'r> Reproduction<'r> {
         planned: &mut Vec<PlannedModel<'a>>,
     ) -> Result<()> {
         let spec = configs.spec;
-        let lilad = &configs.lilad[seed];
-        let icl = &configs.icl[seed];
-        let warm = self.methods.contains(&MethodId::Lilad) && lilad.warm_start.is_some();
+        let seeds = configs.seeds;
+        let (icl, lilad, matched) = (&seeds.icl[seed], &seeds.lilad[seed], &seeds.matched[seed]);
+        let warm = lilad.warm_start.is_some()
+            && [MethodId::Lilad, MethodId::IclMatched]
+                .iter()
+                .any(|m| self.methods.contains(m));
         let backend = self.options.backend.name();
         let icl_hash = config_hash(&[&icl.to_toml(), configs.spec_json, backend]);
         let icl_dir = self.model_dir(spec, MethodId::Icl, &icl_hash);
-        for (method, config) in [(MethodId::Icl, icl), (MethodId::Lilad, lilad)] {
+        let methods = [
+            (MethodId::Icl, icl),
+            (MethodId::IclMatched, matched),
+            (MethodId::Lilad, lilad),
+        ];
+        for (method, config) in methods {
             let selected = self.methods.contains(&method);
-            // A warm-started LILAD needs its ICL, selected or not.
+            // A warm-started LILAD or matched ICL needs its ICL, selected or not.
             let needed = selected || (method == MethodId::Icl && warm);
             if !needed {
                 continue;
             }
-            let start_from = (method == MethodId::Lilad && warm).then(|| icl_dir.join(MODEL_DIR));
+            let start_from = (method != MethodId::Icl && warm).then(|| icl_dir.join(MODEL_DIR));
             let hash = match &start_from {
                 // The G it starts from is part of what the model is.
                 Some(_) => config_hash(&[
@@ -627,7 +650,7 @@ impl<'r> Reproduction<'r> {
                 &config.to_string(),
                 configs.spec_json,
                 options.backend.name(),
-                &shared_with_baselines(&configs.lilad[0]),
+                &shared_with_baselines(&configs.seeds.lilad[0]),
             ]);
             planned.push(PlannedModel {
                 system,
