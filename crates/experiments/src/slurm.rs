@@ -82,7 +82,7 @@ pub struct Submitted {
 /// The batch scripts that run `program` (the `lilad` binary) from `workdir`: the array's
 /// tasks `program reproduce-table1 ARGS --shard slurm`, the assembling job `program
 /// reproduce-table1 ARGS` without `--force` (it would train every model again), written
-/// into `<root>/slurm/` by [`write`].
+/// into `<root>/slurm/` by [`write`](fn@write).
 pub fn scripts(
     program: &Path,
     workdir: &Path,
