@@ -44,8 +44,8 @@ pub struct InContextTransformerConfig {
     #[config(default = false)]
     pub fixed_origin: bool,
     /// How the head's outputs fill `M` with `fixed_origin`: row by row or column by column
-    /// ([`MatrixLayout`]). `None`, the layout of the models saved before the field, is
-    /// [`MatrixLayout::Rows`].
+    /// ([`MatrixLayout`]). `None` is [`MatrixLayout::Rows`], so a saved model whose
+    /// configuration names no layout loads in the one it was trained in.
     pub matrix_layout: Option<MatrixLayout>,
 }
 

@@ -116,9 +116,10 @@ pub struct TrainedInfo {
     /// (`dynamics/model.bpk`, ...), and under `trained.json` that of this description's other
     /// fields and its `format` (serde_json's compact form, so whitespace does not count):
     /// written by [`TrainedModel::save`], checked by [`TrainedModel::load`], all required in a
-    /// bundle with a `format`. `None` in a bundle saved before bundles carried them (it loads
-    /// unchecked; see [`TrainedModel::unchecked`]) and in a model not yet saved; a bundle saved
-    /// before the description's own entry loads with its model files checked.
+    /// bundle with a `format`. `None` in a bundle without a `format` that carries none (it
+    /// loads unchecked; see [`TrainedModel::unchecked`]) and in a model not yet saved; a bundle
+    /// without a `format` whose checksums lack the description's own entry loads with its model
+    /// files checked.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub checksums: Option<BTreeMap<String, String>>,
 }
@@ -341,7 +342,7 @@ impl Description {
     }
 
     /// Checks the description against its own checksum. A bundle with a `format` must record
-    /// every checksum; one without (saved before the field) is checked against those it has.
+    /// every checksum; one without a `format` is checked against those it has.
     /// An error names `trained.json`.
     fn check(&self) -> Result<(), ModelError> {
         let error = |message: String| ModelError::ConfigFile {
@@ -425,8 +426,8 @@ fn file_checksum(path: &Path) -> Result<String, ModelError> {
 /// The description's own checksum: the CRC-32 of `format` and `info` without its
 /// `trained.json` entry, serialised compactly as `trained.json` holds them. Serialising what was
 /// parsed gives the bytes that were written (`f64`s print as their shortest round-trip form),
-/// whatever the file's whitespace; without a format the bytes are those of `info` alone, what
-/// bundles saved before the format was recorded checksummed.
+/// whatever the file's whitespace; without a format the bytes are those of `info` alone, the
+/// bytes a bundle without a `format` checksums.
 fn description_checksum(format: Option<u64>, info: &TrainedInfo) -> String {
     let mut bare = info.clone();
     if let Some(checksums) = &mut bare.checksums {

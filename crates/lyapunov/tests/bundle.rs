@@ -1,6 +1,6 @@
 //! A trained-model bundle's checksums: written with it, all required on loading a bundle of a
-//! format, a damaged file an error naming it, and a bundle saved before the format still
-//! loading with a warning naming what went unchecked. The bytes checked are the bytes parsed:
+//! format, a damaged file an error naming it, and a bundle without a format still loading
+//! with a warning naming what went unchecked. The bytes checked are the bytes parsed:
 //! a bundle loads from memory, nothing read from disk. Then damaged copies of every file of a
 //! bundle (`trained.json` truncated at every byte, random flips of each file): an error naming
 //! a file of the bundle, or a load whose checksums held; no panic, and no file read outside
@@ -58,9 +58,8 @@ fn description(dir: &Path) -> serde_json::Value {
     serde_json::from_str(&fs::read_to_string(dir.join("trained.json")).unwrap()).unwrap()
 }
 
-/// `json` as a bundle saved before bundles recorded their format: without `format`, and its
-/// own checksum (when it keeps one) that of its other fields alone, compact, as such bundles
-/// computed it.
+/// `json` as a bundle without a format: no `format`, and its own checksum (when it keeps one)
+/// that of its other fields alone, compact, as such a bundle computes it.
 fn before_the_format(mut json: serde_json::Value) -> serde_json::Value {
     json.as_object_mut().unwrap().remove("format");
     if json["checksums"].get("trained.json").is_some() {
@@ -170,8 +169,8 @@ fn without_its_own_checksum_a_bundle_of_a_format_is_refused_and_an_older_one_war
         "{err}"
     );
 
-    // Saved before the format was recorded: it loads, its model files checked, and the warning
-    // names the check it could not make.
+    // Without a format: it loads, its model files checked, and the warning names the check it
+    // could not make.
     let older = before_the_format(edited);
     fs::write(&json_path, older.to_string()).unwrap();
     let loaded = TrainedModel::load(dir.path(), &device).unwrap();
