@@ -256,7 +256,7 @@ fn print_status(plan: &PlanStatus, shards: usize) {
             String::new()
         };
         println!(
-            "{shard}{:<6} {:<6} seed {:<3} {:>5.1}% of the cost  {:<32} {}",
+            "{shard}{:<6} {:<11} seed {:<3} {:>5.1}% of the cost  {:<32} {}",
             model.system,
             model.method.to_string(),
             model.seed,
