@@ -16,6 +16,8 @@
 //! - [`rollout`]: certified and plain rollouts, and the [`Certificate`] of a rollout, which
 //!   re-checks every step independently.
 //! - [`method`]: trained ICL and LILAD models as methods of the shared evaluation path.
+//! - [`initial`]: initial states checked against a trained model's `f32` range before any work.
+//! - [`summary`]: a batch of rollouts summed up: the certificates, and those that diverged.
 //!
 //! ```
 //! use lilad_certify::{CertifiedModel, CertifyConfig};
@@ -50,12 +52,16 @@
 
 mod error;
 pub mod gamma;
+pub mod initial;
 pub mod method;
 pub mod rollout;
+pub mod summary;
 
 pub use error::CertifyError;
 pub use gamma::{
     CertifiedModel, CertifyConfig, EncodedContext, GAMMA_CHUNK, GammaBatch, GammaMode, Precision,
 };
+pub use initial::ModelRange;
 pub use method::{AdaptedInContext, InContextMethod, InContextRollout};
 pub use rollout::{Certificate, CertifiedRollout, Violation, ViolationKind};
+pub use summary::{CertificateSummary, DivergenceSummary};

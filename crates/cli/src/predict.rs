@@ -170,10 +170,7 @@ enum Input<'a> {
 /// `--steps` and, for a batch, the outputs.
 fn read_input<'a>(args: &'a Args, model: &'a TrainedModel) -> Result<Input<'a>> {
     let d = model.dim();
-    let range = crate::batch::ModelRange {
-        shift: model.info.shift.as_deref(),
-        scale: &model.scale().scale,
-    };
+    let range = crate::batch::ModelRange::of(model);
     match (&args.x0, &args.x0_file) {
         (_, Some(path)) => Ok(Input::Batch(Box::new(prepare_batch(
             args, model, path, range,

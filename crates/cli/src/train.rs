@@ -6,10 +6,9 @@ use std::time::Instant;
 use anyhow::Result;
 use lilad_dataset::TaskPool;
 use lilad_experiments::MethodId;
-use lilad_experiments::baselines::{BaselineConfig, BaselineRun};
-use lilad_experiments::training::{
-    RunStart, fit_to_pool, icl_to_start_from, label, pool_for, train_run, training_error,
-};
+use lilad_experiments::baselines::BaselineConfig;
+use lilad_experiments::training::{fit_to_pool, pool_for};
+use lilad_experiments::user_runs::{UserRun, UserRunError, train_baseline};
 use lilad_tensor::BackendKind;
 use lilad_trainer::{Method, Profile, TrainConfig, TrainDefaults, TrainError};
 
@@ -132,61 +131,6 @@ fn pools_dir(args: &Args) -> PathBuf {
         .unwrap_or_else(|| Path::new("results").join("pools"))
 }
 
-/// A warm-started LILAD without `--dynamics-from`: the profile's ICL of the same seed trained
-/// on the same pool into its own run directory (or found finished there), whose model
-/// directory is returned.
-fn train_icl_to_start_from(
-    args: &Args,
-    config: &TrainConfig,
-    pool: &TaskPool,
-    defaults: &TrainDefaults,
-    progress: &Reporter,
-) -> Result<PathBuf> {
-    let icl = icl_to_start_from(
-        args.profile,
-        config,
-        pool,
-        defaults,
-        args.pool.is_some(),
-        progress,
-    )
-    .map_err(|err| {
-        err.context("pass the model directory of an ICL you trained with --dynamics-from DIR")
-    })?;
-    let system = pool.system().to_string();
-    // Beside LILAD's by default; with --out, inside it (the two runs need directories of their
-    // own).
-    let dir = match &args.out {
-        Some(out) => out.join("icl"),
-        None => run_dir(args, &system, "icl"),
-    };
-    progress.line(format!(
-        "{system}-lilad starts from the G of an ICL model: training it first in {}",
-        dir.display()
-    ));
-    let start = RunStart {
-        beta: 0.99,
-        beta_source: Some("unused by ICL".into()),
-        initial_dynamics: None,
-    };
-    train_run(
-        &label(&system, "icl"),
-        &icl,
-        pool,
-        start,
-        args.backend,
-        &dir,
-        true,
-        progress,
-    )
-    .map_err(|err| {
-        training_error(err, &system, &icl, &dir).context(
-            "the ICL model a warm-started LILAD starts from (or pass one with --dynamics-from)",
-        )
-    })?;
-    Ok(dir.join(lilad_trainer::MODEL_DIR))
-}
-
 /// The profile's configuration of `method`, LILAD from scratch with `--from-scratch`.
 fn profile_config(args: &Args, method: Method, dim: usize, system: &TrainDefaults) -> TrainConfig {
     if args.from_scratch {
@@ -228,58 +172,63 @@ fn train_and_report(
     progress: &Reporter,
 ) -> Result<()> {
     let system = pool.system().to_string();
-    let initial_dynamics = match (&config.warm_start, &args.dynamics_from) {
-        (Some(_), None) => Some(train_icl_to_start_from(
-            args, config, pool, defaults, progress,
-        )?),
-        (_, given) => given.clone(),
-    };
     let out = run_dir(args, &system, config.method.name());
-    let start = Instant::now();
-    let run_start = RunStart {
-        beta: beta.0,
-        beta_source: beta.1,
-        initial_dynamics,
+    // A warm start's ICL goes beside LILAD's run by default; with --out, inside it (the two
+    // runs need directories of their own).
+    let icl_out = match &args.out {
+        Some(out) => out.join("icl"),
+        None => run_dir(args, &system, "icl"),
     };
-    // The user's own run directory: whatever it holds is theirs, so an unreadable model or
-    // checkpoint is an error here, never a reason to start over.
-    let name = label(&system, config.method.name());
-    train_run(
-        &name,
+    let run = UserRun {
         config,
         pool,
-        run_start,
-        args.backend,
-        &out,
-        args.resume,
-        progress,
-    )
-    .map_err(|err| {
-        let hint = match &err {
-            TrainError::OtherRun { .. } => Some("choose another --out"),
-            TrainError::Busy { .. } => Some("wait for it, or choose another --out"),
-            TrainError::Unfinished { .. } => Some("pass --resume to continue it"),
-            TrainError::NonFinite { .. } => Some("rerun with --resume"),
-            _ => None,
-        };
-        let what = format!(
-            "training {} on {system} in {}",
-            config.method.name(),
-            out.display()
-        );
-        let what = match hint {
-            Some(hint) => format!("{what} ({hint})"),
-            None => what,
-        };
-        anyhow::Error::new(err).context(what)
-    })?;
+        profile: args.profile,
+        defaults,
+        recorded: args.pool.is_some(),
+        beta,
+        dynamics_from: args.dynamics_from.clone(),
+        backend: args.backend,
+        out,
+        icl_out,
+        resume: args.resume,
+        stop: None,
+    };
+    let start = Instant::now();
+    let (_, model) = run.train(progress).map_err(run_error)?;
     eprintln!(
         "trained {} on {system} in {:.1} s: {}",
         config.method.name(),
         start.elapsed().as_secs_f64(),
-        out.join(lilad_trainer::MODEL_DIR).display()
+        model.display()
     );
     Ok(())
+}
+
+/// A failed run with what was trained where, and what to do in `lilad train`'s flags.
+fn run_error(err: UserRunError) -> anyhow::Error {
+    let what = err.to_string();
+    match err {
+        UserRunError::WarmStart(err) => {
+            err.context("pass the model directory of an ICL you trained with --dynamics-from DIR")
+        }
+        UserRunError::Icl { source, .. } => anyhow::Error::new(*source).context(what).context(
+            "the ICL model a warm-started LILAD starts from (or pass one with --dynamics-from)",
+        ),
+        UserRunError::Run { source, .. } => {
+            let hint = match source.as_ref() {
+                TrainError::OtherRun { .. } => Some("choose another --out"),
+                TrainError::Busy { .. } => Some("wait for it, or choose another --out"),
+                TrainError::Unfinished { .. } => Some("pass --resume to continue it"),
+                TrainError::NonFinite { .. } => Some("rerun with --resume"),
+                _ => None,
+            };
+            let what = match hint {
+                Some(hint) => format!("{what} ({hint})"),
+                None => what,
+            };
+            anyhow::Error::new(*source).context(what)
+        }
+    }
 }
 
 /// `train --pool FILE`: the profile's settings fitted to the pool's size, `beta` from
@@ -357,23 +306,21 @@ fn run_baseline(
         args.config.is_none() && !args.resume,
         "--config and --resume apply to icl and lilad; MAML and CVaR runs take seconds and restart"
     );
-    let train_tasks: Vec<usize> =
-        (0..in_context.pool_tasks - in_context.validation_tasks).collect();
-    let name = MethodId::from(args.method).name();
-    let baseline = baseline_config(args, in_context, progress);
-    let out = run_dir(args, system, name);
-    let run = BaselineRun {
-        system,
-        pool,
-        train_tasks: &train_tasks,
-        dir: out.clone(),
-        backend: args.backend,
-        progress,
-    };
+    let method = MethodId::from(args.method);
+    let out = run_dir(args, system, method.name());
     let start = Instant::now();
-    baseline.train(&run)?;
+    train_baseline(
+        method,
+        args.profile,
+        pool,
+        in_context,
+        &out,
+        args.backend,
+        progress,
+    )?;
     eprintln!(
-        "trained {name} on {system} in {:.1} s: {}",
+        "trained {} on {system} in {:.1} s: {}",
+        method.name(),
         start.elapsed().as_secs_f64(),
         out.display()
     );

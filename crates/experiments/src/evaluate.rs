@@ -147,13 +147,28 @@ pub fn evaluate_pool(
     observer: &dyn Observer,
 ) -> Result<EvaluationReport> {
     let pool = TaskPool::load(&options.pool)?;
+    evaluate_loaded(
+        &pool,
+        &options.pool.display().to_string(),
+        options,
+        observer,
+    )
+}
+
+/// [`evaluate_pool`] on a pool already in memory (`options.pool` is not read): `name` stands
+/// for its file in the report and the errors.
+pub fn evaluate_loaded(
+    pool: &TaskPool,
+    name: &str,
+    options: &EvaluateOptions,
+    observer: &dyn Observer,
+) -> Result<EvaluationReport> {
     anyhow::ensure!(
         !pool.held_out().is_empty(),
-        "{}: the pool holds no held-out task (build it with held-out tasks, kept whole for \
+        "{name}: the pool holds no held-out task (build it with held-out tasks, kept whole for \
          evaluation)",
-        options.pool.display()
     );
-    let loaded = load_models(&options.models, &pool, options, observer)?;
+    let loaded = load_models(&options.models, pool, name, options, observer)?;
     let context_pairs = options.context_pairs.unwrap_or_else(|| {
         loaded
             .iter()
@@ -181,7 +196,7 @@ pub fn evaluate_pool(
         methods.push((None, crate::baselines::stable_linear()));
     }
     let mut report = EvaluationReport {
-        pool: options.pool.display().to_string(),
+        pool: name.to_string(),
         system: pool.system().to_string(),
         held_out_tasks: pool.held_out().len(),
         context_pairs,
@@ -189,7 +204,7 @@ pub fn evaluate_pool(
         trajectories: Vec::new(),
     };
     for (model, method) in &methods {
-        let scores = score_method(method.as_ref(), &pool, context_pairs, observer)?;
+        let scores = score_method(method.as_ref(), pool, context_pairs, observer)?;
         report
             .methods
             .push(summarise(method.name(), model.clone(), &scores));
@@ -203,6 +218,7 @@ pub fn evaluate_pool(
 fn load_models(
     dirs: &[PathBuf],
     pool: &TaskPool,
+    pool_name: &str,
     options: &EvaluateOptions,
     observer: &dyn Observer,
 ) -> Result<Vec<(String, LoadedModel)>> {
@@ -216,7 +232,7 @@ fn load_models(
                 "{}: takes {}-dimensional states, the pool {} has {}",
                 dir.display(),
                 model.dim(),
-                options.pool.display(),
+                pool_name,
                 pool.dim()
             );
             if let Some(unchecked) = model.unchecked() {

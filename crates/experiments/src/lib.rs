@@ -42,6 +42,7 @@ pub mod slurm;
 pub mod stress;
 pub mod table;
 pub mod training;
+pub mod user_runs;
 pub mod workers;
 
 pub use method::{Column, MethodId};

@@ -66,8 +66,10 @@ def main(work: Path) -> None:
     rollout = icl.adapt(np.hstack([trajectory[:-1], trajectory[1:]])[:16]).predict(trajectory[16], 20)
     print("ICL from the held-out state", trajectory[16], "ends at", rollout.states[0, -1])
 
-    # 6. Evaluate both the ICL model and the stable-linear baseline on the held-out task.
-    report = lilad.evaluate(pool, [icl], stable_linear=True)
+    # 6. Train the MAML baseline on it; evaluate ICL, MAML and stable-linear on the held-out
+    #    task.
+    maml = lilad.train(pool, "maml", "smoke", out=work / "bench-maml", show_progress=False)
+    report = lilad.evaluate(pool, [icl, maml], stable_linear=True)
     for row in report["methods"]:
         print(f"{row['method']}: open-loop RMSE {row['open_loop_rmse']['mean']:.4f}, "
               f"diverged {row['diverged']} of {row['trajectories']}")

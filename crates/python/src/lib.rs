@@ -33,6 +33,7 @@ fn _lilad(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<model::Model>()?;
     m.add_class::<model::Adapted>()?;
     m.add_function(wrap_pyfunction!(train::train, m)?)?;
+    m.add_function(wrap_pyfunction!(train::train_baseline, m)?)?;
     m.add_function(wrap_pyfunction!(train::evaluate_json, m)?)?;
     m.add_function(wrap_pyfunction!(train::reproduce_table1, m)?)?;
     Ok(())

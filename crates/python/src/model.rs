@@ -8,7 +8,10 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use lilad_certify::{CertifyConfig, GammaMode, InContextMethod, Precision};
+use lilad_certify::{
+    CertificateSummary, CertifyConfig, DivergenceSummary, GammaMode, InContextMethod, ModelRange,
+    Precision,
+};
 use lilad_dataset::ContextPairs;
 use lilad_lyapunov::TrainedModel;
 use lilad_tensor::BackendKind;
@@ -216,15 +219,20 @@ impl Adapted {
     }
 }
 
-/// What `predict` returns before the Python layer dresses it.
+/// What `predict` returns before the Python layer dresses it: the states, `gamma`, `V`, `V`
+/// in `f64`, the certificates, the rollouts summed up (JSON) and the pairs conditioned on.
 type Prediction = (
     Py<PyAny>,
     Option<Py<PyAny>>,
     Option<Py<PyAny>>,
     Option<Py<PyAny>>,
     Option<String>,
+    String,
     usize,
 );
+
+/// What to do with a state out of the model's range.
+const FIX_STATE: &str = "drop the state or bring it within that range";
 
 #[pymethods]
 impl Adapted {
@@ -237,11 +245,26 @@ impl Adapted {
 
     /// Rollouts of `steps` steps from `x0` (`[d]` or `[S, d]`): states `[S, steps + 1, d]`;
     /// for LILAD `gamma` `[S, steps]`, `V` `[S, steps + 1]` (and in `f64` with recheck f64),
-    /// and the certificates as JSON (each `{"certificate", "f32_certificate"}`); the pairs the
-    /// model conditioned on.
+    /// and the certificates as JSON (each `{"certificate", "f32_certificate"}`); the summary
+    /// `lilad predict --x0-file` prints (`{"certificates", "divergence"}`, JSON); the pairs
+    /// the model conditioned on.
+    ///
+    /// Every state is checked against the model's `f32` range before any work, as `lilad
+    /// predict` checks its `--x0` and `--x0-file`.
     fn predict(&self, py: Python<'_>, x0: &Bound<'_, PyAny>, steps: usize) -> PyResult<Prediction> {
         let d = self.model.dim();
-        let (_, x0) = arrays::states(x0, "x0", d)?;
+        let (single, x0) = arrays::states(x0, "x0", d)?;
+        let range = ModelRange::of(&self.model);
+        for (row, state) in x0.chunks(d).enumerate() {
+            let place = |k: usize| {
+                if single {
+                    format!("x0: value {k} (0-based)")
+                } else {
+                    format!("x0: row {row}, column {k} (0-based; x0[{row}, {k}])")
+                }
+            };
+            range.check(state, place, FIX_STATE).map_err(value_error)?;
+        }
         let s = x0.len() / d;
         let certified = self.model.lyapunov.is_some();
         let out = py
@@ -249,7 +272,7 @@ impl Adapted {
                 let mut out = Rolled::default();
                 let pairs = self.with_adapted(|adapted| {
                     adapted.rollout_chunks(&x0, steps, CHUNK, |_, rollouts| {
-                        out.add(rollouts);
+                        out.add(rollouts, d, self.model.info.shift.as_deref());
                         Ok::<(), anyhow::Error>(())
                     })?;
                     Ok(adapted.context_pairs())
@@ -258,9 +281,14 @@ impl Adapted {
                 anyhow::Ok(out)
             })
             .or_raise()?;
+        let summary = serde_json::to_string(&Summaries {
+            certificates: certified.then_some(&out.summary),
+            divergence: &out.divergence,
+        })
+        .or_raise()?;
         let states = arrays::array(py, out.states, &[s, steps + 1, d])?;
         if !certified {
-            return Ok((states, None, None, None, None, out.pairs));
+            return Ok((states, None, None, None, None, summary, out.pairs));
         }
         let gamma = arrays::array(py, out.gamma, &[s, steps])?;
         let lyapunov = arrays::array(py, out.lyapunov, &[s, steps + 1])?;
@@ -275,6 +303,7 @@ impl Adapted {
             Some(lyapunov),
             lyapunov_f64,
             Some(certificates),
+            summary,
             out.pairs,
         ))
     }
@@ -288,6 +317,14 @@ struct Certificates {
     f32_certificate: Option<lilad_certify::Certificate>,
 }
 
+/// The summaries of a call, as `lilad predict --x0-file` writes them in its JSON.
+#[derive(serde::Serialize)]
+struct Summaries<'a> {
+    /// LILAD's; none for ICL.
+    certificates: Option<&'a CertificateSummary>,
+    divergence: &'a DivergenceSummary,
+}
+
 /// The rollouts of a call, row after row: the arrays `lilad predict --x0-file` writes.
 #[derive(Default)]
 struct Rolled {
@@ -297,14 +334,27 @@ struct Rolled {
     lyapunov: Vec<f64>,
     lyapunov_f64: Option<Vec<f64>>,
     certificates: Vec<Certificates>,
+    summary: CertificateSummary,
+    divergence: DivergenceSummary,
     pairs: usize,
 }
 
 impl Rolled {
-    fn add(&mut self, rollouts: Vec<lilad_certify::InContextRollout>) {
+    /// Adds the rollouts of a chunk, in row order; `shift` is the model's `x*`, from which
+    /// divergence is measured.
+    fn add(
+        &mut self,
+        rollouts: Vec<lilad_certify::InContextRollout>,
+        d: usize,
+        shift: Option<&[f64]>,
+    ) {
         for rollout in rollouts {
+            let row = self.divergence.rollouts;
+            self.divergence.add(row, &rollout, d, shift);
             self.states.extend_from_slice(&rollout.states);
             if let Some(c) = rollout.certified {
+                self.summary
+                    .add(row, &c.certificate, c.f32_certificate.as_ref());
                 self.gamma.extend_from_slice(&c.gamma);
                 self.lyapunov
                     .extend(c.lyapunov.iter().map(|&v| f64::from(v)));

@@ -1,4 +1,4 @@
-//! Training (`lilad train` for ICL and LILAD), evaluation (`lilad evaluate`) and the paper's
+//! Training (`lilad train`: ICL and LILAD, MAML and CVaR), evaluation (`lilad evaluate`) and the paper's
 //! Table 1 (`lilad reproduce-table1`), each through the library calls the command makes, in
 //! the same order, so that the same settings give the same run directories.
 
@@ -8,10 +8,9 @@ use std::sync::atomic::AtomicBool;
 
 use lilad_certify::{CertifyConfig, GammaMode};
 use lilad_dataset::TaskPool;
-use lilad_experiments::evaluate::{EvaluateOptions, evaluate_pool};
-use lilad_experiments::training::{
-    RunStart, fit_to_pool, icl_to_start_from, label, pool_for, train_run_stoppable,
-};
+use lilad_experiments::evaluate::{EvaluateOptions, evaluate_loaded, evaluate_pool};
+use lilad_experiments::training::{fit_to_pool, pool_for};
+use lilad_experiments::user_runs::{UserRun, UserRunError, train_baseline as train_baseline_run};
 use lilad_experiments::{MethodId, Observer};
 use lilad_systems::SystemSpec;
 use lilad_tensor::BackendKind;
@@ -74,19 +73,16 @@ pub fn train(
         "lilad" => Method::Lilad,
         "maml" | "cvar" => {
             return Err(value_error(format!(
-                "method: `{method}` is a baseline; lilad.train trains the in-context models \
-                 icl and lilad (train {method} with `lilad train --method {method}`)"
+                "method: `{method}` is a baseline: train it with lilad.train_baseline"
             )));
         }
         other => {
             return Err(value_error(format!(
-                "method: unknown in-context method `{other}`: expected icl or lilad"
+                "method: unknown method `{other}`: expected icl, lilad, maml or cvar"
             )));
         }
     };
-    let profile: Profile = profile
-        .parse()
-        .map_err(|err: String| value_error(format!("profile: {err}")))?;
+    let profile = self::profile(profile)?;
     let backend = self::backend(backend)?;
     if from_scratch && (config.is_some() || dynamics_from.is_some()) {
         return Err(value_error(
@@ -100,15 +96,7 @@ pub fn train(
     }
     let stop = Arc::new(AtomicBool::new(false));
     let observer = PyObserver::new(progress, Arc::clone(&stop));
-    let source = match (system, pool) {
-        (Some(system), None) => Source::System(Box::new(SystemSpec::load(system).or_raise()?)),
-        (None, Some(pool)) => Source::Pool(&pool.pool, pool.file()),
-        _ => {
-            return Err(value_error(
-                "give what to train on: a system (a built-in name or a TOML path) or a pool",
-            ));
-        }
-    };
+    let source = source(system, pool)?;
     let profile_config = |dim: usize, defaults: &TrainDefaults| {
         if from_scratch {
             TrainConfig::from_scratch(profile, method, dim, defaults)
@@ -192,113 +180,159 @@ fn pool_beta(
 }
 
 impl Plan<'_> {
-    /// The pool, the ICL a warm-started LILAD starts from, then the run: `lilad train`'s
-    /// steps. Returns the model and its directory.
+    /// The pool, then [`UserRun::train`]: `lilad train`'s steps. Returns the model and its
+    /// directory.
     fn run(
         &self,
         observer: &dyn Observer,
         stop: &Arc<AtomicBool>,
     ) -> anyhow::Result<(lilad_lyapunov::TrainedModel, PathBuf)> {
         let generated;
-        let (pool, defaults, fitted) = match &self.source {
+        let (pool, defaults, recorded) = match &self.source {
             Source::System(spec) => {
                 generated = pool_for(spec, &self.config, &self.pools, observer)?;
                 (&generated, spec.train.clone(), false)
             }
             Source::Pool(pool, _) => (*pool, TrainDefaults::default(), true),
         };
-        let system = pool.system().to_string();
-        let initial_dynamics = match (&self.config.warm_start, &self.dynamics_from) {
-            (Some(_), None) => {
-                let icl = icl_to_start_from(
-                    self.profile,
-                    &self.config,
-                    pool,
-                    &defaults,
-                    fitted,
-                    observer,
-                )
-                .map_err(|err| {
-                    err.context("pass the model directory of an ICL you trained with dynamics_from")
-                })?;
-                let dir = self.out.join("icl");
-                observer.line(&format!(
-                    "{system}-lilad starts from the G of an ICL model: training it first in {}",
-                    dir.display()
-                ));
-                let start = RunStart {
-                    beta: 0.99,
-                    beta_source: Some("unused by ICL".into()),
-                    initial_dynamics: None,
-                };
-                train_run_stoppable(
-                    &label(&system, "icl"),
-                    &icl,
-                    pool,
-                    start,
-                    self.backend,
-                    &dir,
-                    true,
-                    observer,
-                    Some(Arc::clone(stop)),
-                )
-                .map_err(|err| {
-                    run_error(err, "icl", &system, &dir).context(
-                        "the ICL model a warm-started LILAD starts from (or pass one with \
-                         dynamics_from)",
-                    )
-                })?;
-                Some(dir.join(lilad_trainer::MODEL_DIR))
-            }
-            (_, given) => given.clone(),
-        };
-        let start = RunStart {
-            beta: self.beta.0,
-            beta_source: self.beta.1.clone(),
-            initial_dynamics,
-        };
-        let method = self.config.method.name();
-        let outcome = train_run_stoppable(
-            &label(&system, method),
-            &self.config,
+        let run = UserRun {
+            config: &self.config,
             pool,
-            start,
-            self.backend,
-            &self.out,
-            self.resume,
-            observer,
-            Some(Arc::clone(stop)),
-        )
-        .map_err(|err| run_error(err, method, &system, &self.out))?;
-        Ok((outcome.model, self.out.join(lilad_trainer::MODEL_DIR)))
+            profile: self.profile,
+            defaults: &defaults,
+            recorded,
+            beta: self.beta.clone(),
+            dynamics_from: self.dynamics_from.clone(),
+            backend: self.backend,
+            out: self.out.clone(),
+            icl_out: self.out.join("icl"),
+            resume: self.resume,
+            stop: Some(Arc::clone(stop)),
+        };
+        let (outcome, dir) = run.train(observer).map_err(run_error)?;
+        Ok((outcome.model, dir))
     }
 }
 
-/// A training error with what was trained where, and the hint `lilad train` gives.
-fn run_error(err: TrainError, method: &str, system: &str, out: &Path) -> anyhow::Error {
-    let hint = match &err {
-        TrainError::OtherRun { .. } => Some("choose another out"),
-        TrainError::Busy { .. } => Some("wait for it, or choose another out"),
-        TrainError::Unfinished { .. } | TrainError::Stopped { .. } => {
-            Some("pass resume=True to continue it")
+/// A failed run with what was trained where, and what to do in `lilad.train`'s arguments.
+fn run_error(err: UserRunError) -> anyhow::Error {
+    let what = err.to_string();
+    match err {
+        UserRunError::WarmStart(err) => {
+            err.context("pass the model directory of an ICL you trained with dynamics_from")
         }
-        TrainError::NonFinite { .. } => Some("rerun with resume=True"),
-        _ => None,
+        UserRunError::Icl { source, .. } => anyhow::Error::new(*source).context(what).context(
+            "the ICL model a warm-started LILAD starts from (or pass one with dynamics_from)",
+        ),
+        UserRunError::Run { source, .. } => {
+            let hint = match source.as_ref() {
+                TrainError::OtherRun { .. } => Some("choose another out"),
+                TrainError::Busy { .. } => Some("wait for it, or choose another out"),
+                TrainError::Unfinished { .. } | TrainError::Stopped { .. } => {
+                    Some("pass resume=True to continue it")
+                }
+                TrainError::NonFinite { .. } => Some("rerun with resume=True"),
+                _ => None,
+            };
+            let what = match hint {
+                Some(hint) => format!("{what} ({hint})"),
+                None => what,
+            };
+            anyhow::Error::new(*source).context(what)
+        }
+    }
+}
+
+/// `lilad train --method maml|cvar`: the baseline trained into `out` on the pool and split of
+/// the profile's in-context runs; returns `out`. A finished model there is loaded, not
+/// retrained.
+#[pyfunction]
+#[pyo3(signature = (
+    system=None, pool=None, *, method, out, profile="quick", backend=None, pools=None,
+    progress=None
+))]
+#[allow(clippy::too_many_arguments)]
+pub fn train_baseline(
+    py: Python<'_>,
+    system: Option<&str>,
+    pool: Option<&Pool>,
+    method: &str,
+    out: PathBuf,
+    profile: &str,
+    backend: Option<&str>,
+    pools: Option<PathBuf>,
+    progress: Option<Py<PyAny>>,
+) -> PyResult<PathBuf> {
+    let method = match method {
+        "maml" => MethodId::Maml,
+        "cvar" => MethodId::Cvar,
+        other => {
+            return Err(value_error(format!(
+                "method: unknown baseline `{other}`: expected maml or cvar"
+            )));
+        }
     };
-    let what = format!("training {method} on {system} in {}", out.display());
-    let what = match hint {
-        Some(hint) => format!("{what} ({hint})"),
-        None => what,
-    };
-    anyhow::Error::new(err).context(what)
+    let profile = self::profile(profile)?;
+    let backend = self::backend(backend)?;
+    let source = source(system, pool)?;
+    let pools = pools.unwrap_or_else(|| Path::new("results").join("pools"));
+    let stop = Arc::new(AtomicBool::new(false));
+    let observer = PyObserver::new(progress, Arc::clone(&stop));
+    let result = interruptible(py, &stop, || {
+        let generated;
+        let (pool, in_context) = match &source {
+            Source::System(spec) => {
+                let in_context =
+                    TrainConfig::profile(profile, Method::Lilad, spec.dim(), &spec.train);
+                generated = pool_for(spec, &in_context, &pools, &observer)?;
+                (&generated, in_context)
+            }
+            Source::Pool(pool, _) => {
+                let in_context = TrainConfig::profile(
+                    profile,
+                    Method::Lilad,
+                    pool.dim(),
+                    &TrainDefaults::default(),
+                );
+                (*pool, fit_to_pool(in_context, pool, &observer)?)
+            }
+        };
+        train_baseline_run(method, profile, pool, &in_context, &out, backend, &observer)
+    });
+    if let Some(err) = observer.take_error() {
+        return Err(err);
+    }
+    result?.or_raise()?;
+    Ok(out)
+}
+
+/// A profile by name, as `--profile` takes it.
+fn profile(name: &str) -> PyResult<Profile> {
+    name.parse()
+        .map_err(|err: String| value_error(format!("profile: {err}")))
+}
+
+/// What to train on, from `system` or `pool` (exactly one).
+fn source<'a>(system: Option<&str>, pool: Option<&'a Pool>) -> PyResult<Source<'a>> {
+    match (system, pool) {
+        (Some(system), None) => Ok(Source::System(Box::new(
+            SystemSpec::load(system).or_raise()?,
+        ))),
+        (None, Some(pool)) => Ok(Source::Pool(&pool.pool, pool.file())),
+        _ => Err(value_error(
+            "give what to train on: a system (a built-in name or a TOML path) or a pool",
+        )),
+    }
 }
 
 /// `lilad evaluate --pool FILE --model DIR...`: the evaluation as JSON (`evaluation.json`).
+/// `pool` is a pool file, or a pool in memory (one never saved: the report names it
+/// `<system> (in memory)`).
 #[pyfunction]
 #[pyo3(signature = (pool, models, stable_linear=false, context_pairs=None, gamma_mode="bisection", backend=None))]
 pub fn evaluate_json(
     py: Python<'_>,
-    pool: PathBuf,
+    pool: &Bound<'_, PyAny>,
     models: Vec<PathBuf>,
     stable_linear: bool,
     context_pairs: Option<usize>,
@@ -313,8 +347,16 @@ pub fn evaluate_json(
     let mode: GammaMode = gamma_mode
         .parse()
         .map_err(|err| value_error(format!("gamma_mode: {err}")))?;
+    let bound = pool.cast::<Pool>().ok();
+    let in_memory = bound.as_ref().map(|pool| &pool.get().pool);
+    let path: PathBuf = match &in_memory {
+        Some(_) => PathBuf::new(),
+        None => pool.extract().map_err(|_| {
+            pyo3::exceptions::PyTypeError::new_err("pool: expected a Pool or a pool file's path")
+        })?,
+    };
     let options = EvaluateOptions {
-        pool,
+        pool: path,
         models,
         stable_linear,
         context_pairs,
@@ -325,7 +367,13 @@ pub fn evaluate_json(
         backend: self::backend(backend)?,
     };
     let report = py
-        .detach(|| evaluate_pool(&options, &lilad_experiments::Silent))
+        .detach(|| match in_memory {
+            Some(pool) => {
+                let name = format!("{} (in memory)", pool.system());
+                evaluate_loaded(pool, &name, &options, &lilad_experiments::Silent)
+            }
+            None => evaluate_pool(&options, &lilad_experiments::Silent),
+        })
         .map_err(|err| {
             if err.to_string().contains("no held-out task") {
                 err.context("pool: build it with held-out tasks (holdout=K)")
@@ -358,9 +406,7 @@ pub fn reproduce_table1(
     jobs: Option<usize>,
     progress: Option<Py<PyAny>>,
 ) -> PyResult<PathBuf> {
-    let profile: Profile = profile
-        .parse()
-        .map_err(|err: String| value_error(format!("profile: {err}")))?;
+    let profile = self::profile(profile)?;
     if seeds == 0 || jobs == Some(0) {
         return Err(value_error("seeds and jobs must be at least 1"));
     }

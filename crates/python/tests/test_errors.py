@@ -51,6 +51,21 @@ def test_initial_states_of_the_wrong_width(model: lilad.Model) -> None:
         adapted.predict(np.array([[0.0, 0.0], [np.inf, 0.0]]), 5)
 
 
+def test_initial_states_beyond_float32_are_refused_before_any_work(model: lilad.Model) -> None:
+    """Finite in float64, infinite once in the model's float32 coordinates: the command's
+    check, with the limit."""
+    adapted = model.adapt(np.full((4, 4), 0.1))
+    with pytest.raises(
+        ValueError,
+        match=r"^x0: row 1, column 0 \(0-based; x0\[1, 0\]\): 1e39 is beyond the model's float32 "
+        r"range once divided by its state scale \([^)]*\): \|x\| must stay below about .*; drop the "
+        r"state or bring it within that range$",
+    ):
+        adapted.predict(np.array([[0.0, 0.0], [1e39, 0.0]]), 5)
+    with pytest.raises(ValueError, match=r"^x0: value 1 \(0-based\): -1e39 is beyond"):
+        adapted.predict(np.array([0.0, -1e39]), 5)
+
+
 def test_a_missing_model_directory(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="no such directory"):
         lilad.load(tmp_path / "nothing")
@@ -77,7 +92,9 @@ def test_a_trajectory_of_one_row() -> None:
 def test_unknown_system_and_method(tmp_path: Path) -> None:
     with pytest.raises((ValueError, FileNotFoundError), match="nosuch"):
         lilad.simulate("nosuch", [0.0, 0.0], 3)
-    with pytest.raises(ValueError, match="^method: `maml` is a baseline"):
-        lilad.train("sp", "maml", "smoke", out=tmp_path)
+    with pytest.raises(ValueError, match="^method: unknown method `nosuch`: expected icl, lilad, maml or cvar"):
+        lilad.train("sp", "nosuch", "smoke", out=tmp_path)  # type: ignore[call-overload]
+    with pytest.raises(ValueError, match="^seed, resume: apply to icl and lilad; MAML trains"):
+        lilad.train("sp", "maml", "smoke", out=tmp_path, seed=3, resume=True)  # type: ignore[call-overload]
     with pytest.raises(ValueError, match="^x0 needs 2 values for system `sp`, got 3"):
         lilad.simulate("sp", [0.0, 0.0, 0.0], 3)

@@ -3,6 +3,7 @@ one state and a batch, with and without a shift."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -69,11 +70,12 @@ def test_batch_equals_x0_file(which: str, sp_lilad: Path, shifted_lilad: Path, t
         assert len(prediction.certificates) == 5
         summary_py = prediction.summary
         assert summary_py is not None
-        assert summary_py.held == summary["certificates"]["held"]
-        assert summary_py.failed == summary["certificates"]["failed"]
-        assert summary_py.min_gamma == summary["certificates"]["min_gamma"]
+        # The command's JSON leaves out `recheck` without recheck="f64".
+        assert dataclasses.asdict(summary_py) == {"recheck": None, **summary["certificates"]}
     else:
         assert prediction.gamma is None and prediction.V is None and prediction.summary is None
+        assert summary["certificates"] is None
+    assert dataclasses.asdict(prediction.divergence) == summary["divergence"]
 
 
 @pytest.mark.parametrize("which", ["icl", "lilad", "icl-shifted", "lilad-shifted"])
@@ -113,3 +115,4 @@ def test_float32_and_strided_inputs_are_the_values_they_hold(sp_lilad: Path) -> 
     prediction = model.adapt(context32).predict(strided[:, ::2], STEPS)
     assert same_bits(prediction.states, reference.states)
     assert prediction.states.flags.writeable and prediction.states.dtype == np.float64
+

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 import lilad
+import conftest
 from conftest import run_cli
 
 
@@ -91,3 +92,36 @@ def test_evaluate_equals_lilad_evaluate(shifted_pool: Path, shifted_lilad: Path,
     report = lilad.evaluate(lilad.load_pool(shifted_pool), [lilad.load(m) for m in models])
     assert report == cli
     assert [m["method"] for m in report["methods"]] == ["lilad", "icl"]
+
+
+def test_a_pool_never_saved_evaluates_as_its_file_does(shifted_pool: Path, shifted_lilad: Path,
+                                                      recorded_dir: Path) -> None:
+    """The same trajectories as a pool in memory: the same scores, the pool named as in memory."""
+    models = [lilad.load(shifted_lilad / "model")]
+    saved = lilad.evaluate(lilad.load_pool(shifted_pool), models)
+    built = lilad.pool_from_dir(recorded_dir, shift=conftest.SHIFT, holdout=1)
+    assert built.path is None
+    report = lilad.evaluate(built, models)
+    assert report["pool"] == f"{built.system} (in memory)"
+    assert {k: v for k, v in report.items() if k != "pool"} == {
+        k: v for k, v in saved.items() if k != "pool"
+    }
+
+
+def test_baselines_equal_lilad_train(shifted_pool: Path, work: Path, tmp_path: Path) -> None:
+    """MAML and CVaR from Python on a recorded pool: the evaluation of each equals that of the
+    model `lilad train --method` trains with the same pool and profile."""
+    pool = lilad.load_pool(shifted_pool)
+    for method in ("maml", "cvar"):
+        cli_dir = tmp_path / f"cli-{method}"
+        run_cli("train", "--pool", shifted_pool, "--method", method, "--profile", "smoke",
+                "--out", cli_dir, "--quiet")
+        baseline = lilad.train(pool, method, "smoke", out=tmp_path / f"py-{method}",
+                               show_progress=False)
+        assert baseline == lilad.Baseline(method=method, path=tmp_path / f"py-{method}")
+        ours, theirs = (lilad.evaluate(pool, [m]) for m in (baseline, cli_dir))
+        for report in (ours, theirs):
+            for row in report["methods"] + report["trajectories"]:
+                row.pop("model", None)
+        assert ours["methods"] == theirs["methods"], method
+        assert ours["trajectories"] == theirs["trajectories"], method

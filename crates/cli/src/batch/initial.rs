@@ -3,7 +3,7 @@
 //!
 //! A state is refused when a value is not finite, or is not finite once moved into the
 //! model's `f32` coordinates the way [`lilad_certify::InContextMethod`] moves it
-//! (`((x - x*) as f32) / s`): a `1e39` would become `inf` only inside a chunk, after the work
+//! (`((x - x*) as f32) / s`, checked by [`ModelRange`]): a `1e39` would become `inf` only inside a chunk, after the work
 //! of the chunks before it. The error names the file, the row and the column, 1-based: for a
 //! CSV file the file's own line numbers (the header and comment lines counted, as an editor
 //! shows them), for a `.npy` file the row of the array, with its NumPy index.
@@ -11,80 +11,22 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Result, bail, ensure};
+use lilad_certify::ModelRange;
 use lilad_dataset::npy::NpyRows;
 use lilad_dataset::recorded::{CsvRow, CsvRows};
 
 /// Rows a block of the checking pass reads from a `.npy` file.
 const CHECK_BLOCK: usize = 1 << 16;
 
-/// How the model takes a state in: shifted by its pool's `x*` (when it has one), cast to `f32`,
-/// divided by its state scale.
-pub struct ModelRange<'a> {
-    /// The model's `x*` ([`lilad_lyapunov::TrainedModel`]'s `info.shift`).
-    pub shift: Option<&'a [f64]>,
-    /// The model's state scale `s`.
-    pub scale: &'a [f32],
-}
-
-impl ModelRange<'_> {
-    /// Why value `v` of coordinate `k` cannot start a rollout, if it cannot. The arithmetic is
-    /// `scaled_initial_states`' in `lilad_certify`: `(v - x*_k) as f32`, then `/ s_k` in `f32`.
-    fn refuse(&self, k: usize, v: f64) -> Option<String> {
-        if !v.is_finite() {
-            return Some("not a finite number".into());
-        }
-        let x = match self.shift {
-            Some(shift) => (v - shift[k]) as f32,
-            None => v as f32,
-        };
-        if (x / self.scale[k]).is_finite() {
-            return None;
-        }
-        let (s, limit) = (
-            self.scale[k],
-            f64::from(f32::MAX) * f64::from(self.scale[k]),
-        );
-        Some(match self.shift {
-            Some(shift) => format!(
-                "beyond the model's float32 range once shifted by its x* ({}) and divided by \
-                 its state scale ({s}): |x - x*| must stay below about {limit:.3e}",
-                shift[k]
-            ),
-            None => format!(
-                "beyond the model's float32 range once divided by its state scale ({s}): |x| \
-                 must stay below about {limit:.3e}"
-            ),
-        })
-    }
-
-    /// `state` (`[d]`) refused at its first bad value, `place(k)` naming where value `k` is
-    /// and `fix` saying what to do.
-    fn check(&self, state: &[f64], place: impl Fn(usize) -> String, fix: &str) -> Result<()> {
-        for (k, &v) in state.iter().enumerate() {
-            if let Some(why) = self.refuse(k, v) {
-                bail!("{}: {} is {why}; {fix}", place(k), number(v));
-            }
-        }
-        Ok(())
-    }
-}
-
-/// `v` as a person writes it: `0.25`, `1e39`.
-fn number(v: f64) -> String {
-    if v != 0.0 && !(1e-5..1e16).contains(&v.abs()) {
-        format!("{v:e}")
-    } else {
-        v.to_string()
-    }
-}
-
 /// `--x0`, checked as a state of `--x0-file` is.
 pub fn check_x0(range: &ModelRange<'_>, x0: &[f64]) -> Result<()> {
-    range.check(
-        x0,
-        |k| format!("--x0: value {}", k + 1),
-        "give a state within that range",
-    )
+    range
+        .check(
+            x0,
+            |k| format!("--x0: value {}", k + 1),
+            "give a state within that range",
+        )
+        .map_err(anyhow::Error::msg)
 }
 
 /// What to do with a bad row of a file.
@@ -174,7 +116,9 @@ impl InitialStates {
                     if row.values.len() != d {
                         return Err(wide(row.values.len()));
                     }
-                    range.check(row.values, |k| csv_place(&path, &row, k), FIX_ROW)?;
+                    range
+                        .check(row.values, |k| csv_place(&path, &row, k), FIX_ROW)
+                        .map_err(anyhow::Error::msg)?;
                     count += 1;
                 }
                 Ok(count)
@@ -212,7 +156,9 @@ impl InitialStates {
                         row.line(),
                         row.values.len()
                     );
-                    range.check(row.values, |k| csv_place(path, &row, k), FIX_ROW)?;
+                    range
+                        .check(row.values, |k| csv_place(path, &row, k), FIX_ROW)
+                        .map_err(anyhow::Error::msg)?;
                     values.extend_from_slice(row.values);
                 }
                 *next += count;
@@ -240,7 +186,9 @@ fn check_npy_rows(
                 k + 1
             )
         };
-        range.check(state, place, FIX_ROW)?;
+        range
+            .check(state, place, FIX_ROW)
+            .map_err(anyhow::Error::msg)?;
     }
     Ok(())
 }

@@ -25,16 +25,15 @@
 mod initial;
 mod limits;
 mod output;
-mod summary;
 
 use std::path::Path;
 
 use anyhow::{Result, bail};
 use lilad_certify::{AdaptedInContext, InContextRollout};
 
-pub use initial::{InitialStates, ModelRange, check_x0};
+pub use initial::{InitialStates, check_x0};
+pub use lilad_certify::{CertificateSummary, DivergenceSummary, ModelRange};
 pub use limits::check_steps;
-pub use summary::{CertificateSummary, DivergenceSummary};
 
 use output::Outputs;
 

@@ -36,7 +36,7 @@ import os
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, NamedTuple, Sequence, Union
+from typing import Any, Callable, Literal, Mapping, NamedTuple, Sequence, Union, overload
 
 import numpy as np
 import numpy.typing as npt
@@ -45,8 +45,10 @@ from . import _lilad
 
 __all__ = [
     "Adapted",
+    "Baseline",
     "Certificate",
     "CertificateSummary",
+    "DivergenceSummary",
     "Model",
     "Pool",
     "Prediction",
@@ -348,30 +350,47 @@ class Certificate:
 @dataclass(frozen=True)
 class CertificateSummary:
     """The certificates of a prediction's rollouts, as ``lilad predict --x0-file`` sums
-    them up."""
+    them up in its JSON (``certificates``)."""
 
     held: int
     failed: int
     failed_states: list[int]
+    """The first rollouts (up to 100) whose certificate fails, by row of ``x0`` (0-based)."""
     mean_attenuated_fraction: float
     min_gamma: float
     max_ratio: float
     fallback_steps: int
     band_steps: int
+    band: float
+    precision: str
+    recheck: dict[str, Any] | None = None
+    """With ``recheck="f64"``: ``differ``, the rollouts whose two verdicts differ, and
+    ``first``, the first of them."""
 
     @staticmethod
-    def _of(certificates: Sequence[Certificate]) -> CertificateSummary:
-        failed = [i for i, c in enumerate(certificates) if not c.holds]
-        n = max(len(certificates), 1)
-        return CertificateSummary(
-            held=len(certificates) - len(failed),
-            failed=len(failed),
-            failed_states=failed,
-            mean_attenuated_fraction=sum(c.attenuated_fraction for c in certificates) / n,
-            min_gamma=min((c.min_gamma for c in certificates), default=1.0),
-            max_ratio=max((c.max_ratio for c in certificates), default=0.0),
-            fallback_steps=sum(c.fallback_steps for c in certificates),
-            band_steps=sum(c.band_steps for c in certificates),
+    def _of(fields: Mapping[str, Any]) -> CertificateSummary:
+        known = {k: v for k, v in fields.items() if k in CertificateSummary.__dataclass_fields__}
+        return CertificateSummary(**known)
+
+
+@dataclass(frozen=True)
+class DivergenceSummary:
+    """The rollouts that diverged, as the evaluation counts them (a state not finite, or the
+    last farther from the equilibrium than the first; for a model with a shift, measured from
+    its ``x*``): ``lilad predict --x0-file``'s ``divergence``."""
+
+    diverged: int
+    rollouts: int
+    diverged_states: list[dict[str, Any]]
+    """The first (up to 100): ``row`` of ``x0`` (0-based) and ``first_non_finite_step``
+    (``None`` where every state is finite)."""
+
+    @staticmethod
+    def _of(fields: Mapping[str, Any]) -> DivergenceSummary:
+        return DivergenceSummary(
+            diverged=int(fields["diverged"]),
+            rollouts=int(fields["rollouts"]),
+            diverged_states=list(fields["diverged_states"]),
         )
 
 
@@ -381,7 +400,8 @@ class Prediction:
 
     ``states`` is ``[S, steps + 1, d]``; for LILAD ``gamma`` is ``[S, steps]``, ``V``
     ``[S, steps + 1]`` (in the model's coordinates, ``x - x*`` and scaled; ``V_f64`` beside it
-    with ``recheck="f64"``) and ``certificates`` one a rollout; ICL has none of them."""
+    with ``recheck="f64"``), ``certificates`` one a rollout and ``summary`` their sum; ICL has
+    none of them. ``divergence`` counts the rollouts that diverged, for either model."""
 
     method: str
     context_pairs: int
@@ -389,14 +409,10 @@ class Prediction:
     gamma: npt.NDArray[np.float64] | None
     V: npt.NDArray[np.float64] | None
     V_f64: npt.NDArray[np.float64] | None
+    divergence: DivergenceSummary
+    summary: CertificateSummary | None = None
+    """The certificates summed up (LILAD), ``None`` for ICL."""
     certificates: list[Certificate] = field(default_factory=list)
-
-    @property
-    def summary(self) -> CertificateSummary | None:
-        """The certificates summed up (LILAD), ``None`` for ICL."""
-        if self.gamma is None:
-            return None
-        return CertificateSummary._of(self.certificates)
 
 
 class Adapted:
@@ -418,7 +434,10 @@ class Adapted:
         """Rollouts of ``steps`` steps from one state ``[d]`` or states ``[S, d]`` (``S = 1``
         for one state): certified for LILAD, plain for ICL. The same arrays, bit for bit, as
         ``lilad predict --x0`` or ``--x0-file`` on the same model, context and states."""
-        states, gamma, v, v_f64, certificates, pairs = self._inner.predict(_array(x0), int(steps))
+        states, gamma, v, v_f64, certificates, summaries, pairs = self._inner.predict(
+            _array(x0), int(steps)
+        )
+        summed = json.loads(summaries)
         parsed: list[Certificate] = []
         if certificates is not None:
             for entry in json.loads(certificates):
@@ -438,6 +457,10 @@ class Adapted:
             gamma=gamma,
             V=v,
             V_f64=v_f64,
+            divergence=DivergenceSummary._of(summed["divergence"]),
+            summary=None
+            if summed["certificates"] is None
+            else CertificateSummary._of(summed["certificates"]),
             certificates=parsed,
         )
 
@@ -579,6 +602,52 @@ def _progress_of(progress: ProgressCallback | None, show: bool) -> tuple[Any, _B
     return send, bars
 
 
+@dataclass(frozen=True)
+class Baseline:
+    """A trained MAML or CVaR model (its run directory): :func:`evaluate` scores it beside
+    the in-context models, as ``lilad evaluate --model DIR`` does."""
+
+    method: str
+    path: Path
+
+
+_BASELINES = ("maml", "cvar")
+
+
+@overload
+def train(
+    pool_or_system: Pool | PathLike,
+    method: Literal["icl", "lilad"] = "lilad",
+    profile: str = "quick",
+    *,
+    out: PathLike,
+    seed: int | None = None,
+    beta: float | None = None,
+    config: PathLike | None = None,
+    resume: bool = False,
+    progress: ProgressCallback | None = None,
+    show_progress: bool = True,
+    backend: str | None = None,
+    pools: PathLike | None = None,
+    dynamics_from: PathLike | None = None,
+    from_scratch: bool = False,
+) -> Model: ...
+
+
+@overload
+def train(
+    pool_or_system: Pool | PathLike,
+    method: Literal["maml", "cvar"],
+    profile: str = "quick",
+    *,
+    out: PathLike,
+    progress: ProgressCallback | None = None,
+    show_progress: bool = True,
+    backend: str | None = None,
+    pools: PathLike | None = None,
+) -> Baseline: ...
+
+
 def train(
     pool_or_system: Pool | PathLike,
     method: str = "lilad",
@@ -595,10 +664,13 @@ def train(
     pools: PathLike | None = None,
     dynamics_from: PathLike | None = None,
     from_scratch: bool = False,
-) -> Model:
-    """``lilad train --method icl|lilad`` into the run directory ``out``: on a system (a
+) -> Model | Baseline:
+    """``lilad train --method METHOD`` into the run directory ``out``: on a system (a
     built-in name or a TOML path; its pool generated and cached under ``pools``, by default
-    ``results/pools``) or on a :class:`Pool`. Returns the trained model of ``out/model``.
+    ``results/pools``) or on a :class:`Pool`. Returns the trained model of ``out/model`` for
+    ``icl`` and ``lilad``, a :class:`Baseline` for ``maml`` and ``cvar`` (trained on the pool
+    and split of the profile's in-context runs with the profile's own settings, which take
+    none of ``seed``, ``beta``, ``config``, ``resume``, ``dynamics_from``, ``from_scratch``).
 
     ``profile`` is ``smoke``, ``quick`` or ``paper``; ``config`` a training TOML replacing
     it; ``seed`` replaces its seed; ``beta`` the decrease rate (by default the system's, or
@@ -610,6 +682,37 @@ def train(
         system_arg, pool_arg = None, pool_or_system._inner
     else:
         system_arg, pool_arg = os.fspath(pool_or_system), None
+    if method in _BASELINES:
+        given = {
+            "seed": seed is not None,
+            "beta": beta is not None,
+            "config": config is not None,
+            "resume": resume,
+            "dynamics_from": dynamics_from is not None,
+            "from_scratch": from_scratch,
+        }
+        named = [name for name, set_ in given.items() if set_]
+        if named:
+            raise ValueError(
+                f"{', '.join(named)}: apply to icl and lilad; {method.upper()} trains with the "
+                "profile's settings and restarts (its runs take seconds)"
+            )
+        send, bars = _progress_of(progress, show_progress)
+        try:
+            path = _lilad.train_baseline(
+                system_arg,
+                pool_arg,
+                method=method,
+                out=os.fspath(out),
+                profile=profile,
+                backend=backend,
+                pools=None if pools is None else os.fspath(pools),
+                progress=send,
+            )
+        finally:
+            if bars is not None:
+                bars.close()
+        return Baseline(method=method, path=Path(path))
     send, bars = _progress_of(progress, show_progress)
     try:
         inner = _lilad.train(
@@ -636,7 +739,7 @@ def train(
 
 def evaluate(
     pool: Pool | PathLike,
-    models: Sequence[Model | PathLike],
+    models: Sequence[Model | Baseline | PathLike],
     *,
     stable_linear: bool = False,
     context_pairs: int | None = None,
@@ -646,26 +749,26 @@ def evaluate(
     """``lilad evaluate``: the models scored on the pool's held-out trajectories (one step and
     open loop, MAE, RMSE, divergence, LILAD's certificates), as ``evaluation.json`` holds
     them: ``methods`` one summary a model and ``trajectories`` one row a model and
-    trajectory, lists of flat dicts that ``pandas.DataFrame`` takes. A :class:`Pool` must
-    have a file (loaded, or saved with :meth:`Pool.save`)."""
+    trajectory, lists of flat dicts that ``pandas.DataFrame`` takes. A :class:`Pool` with a
+    file (loaded, or saved with :meth:`Pool.save`) is named by its file in the report, one
+    never saved as ``<system> (in memory)``."""
+    pool_arg: Any
     if isinstance(pool, Pool):
-        if pool.path is None:
-            raise ValueError(
-                "pool: evaluation reads the pool from its file; save it first (pool.save(path))"
-            )
-        pool_path = os.fspath(pool.path)
+        pool_arg = pool._inner if pool.path is None else os.fspath(pool.path)
     else:
-        pool_path = os.fspath(pool)
+        pool_arg = os.fspath(pool)
     dirs: list[str] = []
     for model in models:
         if isinstance(model, Model):
             if model.path is None:
                 raise ValueError("models: a model without a directory cannot be evaluated")
             dirs.append(os.fspath(model.path))
+        elif isinstance(model, Baseline):
+            dirs.append(os.fspath(model.path))
         else:
             dirs.append(os.fspath(model))
     report: dict[str, Any] = json.loads(
-        _lilad.evaluate_json(pool_path, dirs, stable_linear, context_pairs, gamma_mode, backend)
+        _lilad.evaluate_json(pool_arg, dirs, stable_linear, context_pairs, gamma_mode, backend)
     )
     return report
 

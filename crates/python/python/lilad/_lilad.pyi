@@ -91,7 +91,7 @@ class Adapted:
     def context_pairs(self) -> int: ...
     def predict(
         self, x0: Any, steps: int
-    ) -> tuple[_Array, _Array | None, _Array | None, _Array | None, str | None, int]: ...
+    ) -> tuple[_Array, _Array | None, _Array | None, _Array | None, str | None, str, int]: ...
 
 def train(
     system: str | None = None,
@@ -110,8 +110,19 @@ def train(
     from_scratch: bool = False,
     progress: _Progress | None = None,
 ) -> Model: ...
+def train_baseline(
+    system: str | None = None,
+    pool: Pool | None = None,
+    *,
+    method: str,
+    out: str,
+    profile: str = "quick",
+    backend: str | None = None,
+    pools: str | None = None,
+    progress: _Progress | None = None,
+) -> str: ...
 def evaluate_json(
-    pool: str,
+    pool: str | Pool,
     models: list[str],
     stable_linear: bool = False,
     context_pairs: int | None = None,

@@ -1,7 +1,11 @@
-//! What a batch's rollouts say, in the JSON on stdout: LILAD's certificates, and for every
-//! model the rollouts that diverged.
+//! What a batch of rollouts says: LILAD's certificates summed up, and for every model the
+//! rollouts that diverged.
+//!
+//! `lilad predict --x0-file` writes both in its JSON, and a caller that rolls out states in
+//! chunks adds each rollout as it comes ([`CertificateSummary::add`],
+//! [`DivergenceSummary::add`]), in the order of its initial states: a row is its index there.
 
-use lilad_certify::{Certificate, InContextRollout};
+use crate::{Certificate, InContextRollout};
 use serde::Serialize;
 
 /// Rows a summary lists at most.
@@ -157,7 +161,7 @@ impl DivergenceSummary {
         }
     }
 
-    /// `rollouts: 3 of 10 diverged (...)`: the stderr line.
+    /// `divergence: 3 of 10 rollouts DIVERGED (...)`: the line a report prints.
     pub fn line(&self) -> String {
         let rows: Vec<String> = self
             .diverged_states
