@@ -5,12 +5,12 @@
 //! layer (`python/lilad/__init__.py`) gives the calls their documented signatures, turns the
 //! JSON documents returned here into Python data and drives the progress bars.
 //!
-//! - Arrays come in as float32 or float64 numpy arrays of any memory order ([`arrays`]) and
+//! - Arrays come in as float32 or float64 numpy arrays of any memory order (`arrays.rs`) and
 //!   go out as owned float64 arrays.
 //! - A user's mistake raises `ValueError` (`FileNotFoundError` for a missing file,
 //!   `TypeError` for a wrong element type) with the message the command line gives, never a
-//!   panic ([`errors`]).
-//! - Long calls release the GIL; training also watches for Ctrl-C ([`run`]).
+//!   panic (`errors.rs`).
+//! - Long calls release the GIL; training also watches for Ctrl-C (`run.rs`).
 
 mod arrays;
 mod errors;
