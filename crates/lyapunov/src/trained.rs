@@ -103,7 +103,9 @@ pub struct TrainedInfo {
     /// `cargo xtask beta` for a recorded pool); absent for the built-in systems.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub beta_source: Option<String>,
-    /// Steps trained.
+    /// The step of its schedule the run ended at: every step LILAD ran (`G`'s and `V`'s), and
+    /// for an ICL on LILAD's schedule (the matched ICL) the position in that schedule, the
+    /// `V` steps it skips counted (2500 where it ran 1000 steps of `G`).
     pub steps: u64,
     /// Scale of the coordinates the models see.
     pub scale: StateScale,
