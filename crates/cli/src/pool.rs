@@ -115,21 +115,12 @@ fn check_equilibrium(args: &Args, set: &TrajectorySet) -> Result<()> {
     if check.settles_near_origin() {
         return Ok(());
     }
-    let settle = check
-        .final_mean
-        .iter()
-        .zip(&set.shift)
-        .map(|(m, s)| format!("{:.4}", m + s))
-        .collect::<Vec<_>>()
-        .join(",");
     let message = format!(
-        "{}: the trajectories do not settle near the origin: their last rows average {:.3} \
-         from it, against a typical |x| of {:.3}. The method needs the equilibrium at the \
-         origin (f(0) = 0): pass it with --shift (the last rows' mean, in the files' \
-         coordinates, is --shift {settle}), or --allow-offset to build the pool anyway",
+        "{}: {}: pass it with --shift (the last rows' mean, in the files' coordinates, is \
+         --shift {}), or --allow-offset to build the pool anyway",
         args.from.display(),
-        check.final_mean_norm,
-        check.rms_norm
+        check.finding(),
+        check.settling_point(&set.shift, ",")
     );
     if args.allow_offset {
         eprintln!("warning: {message}");

@@ -128,6 +128,29 @@ impl EquilibriumCheck {
     pub fn settles_near_origin(&self) -> bool {
         self.final_mean_norm <= Self::TOLERANCE * self.rms_norm
     }
+
+    /// The shift that would move the settling point to the origin, in the data's own
+    /// coordinates (`shift` already applied added back), each value to 4 decimals and joined
+    /// by `separator`.
+    pub fn settling_point(&self, shift: &[f64], separator: &str) -> String {
+        self.final_mean
+            .iter()
+            .zip(shift)
+            .map(|(m, s)| format!("{:.4}", m + s))
+            .collect::<Vec<_>>()
+            .join(separator)
+    }
+
+    /// `the trajectories do not settle near the origin: ...`, what the check found, for the
+    /// error or warning of a front end that then says how to fix it.
+    pub fn finding(&self) -> String {
+        format!(
+            "the trajectories do not settle near the origin: their last rows average {:.3} \
+             from it, against a typical |x| of {:.3}. The method needs the equilibrium at the \
+             origin (f(0) = 0)",
+            self.final_mean_norm, self.rms_norm
+        )
+    }
 }
 
 /// The file extensions read as trajectories.

@@ -125,21 +125,12 @@ fn recorded_pool(
     }
     let check = set.equilibrium_check();
     if !check.settles_near_origin() {
-        let settle = check
-            .final_mean
-            .iter()
-            .zip(&set.shift)
-            .map(|(m, s)| format!("{:.4}", m + s))
-            .collect::<Vec<_>>()
-            .join(", ");
         let message = format!(
-            "{}: the trajectories do not settle near the origin: their last rows average \
-             {:.3} from it, against a typical |x| of {:.3}. The method needs the equilibrium \
-             at the origin (f(0) = 0): pass it with shift (the last rows' mean, in the data's \
-             coordinates, is shift=[{settle}]), or allow_offset=True to build the pool anyway",
+            "{}: {}: pass it with shift (the last rows' mean, in the data's coordinates, is \
+             shift=[{}]), or allow_offset=True to build the pool anyway",
             set.source.display(),
-            check.final_mean_norm,
-            check.rms_norm
+            check.finding(),
+            check.settling_point(&set.shift, ", ")
         );
         if !options.allow_offset {
             return Err(value_error(message));
