@@ -290,7 +290,7 @@ impl LocalSlurm {
     /// own stops a hung run).
     fn wait(&self, ids: &str) {
         while !self.run("squeue", &["-h", "-j", ids]).trim().is_empty() {
-            std::thread::sleep(std::time::Duration::from_secs(2));
+            std::thread::sleep(std::time::Duration::from_millis(500));
         }
     }
 }
@@ -302,6 +302,39 @@ impl Drop for LocalSlurm {
             .status();
     }
 }
+
+/// A child process, killed if it is still running when dropped (a failed assertion).
+struct Running(Option<std::process::Child>);
+
+impl Running {
+    /// Waits for the process and collects what it printed.
+    fn wait(mut self) -> Output {
+        self.0.take().unwrap().wait_with_output().unwrap()
+    }
+}
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        if let Some(child) = &mut self.0 {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
+
+/// What a single-process run of the smoke profile writes under `<out>/smoke/`.
+const SMOKE_OUTPUTS: [&str; 10] = [
+    "table1.md",
+    "table1.csv",
+    "table1.json",
+    "manifest.json",
+    "stress.md",
+    "stress.csv",
+    "stress.json",
+    "figures/figure1.png",
+    "figures/figure2.svg",
+    "figures/figure3.png",
+];
 
 /// Needs root and Debian's slurm-wlm and munge: `.ci/run` installs them and runs it with
 /// `--ignored`.
@@ -332,22 +365,36 @@ fn the_smoke_matrix_through_slurm_writes_the_single_process_tables() {
         .unwrap_or_else(|| panic!("job ids in\n{text}"))
         .split(',')
         .collect();
+
+    // The single-process run to compare with, beside the jobs rather than after them: each
+    // keeps about 1.7 of two cores busy, so together they finish sooner than one after the
+    // other. Its own directory, so it shares nothing with them.
+    let single = tempfile::tempdir().unwrap();
+    let single_run = Running(Some(
+        Command::new(env!("CARGO_BIN_EXE_lilad"))
+            .args(["reproduce-table1", "--profile", "smoke", "--quiet", "--out"])
+            .arg(single.path())
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    ));
+
     cluster.wait(&ids.join(","));
     let array = cluster.run("scontrol", &["show", "job", ids[0]]);
     let assemble = cluster.run("scontrol", &["show", "job", ids[1]]);
     assert_eq!(array.matches("JobState=COMPLETED").count(), 3, "{array}");
     assert!(assemble.contains("JobState=COMPLETED"), "{assemble}");
 
-    let single = tempfile::tempdir().unwrap();
-    let output = lilad(&[
-        "reproduce-table1",
-        "--profile",
-        "smoke",
-        "--quiet",
-        "--out",
-        single.path().to_str().unwrap(),
-    ]);
+    let output = single_run.wait();
     assert!(output.status.success(), "{}", stderr(&output));
+    // The end-to-end check of the whole smoke profile, every system and method and the stress
+    // sweep (`.ci/run` has no smoke run of its own): every output there, none empty.
+    for name in SMOKE_OUTPUTS {
+        let path = single.path().join("smoke").join(name);
+        let len = std::fs::metadata(&path).map_or(0, |m| m.len());
+        assert!(len > 0, "the smoke run wrote no {}", path.display());
+    }
     let single_tables = tables(single.path());
     assert_eq!(single_tables.len(), 6, "table1.* and stress.*");
     assert_eq!(tables(sharded.path()), single_tables);
