@@ -8,9 +8,9 @@ use lilad_dataset::TaskPool;
 use lilad_experiments::MethodId;
 use lilad_experiments::baselines::BaselineConfig;
 use lilad_experiments::training::{fit_to_pool, pool_for};
-use lilad_experiments::user_runs::{UserRun, UserRunError, train_baseline};
+use lilad_experiments::user_runs::{HintWords, UserRun, train_baseline};
 use lilad_tensor::BackendKind;
-use lilad_trainer::{Method, Profile, TrainConfig, TrainDefaults, TrainError};
+use lilad_trainer::{Method, Profile, TrainConfig, TrainDefaults};
 
 use crate::report::{ReportArgs, Reporter};
 use crate::util::load_system;
@@ -194,7 +194,7 @@ fn train_and_report(
         stop: None,
     };
     let start = Instant::now();
-    let (_, model) = run.train(progress).map_err(run_error)?;
+    let (_, model) = run.train(progress).map_err(|err| err.explained(&HINTS))?;
     eprintln!(
         "trained {} on {system} in {:.1} s: {}",
         config.method.name(),
@@ -204,32 +204,12 @@ fn train_and_report(
     Ok(())
 }
 
-/// A failed run with what was trained where, and what to do in `lilad train`'s flags.
-fn run_error(err: UserRunError) -> anyhow::Error {
-    let what = err.to_string();
-    match err {
-        UserRunError::WarmStart(err) => {
-            err.context("pass the model directory of an ICL you trained with --dynamics-from DIR")
-        }
-        UserRunError::Icl { source, .. } => anyhow::Error::new(*source).context(what).context(
-            "the ICL model a warm-started LILAD starts from (or pass one with --dynamics-from)",
-        ),
-        UserRunError::Run { source, .. } => {
-            let hint = match source.as_ref() {
-                TrainError::OtherRun { .. } => Some("choose another --out"),
-                TrainError::Busy { .. } => Some("wait for it, or choose another --out"),
-                TrainError::Unfinished { .. } => Some("pass --resume to continue it"),
-                TrainError::NonFinite { .. } => Some("rerun with --resume"),
-                _ => None,
-            };
-            let what = match hint {
-                Some(hint) => format!("{what} ({hint})"),
-                None => what,
-            };
-            anyhow::Error::new(*source).context(what)
-        }
-    }
-}
+/// A failed run's hint in `lilad train`'s words.
+const HINTS: HintWords = HintWords {
+    dynamics_from: "--dynamics-from",
+    out: "--out",
+    resume: "--resume",
+};
 
 /// `train --pool FILE`: the profile's settings fitted to the pool's size, `beta` from
 /// `--beta` or the pool's own suggestion.

@@ -88,6 +88,51 @@ pub enum UserRunError {
     },
 }
 
+/// What a front end calls the settings a failed run's hint names: its flags or arguments.
+pub struct HintWords {
+    /// The trained `G` to start from: `--dynamics-from` or `dynamics_from`.
+    pub dynamics_from: &'static str,
+    /// The run directory: `--out` or `out`.
+    pub out: &'static str,
+    /// Continuing a run: `--resume` or `resume=True`.
+    pub resume: &'static str,
+}
+
+impl UserRunError {
+    /// The error with what was trained where and what to do, in `words`.
+    pub fn explained(self, words: &HintWords) -> anyhow::Error {
+        let what = self.to_string();
+        match self {
+            Self::WarmStart(err) => err.context(format!(
+                "pass the model directory of an ICL you trained with {}",
+                words.dynamics_from
+            )),
+            Self::Icl { source, .. } => anyhow::Error::new(*source).context(what).context(format!(
+                "the ICL model a warm-started LILAD starts from (or pass one with {})",
+                words.dynamics_from
+            )),
+            Self::Run { source, .. } => {
+                let hint = match source.as_ref() {
+                    TrainError::OtherRun { .. } => Some(format!("choose another {}", words.out)),
+                    TrainError::Busy { .. } => {
+                        Some(format!("wait for it, or choose another {}", words.out))
+                    }
+                    TrainError::Unfinished { .. } | TrainError::Stopped { .. } => {
+                        Some(format!("pass {} to continue it", words.resume))
+                    }
+                    TrainError::NonFinite { .. } => Some(format!("rerun with {}", words.resume)),
+                    _ => None,
+                };
+                let what = match hint {
+                    Some(hint) => format!("{what} ({hint})"),
+                    None => what,
+                };
+                anyhow::Error::new(*source).context(what)
+            }
+        }
+    }
+}
+
 impl UserRun<'_> {
     /// The warm start's ICL (trained first when needed), then the run. Returns the outcome
     /// and the model's directory (`out/model`).
@@ -211,4 +256,69 @@ pub fn train_baseline(
     };
     config.train(&run)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const WORDS: HintWords = HintWords {
+        dynamics_from: "--g",
+        out: "--dir",
+        resume: "--again",
+    };
+
+    fn run_error(source: TrainError) -> String {
+        let err = UserRunError::Run {
+            method: "lilad",
+            system: "sp".into(),
+            dir: PathBuf::from("runs/sp"),
+            source: Box::new(source),
+        };
+        format!("{:#}", err.explained(&WORDS))
+    }
+
+    #[test]
+    fn a_failed_run_says_what_to_do_in_the_front_ends_words() {
+        let path = PathBuf::from("runs/sp");
+        let unfinished = run_error(TrainError::Unfinished { path: path.clone() });
+        assert!(
+            unfinished
+                .starts_with("training lilad on sp in runs/sp (pass --again to continue it): "),
+            "{unfinished}"
+        );
+        let other = run_error(TrainError::OtherRun {
+            path: path.join("config.toml"),
+        });
+        assert!(
+            other.starts_with("training lilad on sp in runs/sp (choose another --dir): "),
+            "{other}"
+        );
+        let busy = run_error(TrainError::Busy { path });
+        assert!(
+            busy.contains("(wait for it, or choose another --dir)"),
+            "{busy}"
+        );
+
+        let icl = UserRunError::Icl {
+            system: "sp".into(),
+            dir: PathBuf::from("runs/sp/icl"),
+            source: Box::new(TrainError::Busy {
+                path: PathBuf::from("runs/sp/icl"),
+            }),
+        };
+        let icl = format!("{:#}", icl.explained(&WORDS));
+        assert!(
+            icl.starts_with(
+                "the ICL model a warm-started LILAD starts from (or pass one with --g): training \
+                 icl on sp in runs/sp/icl: "
+            ),
+            "{icl}"
+        );
+        let warm = UserRunError::WarmStart(anyhow::anyhow!("sizes differ"));
+        assert_eq!(
+            format!("{:#}", warm.explained(&WORDS)),
+            "pass the model directory of an ICL you trained with --g: sizes differ"
+        );
+    }
 }

@@ -10,11 +10,11 @@ use lilad_certify::{CertifyConfig, GammaMode};
 use lilad_dataset::TaskPool;
 use lilad_experiments::evaluate::{EvaluateOptions, evaluate_loaded, evaluate_pool};
 use lilad_experiments::training::{fit_to_pool, pool_for};
-use lilad_experiments::user_runs::{UserRun, UserRunError, train_baseline as train_baseline_run};
+use lilad_experiments::user_runs::{HintWords, UserRun, train_baseline as train_baseline_run};
 use lilad_experiments::{MethodId, Observer};
 use lilad_systems::SystemSpec;
 use lilad_tensor::BackendKind;
-use lilad_trainer::{Method, Profile, TrainConfig, TrainDefaults, TrainError};
+use lilad_trainer::{Method, Profile, TrainConfig, TrainDefaults};
 use pyo3::prelude::*;
 
 use crate::errors::{OrRaise, to_py, value_error};
@@ -209,39 +209,17 @@ impl Plan<'_> {
             resume: self.resume,
             stop: Some(Arc::clone(stop)),
         };
-        let (outcome, dir) = run.train(observer).map_err(run_error)?;
+        let (outcome, dir) = run.train(observer).map_err(|err| err.explained(&HINTS))?;
         Ok((outcome.model, dir))
     }
 }
 
-/// A failed run with what was trained where, and what to do in `lilad.train`'s arguments.
-fn run_error(err: UserRunError) -> anyhow::Error {
-    let what = err.to_string();
-    match err {
-        UserRunError::WarmStart(err) => {
-            err.context("pass the model directory of an ICL you trained with dynamics_from")
-        }
-        UserRunError::Icl { source, .. } => anyhow::Error::new(*source).context(what).context(
-            "the ICL model a warm-started LILAD starts from (or pass one with dynamics_from)",
-        ),
-        UserRunError::Run { source, .. } => {
-            let hint = match source.as_ref() {
-                TrainError::OtherRun { .. } => Some("choose another out"),
-                TrainError::Busy { .. } => Some("wait for it, or choose another out"),
-                TrainError::Unfinished { .. } | TrainError::Stopped { .. } => {
-                    Some("pass resume=True to continue it")
-                }
-                TrainError::NonFinite { .. } => Some("rerun with resume=True"),
-                _ => None,
-            };
-            let what = match hint {
-                Some(hint) => format!("{what} ({hint})"),
-                None => what,
-            };
-            anyhow::Error::new(*source).context(what)
-        }
-    }
-}
+/// A failed run's hint in `lilad.train`'s words.
+const HINTS: HintWords = HintWords {
+    dynamics_from: "dynamics_from",
+    out: "out",
+    resume: "resume=True",
+};
 
 /// `lilad train --method maml|cvar`: the baseline trained into `out` on the pool and split of
 /// the profile's in-context runs; returns `out`. A finished model there is loaded, not
