@@ -73,7 +73,8 @@ pub fn train(
         "lilad" => Method::Lilad,
         "maml" | "cvar" => {
             return Err(value_error(format!(
-                "method: `{method}` is a baseline: train it with lilad.train_baseline"
+                "method: `{method}` is a baseline: _lilad.train_baseline trains it (lilad.train \
+                 sends it there)"
             )));
         }
         other => {

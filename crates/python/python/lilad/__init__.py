@@ -34,9 +34,20 @@ from __future__ import annotations
 import json
 import os
 import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Literal, Mapping, NamedTuple, Sequence, Union, overload
+from typing import (
+    Any,
+    Callable,
+    Iterator,
+    Literal,
+    Mapping,
+    NamedTuple,
+    Sequence,
+    Union,
+    overload,
+)
 
 import numpy as np
 import numpy.typing as npt
@@ -589,7 +600,12 @@ class _Bars:
         self._bars.clear()
 
 
-def _progress_of(progress: ProgressCallback | None, show: bool) -> tuple[Any, _Bars | None]:
+@contextmanager
+def _progress_of(
+    progress: ProgressCallback | None, show: bool
+) -> Iterator[Callable[[str, str, int, int, str], None]]:
+    """The callback a long call reports through: to ``progress``, or to tqdm bars (when
+    ``show``), closed when the call ends however it ends."""
     bars = _Bars() if show and progress is None else None
 
     def send(kind: str, label: str, position: int, total: int, message: str) -> None:
@@ -599,7 +615,11 @@ def _progress_of(progress: ProgressCallback | None, show: bool) -> tuple[Any, _B
         if bars is not None:
             bars(event)
 
-    return send, bars
+    try:
+        yield send
+    finally:
+        if bars is not None:
+            bars.close()
 
 
 @dataclass(frozen=True)
@@ -697,8 +717,7 @@ def train(
                 f"{', '.join(named)}: apply to icl and lilad; {method.upper()} trains with the "
                 "profile's settings and restarts (its runs take seconds)"
             )
-        send, bars = _progress_of(progress, show_progress)
-        try:
+        with _progress_of(progress, show_progress) as send:
             path = _lilad.train_baseline(
                 system_arg,
                 pool_arg,
@@ -709,12 +728,8 @@ def train(
                 pools=None if pools is None else os.fspath(pools),
                 progress=send,
             )
-        finally:
-            if bars is not None:
-                bars.close()
         return Baseline(method=method, path=Path(path))
-    send, bars = _progress_of(progress, show_progress)
-    try:
+    with _progress_of(progress, show_progress) as send:
         inner = _lilad.train(
             system_arg,
             pool_arg,
@@ -731,9 +746,6 @@ def train(
             from_scratch=from_scratch,
             progress=send,
         )
-    finally:
-        if bars is not None:
-            bars.close()
     return Model(inner)
 
 
@@ -792,8 +804,7 @@ def reproduce_table1(
     in the cache under ``out``), evaluated, the tables, the stress sweep (unless
     ``skip_stress``) and the figures written to ``out/<profile>/``. Returns the table as
     ``table1.json`` holds it."""
-    send, bars = _progress_of(progress, show_progress)
-    try:
+    with _progress_of(progress, show_progress) as send:
         root = _lilad.reproduce_table1(
             profile=profile,
             systems=None if systems is None else list(systems),
@@ -807,8 +818,5 @@ def reproduce_table1(
             jobs=jobs,
             progress=send,
         )
-    finally:
-        if bars is not None:
-            bars.close()
     table: dict[str, Any] = json.loads((Path(root) / "table1.json").read_text())
     return table
