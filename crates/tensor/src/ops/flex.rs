@@ -313,11 +313,12 @@ impl FusedOps for Flex {
     }
 
     fn fused_gelu(x: FloatTensor<Self>) -> FloatTensor<Self> {
-        match contiguous_f32(x) {
-            Ok(x) => {
-                let mut out = vec![0.0; values(&x).len()];
-                gelu::forward(values(&x), &mut out);
-                flex_tensor(out, x.shape())
+        // In place where no other tensor holds the input (inference: the product before it),
+        // into a copy where one does (training keeps it for the backward pass).
+        match writable_f32(x) {
+            Ok(mut x) => {
+                gelu::forward(values_mut(&mut x));
+                x
             }
             Err(x) => Self::gelu(x),
         }

@@ -16,21 +16,18 @@ use pulp::Arch;
 
 use super::math::{FRAC_1_SQRT_2PI, exp, normal_cdf};
 
-/// `out[i] = gelu(x[i])`.
-#[track_caller]
-pub(crate) fn forward(x: &[f32], out: &mut [f32]) {
-    assert_eq!(x.len(), out.len(), "gelu: input and output lengths differ");
-    Arch::new().dispatch(Gelu { x, out });
+/// `x[i] = gelu(x[i])`, in place.
+pub(crate) fn forward(x: &mut [f32]) {
+    Arch::new().dispatch(Gelu { x });
 }
 
 simd_kernel! {
     struct Gelu<'a> {
-        x: &'a [f32],
-        out: &'a mut [f32],
+        x: &'a mut [f32],
     }
     {
-        for (out, &x) in out.iter_mut().zip(x) {
-            *out = x * normal_cdf(x);
+        for x in x.iter_mut() {
+            *x *= normal_cdf(*x);
         }
     }
 }
@@ -80,9 +77,9 @@ mod tests {
     fn gelu_and_its_derivative_match_the_formulas_in_f64() {
         let x = grid(10.0, 20_001);
         let grad: Vec<f32> = (0..x.len()).map(|i| 1.0 + (i % 7) as f32 * 0.25).collect();
-        let mut value = vec![0.0; x.len()];
+        let mut value = x.clone();
         let mut derivative = vec![0.0; x.len()];
-        forward(&x, &mut value);
+        forward(&mut value);
         backward(&x, &grad, &mut derivative);
         for i in 0..x.len() {
             let xi = x[i] as f64;
@@ -103,6 +100,16 @@ mod tests {
                 "gelu'({xi}) = {}, expected {want_derivative}",
                 derivative[i]
             );
+        }
+    }
+
+    #[test]
+    fn the_vectorised_gelu_is_the_scalar_formula_bit_for_bit() {
+        let x = grid(20.0, 4_001);
+        let mut value = x.clone();
+        forward(&mut value);
+        for (&x, value) in x.iter().zip(&value) {
+            assert_eq!(value.to_bits(), (x * normal_cdf(x)).to_bits(), "gelu({x})");
         }
     }
 
