@@ -10,8 +10,8 @@
 //! - `H(1) < 0`: no attenuation, `gamma = 1`.
 //! - otherwise `H(0) = V(0 | C) - t(x) <= -(B - 2 r) < 0` (`V(0 | C) = 0` exactly), so `H`
 //!   changes sign on `[0, 1]` (the paper's intermediate-value argument) and the search keeps
-//!   `H(lo) < 0 <= H(hi)` until `hi - lo <= tolerance`, returning `lo`: the certified step
-//!   satisfies `V(x_{k+1}) < t(x_k)` strictly, evaluated.
+//!   `H(lo) < 0 <= H(hi)` until `hi - lo <= tolerance` or `-H(lo) <= tolerance t(x)`,
+//!   returning `lo`: the certified step satisfies `V(x_{k+1}) < t(x_k)` strictly, evaluated.
 //! - A non-finite `G(x)` or `V` (a state so large that `f32` overflows): the safe step to the
 //!   origin, `gamma = 0` and the next state exactly `0` whatever `G(x)` is, reported in
 //!   [`GammaBatch::fallback`].
@@ -32,7 +32,11 @@
 //! estimate of the root, moved towards the midpoint and projected into a shrinking interval
 //! about it. On a smooth `H` that converges superlinearly, and it never takes more than one
 //! evaluation beyond bisection's `ceil(log2(1 / tolerance))`, whatever `H` is. A state leaves
-//! the search as soon as its bracket is within the tolerance.
+//! the search as soon as its bracket is within the tolerance, or `V(lo G(x))` is within the
+//! tolerance of the target relative to it: where `V(g G(x)) / g` does not decrease in `g` (`V`
+//! convex along the ray, `V(0) = 0`), `V(lo G(x)) <= (lo / root) t` puts `lo` within the
+//! tolerance of the root too, and the last evaluations, in which the rounding of `V` starts to
+//! decide the sign of `H`, are saved.
 //!
 //! Every state of a batch is searched together on one encoded context: each round is one
 //! batched query of `V` against the cached context, of the states not yet done (no per-state
@@ -141,7 +145,8 @@ impl Precision {
 /// Settings of the attenuator.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CertifyConfig {
-    /// Width of the final bracket `hi - lo`.
+    /// Width of the final bracket `hi - lo`; the search also stops once `V(lo G(x))` is within
+    /// this of its target, relative to the target.
     pub tolerance: f64,
     /// Cap on the search's evaluations of `V` a state (bisection needs
     /// `ceil(log2(1 / tolerance))`, the search at most one more).
@@ -614,8 +619,8 @@ impl<'a> CertifiedModel<'a> {
     }
 
     /// Searches every listed state inside its bracket with `H(lo) < 0 <= H(hi)` until
-    /// `hi - lo <= tolerance` (the ITP method, see the module docs), querying only the
-    /// states not yet done. Returns `(lo, hi, V(lo G(x)), evaluations)` per state.
+    /// `hi - lo <= tolerance` or `-H(lo) <= tolerance t` (the ITP method, see the module docs),
+    /// querying only the states not yet done. Returns `(lo, hi, V(lo G(x)), evaluations)` per state.
     fn search(
         &self,
         context: &EncodedContext,
@@ -713,9 +718,9 @@ struct Bracket {
 }
 
 /// `kappa_1` of the ITP method, relative to the first bracket's width.
-const ITP_KAPPA1: f64 = 0.2;
+pub const ITP_KAPPA1: f64 = 0.2;
 /// `n_0` of the ITP method: evaluations allowed beyond bisection's count.
-const ITP_N0: u32 = 1;
+pub const ITP_N0: u32 = 1;
 
 /// One state's ITP search (interpolate, truncate, project; Oliveira and Takahashi, ACM TOMS
 /// 2021). Each point is the regula falsi estimate, moved towards the midpoint by
@@ -746,9 +751,13 @@ impl Itp {
         }
     }
 
-    /// Whether the bracket is within `tolerance`, or the evaluations are spent.
+    /// Whether the bracket is within `tolerance`, `V(lo G(x))` within `tolerance` of the target
+    /// relative to it (`lo` is then as near the root in `V` as the bracket's width asks of it
+    /// in `g`), or the evaluations are spent. `H(lo) < 0` holds in each case.
     fn done(&self, tolerance: f64) -> bool {
-        self.b.hi - self.b.lo <= tolerance || self.evaluations >= self.n_max
+        self.b.hi - self.b.lo <= tolerance
+            || self.target - f64::from(self.b.v_lo) <= tolerance * self.target
+            || self.evaluations >= self.n_max
     }
 
     /// The next point to evaluate `H` at, strictly inside the bracket.

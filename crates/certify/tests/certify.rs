@@ -1,7 +1,8 @@
 //! The guarantee: for any weights, contexts and states the certified step decreases V.
 
 use lilad_certify::{
-    CertifiedModel, CertifyConfig, CertifyError, GAMMA_CHUNK, GammaBatch, GammaMode, ViolationKind,
+    CertifiedModel, CertifyConfig, CertifyError, EncodedContext, GAMMA_CHUNK, GammaBatch,
+    GammaMode, ViolationKind,
 };
 use lilad_icl_transformer::{InContextTransformer, InContextTransformerConfig};
 use lilad_lyapunov::{LyapunovConfig, LyapunovModel};
@@ -13,6 +14,9 @@ use common::values as lcg;
 
 const D: usize = 3;
 const BETA: f64 = 0.9;
+/// A final bracket's width over the tolerance, at most: `f64` rounding of the search's points
+/// can leave it a few units in the last place above.
+const WIDTH: f64 = 1.0 + 1e-9;
 
 fn tiny(output_dim: usize) -> InContextTransformerConfig {
     common::tiny(D, output_dim)
@@ -120,6 +124,74 @@ proptest! {
     }
 }
 
+/// The paper's bisection of `H(g) = V(g p) - t` from `[0, 1]`, written out here on
+/// [`CertifiedModel::lyapunov_values`]: `halvings` midpoints, the lower end returned.
+fn bisection(
+    model: &CertifiedModel<'_>,
+    ctx: &EncodedContext,
+    p: &[f32],
+    t: f64,
+    halvings: u32,
+) -> f64 {
+    let (mut lo, mut hi) = (0.0f64, 1.0f64);
+    for _ in 0..halvings {
+        let mid = 0.5 * (lo + hi);
+        let scaled: Vec<f32> = p.iter().map(|&v| mid as f32 * v).collect();
+        let v = model.lyapunov_values(ctx, &scaled).unwrap()[0];
+        if v.is_finite() && f64::from(v) < t {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    lo
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(16))]
+
+    /// The search's `gamma` against the bisection's on the same `H`, across scales of states:
+    /// both satisfy the certified inequality `V(gamma G(x)) < t(x)` (evaluated afresh, the
+    /// state alone) at every attenuated state, so the search's holds wherever the bisection's
+    /// does and never fails; it stops with its bracket within the tolerance or `V` within the
+    /// tolerance of the target, in at most one evaluation more than the bisection's.
+    #[test]
+    fn the_search_certifies_wherever_bisection_does_and_never_fails(
+        seed in any::<u64>(),
+        pairs in 1usize..=12,
+        scale in prop_oneof![Just(1e-3f32), Just(0.05f32), Just(1.0f32), Just(30.0f32), Just(1e3f32)],
+        rank in 0usize..=3,
+    ) {
+        let (g, v) = models_with_quadratic(seed, rank);
+        let config = CertifyConfig::default();
+        let halvings = (1.0 / config.tolerance).log2().ceil() as u32;
+        let model = CertifiedModel::new(&g, &v, BETA, config).unwrap();
+        let (cx, cy) = context(seed ^ 5, pairs);
+        let ctx = model.encode(&cx, &cy).unwrap();
+        let states = lcg(seed ^ 6, 12 * D, scale);
+        let batch = model.gamma(&ctx, &states).unwrap();
+        for i in (0..12).filter(|&i| batch.attenuated[i] && !batch.fallback[i]) {
+            let p = &batch.prediction[i * D..(i + 1) * D];
+            let t = model.target(batch.v_state[i]);
+            let at = |gamma: f64| {
+                let scaled: Vec<f32> = p.iter().map(|&v| gamma as f32 * v).collect();
+                f64::from(model.lyapunov_values(&ctx, &scaled).unwrap()[0])
+            };
+            let ours = at(batch.gamma[i]);
+            prop_assert!(ours < t, "state {i}: V(gamma G(x)) = {ours} >= t(x) = {t}");
+            let gap = t - f64::from(batch.v_next[i]);
+            prop_assert!(
+                batch.gamma_upper[i] - batch.gamma[i] <= WIDTH * config.tolerance
+                    || gap <= config.tolerance * t
+            );
+            prop_assert!(batch.iterations[i] <= halvings + 1);
+            // The bisection keeps the same invariant: both hold, at every state.
+            let theirs = bisection(&model, &ctx, p, t, halvings);
+            prop_assert!(at(theirs) < t, "state {i}: the bisection's gamma {theirs} fails");
+        }
+    }
+}
+
 #[test]
 fn gamma_is_one_exactly_where_there_is_no_violation_and_the_bracket_is_tight() {
     let config = CertifyConfig::default();
@@ -163,7 +235,13 @@ fn gamma_is_one_exactly_where_there_is_no_violation_and_the_bracket_is_tight() {
                 seen.1 += 1;
                 assert!(batch.attenuated[i] && batch.gamma[i] < 1.0);
                 let (lo, hi) = (batch.gamma[i], batch.gamma_upper[i]);
-                assert!(hi - lo <= config.tolerance, "bracket [{lo}, {hi}]");
+                // Tight in gamma, or V(lo G(x)) within the tolerance of the target.
+                let gap = target(i) - f64::from(batch.v_next[i]);
+                assert!(
+                    hi - lo <= WIDTH * config.tolerance
+                        || (0.0..=config.tolerance * target(i)).contains(&gap),
+                    "bracket [{lo}, {hi}], t - V(lo G(x)) = {gap}"
+                );
                 // H(lo) < 0 <= H(hi), evaluated afresh.
                 let at = |g: f64| -> f64 {
                     let p: Vec<f32> = prediction[i * D..(i + 1) * D]
@@ -546,15 +624,21 @@ fn the_search_takes_fewer_evaluations_than_bisection_and_at_most_one_more() {
         for i in (0..64).filter(|&i| batch.attenuated[i] && !batch.fallback[i]) {
             let steps = batch.iterations[i];
             assert!(steps <= bisection + 1, "state {i}: {steps} evaluations");
-            assert!(batch.gamma_upper[i] - batch.gamma[i] <= config.tolerance);
+            let t = model.target(batch.v_state[i]);
+            let gap = t - f64::from(batch.v_next[i]);
+            assert!(
+                batch.gamma_upper[i] - batch.gamma[i] <= WIDTH * config.tolerance
+                    || (0.0..=config.tolerance * t).contains(&gap)
+            );
             total += steps;
             count += 1;
         }
     }
     assert!(count > 0);
     let mean = f64::from(total) / f64::from(count);
+    // About 6 on these states (bisection 17): the interpolation and the stop at the target.
     assert!(
-        mean < 0.75 * f64::from(bisection),
+        mean < 0.4 * f64::from(bisection),
         "{mean} evaluations a state on average"
     );
 }
