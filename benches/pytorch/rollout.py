@@ -3,16 +3,21 @@
 
 The same G and V (train_step.py's model; V with a one-output head and the warp
 V = sigma(c tanh(Vraw(x)) - c tanh(Vraw(0))) + eps |x|^2, sigma the smoothed ReLU), the same
-bisection as crates/certify/src/gamma.rs (the same test V(g G(x)) < beta (1 - margin) V(x) in
-float64, the same number of halvings, g cast to float32 before it scales G(x)), and V evaluated
-afresh at every state of the finished trajectories for the certificate. Two forms:
+certified step as crates/certify/src/gamma.rs: the target t(x) = max(beta (1 - margin) V(x), B)
+- 2 r in float64 (r = 8 c eps_f32 the resolution of V, B = 4 r the band), the search for gamma
+with H(lo) < 0 <= H(hi) kept at every evaluation, g cast to float32 before it scales G(x), the
+step to the origin where G(x) or V is not finite, and V evaluated afresh at every state of the
+finished trajectories for the certificate (V(x_{k+1}) <= max(beta V(x_k), B)). The search is
+lilad's, ITP's points; the cached form also runs with the paper's bisection, a fixed number of
+halvings (form cached-bisection), which finds another point of a bracket as narrow. The forms:
 
 - plain: as a PyTorch user writes it, batched under torch.no_grad(): each query is a full
   forward pass over its context and itself (the context repeated for every query, in batches
   of --query-batch queries); its cost grows linearly with the states past one batch, so it
   rolls out the first --plain-states (256) of a case's states and its rate is theirs;
 - cached: the context's keys and values computed once per layer, each query one token
-  attending to them and to itself, as lilad's query path does.
+  attending to them and to itself, as lilad's query path does;
+- cached-bisection: the cached form with the paper's bisection.
 
     python3 benches/pytorch/rollout.py --weights-dir DIR [--threads 2] [--budget 20]
 
@@ -142,40 +147,104 @@ class Models:
         return network + (states * states).sum(1) * warp["eps"]
 
 
-def certified_step(models, states, form):
+def resolution(setup):
+    """r = 8 c eps_f32, the absolute resolution of V in float32 (CertifiedModel::resolution)."""
+    return 8.0 * setup["warp"]["c"] * 2.0**-23
+
+
+def targets(setup, v_state):
+    """t(x) = max(beta (1 - margin) V(x), B) - 2 r in float64, B = 4 r."""
+    r = resolution(setup)
+    scaled = setup["beta"] * (1.0 - setup["margin"]) * v_state.double()
+    return scaled.clamp_min(4.0 * r) - 2.0 * r
+
+
+def bisection(models, p, t, setup, form):
+    """The paper's search: a fixed number of halvings of [0, 1]; the lower end."""
+    torch = models.torch
+    lo = torch.zeros(t.shape[0], dtype=torch.float64)
+    hi = torch.ones(t.shape[0], dtype=torch.float64)
+    for _ in range(setup["halvings"]):
+        mid = 0.5 * (lo + hi)
+        v = models.lyapunov(mid.float()[:, None] * p, form)
+        below = torch.isfinite(v) & (v.double() < t)
+        lo = torch.where(below, mid, lo)
+        hi = torch.where(below, hi, mid)
+    return lo
+
+
+def itp(models, p, t, v_full, setup, form):
+    """lilad's search (gamma.rs, `Itp`): from [0, 1] with V(0) = 0 and V(G(x)) known, the ITP
+    points (regula falsi, truncated towards the midpoint, projected), each narrowing the
+    bracket by the sign of H; a state leaves when its bracket is within the tolerance, V at its
+    lower end is within the tolerance of the target relative to it, or its evaluations are
+    spent. Only the states still searching are queried."""
+    torch = models.torch
+    tol, n0, kappa = setup["tolerance"], setup["itp_n0"], setup["itp_kappa1"]
+    n = t.shape[0]
+    lo = torch.zeros(n, dtype=torch.float64)
+    hi = torch.ones(n, dtype=torch.float64)
+    v_lo = torch.zeros(n, dtype=torch.float64)
+    v_hi = v_full.double()
+    steps = min(setup["halvings"] + n0, setup["max_iterations"])
+    done_after = torch.zeros(n, dtype=torch.int64)
+    while True:
+        active = ((hi - lo > tol) & (t - v_lo > tol * t) & (done_after < steps)).nonzero()[:, 0]
+        if active.numel() == 0:
+            return lo
+        a_lo, a_hi, f_lo = lo[active], hi[active], v_lo[active] - t[active]
+        f_hi = torch.where(torch.isfinite(v_hi[active]), v_hi[active] - t[active],
+                           torch.full_like(a_lo, float("inf")))
+        half = 0.5 * (a_lo + a_hi)
+        usable = torch.isfinite(f_hi) & (f_hi > f_lo)
+        falsi = torch.where(usable, (a_hi * f_lo - a_lo * f_hi) / (f_lo - f_hi), half)
+        sigma = torch.where(half >= falsi, 1.0, -1.0).double()
+        width = a_hi - a_lo
+        delta = kappa * width * width
+        truncated = torch.where(delta <= (half - falsi).abs(), falsi + sigma * delta, half)
+        exponent = (steps - done_after[active]).double()
+        rho = (0.5 * tol * torch.pow(2.0, exponent) - 0.5 * width).clamp_min(0.0)
+        point = torch.where((truncated - half).abs() <= rho, truncated, half - sigma * rho)
+        point = torch.where((point > a_lo) & (point < a_hi), point, half)
+        v = models.lyapunov(point.float()[:, None] * p[active], form).double()
+        below = torch.isfinite(v) & (v < t[active])
+        lo[active] = torch.where(below, point, a_lo)
+        v_lo[active] = torch.where(below, v, v_lo[active])
+        hi[active] = torch.where(below, a_hi, point)
+        v_hi[active] = torch.where(below, v_hi[active], v)
+        done_after[active] += 1
+
+
+def certified_step(models, states, form, search):
     """One certified step of every state: (next states, gamma float64)."""
     torch = models.torch
     setup = models.setup
     prediction = models.query(models.g, states, form)
     v_state = models.lyapunov(states, form)
     v_full = models.lyapunov(prediction, form)
-    target = setup["beta"] * (1.0 - setup["margin"]) * v_state.double()
+    target = targets(setup, v_state)
     finite = torch.isfinite(prediction).all(1) & torch.isfinite(v_state) & torch.isfinite(v_full)
-    to_origin = ~finite | (v_state <= 0)
     gamma = torch.ones(states.shape[0], dtype=torch.float64)
-    gamma[to_origin] = 0.0
-    todo = (~to_origin & (v_full.double() >= target)).nonzero()[:, 0]
+    gamma[~finite] = 0.0
+    todo = (finite & (v_full.double() >= target)).nonzero()[:, 0]
     if todo.numel() > 0:
-        lo = torch.zeros(todo.numel(), dtype=torch.float64)
-        hi = torch.ones(todo.numel(), dtype=torch.float64)
         p, t = prediction[todo], target[todo]
-        for _ in range(setup["halvings"]):
-            mid = 0.5 * (lo + hi)
-            v = models.lyapunov(mid.float()[:, None] * p, form)
-            below = torch.isfinite(v) & (v.double() < t)
-            lo = torch.where(below, mid, lo)
-            hi = torch.where(below, hi, mid)
-        gamma[todo] = lo
-    return prediction * gamma.float()[:, None], gamma
+        if search == "itp":
+            gamma[todo] = itp(models, p, t, v_full[todo], setup, form)
+        else:
+            gamma[todo] = bisection(models, p, t, setup, form)
+    # Exactly the origin where G(x) or V is not finite (0 * inf would be NaN).
+    next_states = torch.where(finite[:, None], prediction * gamma.float()[:, None], 0.0)
+    return next_states, gamma
 
 
-def rollout(models, x0, steps, form, budget):
+def rollout(models, x0, steps, form, search, budget):
     """Certified rollouts of x0 [n, d]: (trajectories [n, k + 1, d], gammas [n, k], k, s)."""
     torch = models.torch
     start = time.perf_counter()
     states, trajectory, gammas = x0, [x0], []
     for _ in range(steps):
-        states, gamma = certified_step(models, states, form)
+        states, gamma = certified_step(models, states, form, search)
         trajectory.append(states)
         gammas.append(gamma)
         if time.perf_counter() - start > budget:
@@ -184,8 +253,9 @@ def rollout(models, x0, steps, form, budget):
     # The certificate: V afresh at every state, the decrease checked at every step.
     n, k1, d = trajectories.shape
     values = models.lyapunov(trajectories.reshape(n * k1, d), form).reshape(n, k1).double()
-    resolution = 8.0 * models.setup["warp"]["c"] * 2.0**-23
-    decrease = values[:, 1:] <= models.setup["beta"] * values[:, :-1] + resolution
+    band = 4.0 * resolution(models.setup)
+    decrease = values[:, 1:] <= (models.setup["beta"] * values[:, :-1]).clamp_min(band)
+    decrease &= torch.isfinite(values).all(1, keepdim=True)
     held = int(decrease.all(1).sum())
     seconds = time.perf_counter() - start
     return trajectories, torch.stack(gammas, dim=1), k1 - 1, seconds, held
@@ -200,9 +270,10 @@ def run_case(torch, models, case, args):
         # measured on the first --plain-states of them.
         x0 = all_x0[: args.plain_states] if form == "plain" else all_x0
         n = x0.shape[0]
+        query, search = ("cached", "bisection") if form == "cached-bisection" else (form, "itp")
         with torch.no_grad():
             trajectories, gammas, steps, seconds, held = rollout(
-                models, x0, case["steps"], form, args.budget
+                models, x0, case["steps"], query, search, args.budget
             )
         rate = n * steps / seconds
         print(
@@ -230,7 +301,9 @@ def parse_args(argv):
     )
     parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads (2)")
     parser.add_argument("--budget", type=float, default=20.0, help="seconds a case may take")
-    parser.add_argument("--forms", default="plain,cached", help="comma-separated: plain, cached")
+    parser.add_argument(
+        "--forms", default="plain,cached", help="comma-separated: plain, cached, cached-bisection"
+    )
     parser.add_argument("--keep", type=int, default=64, help="trajectories returned per case")
     parser.add_argument(
         "--query-batch", type=int, default=256, help="queries per forward pass of the plain form"
@@ -243,8 +316,9 @@ def parse_args(argv):
     args.forms = [form.strip() for form in args.forms.split(",") if form.strip()]
     if not args.sizes:
         parser.error("--sizes: name at least one")
-    if any(form not in ("plain", "cached") for form in args.forms) or not args.forms:
-        parser.error("--forms: choose from plain, cached")
+    forms = ("plain", "cached", "cached-bisection")
+    if any(form not in forms for form in args.forms) or not args.forms:
+        parser.error("--forms: choose from plain, cached, cached-bisection")
     if min(args.threads, args.keep, args.query_batch, args.plain_states) < 1 or args.budget <= 0:
         parser.error("--threads, --keep, --query-batch, --plain-states at least 1, --budget above 0")
     return args

@@ -6,16 +6,19 @@
 //! offset makes nearly every step need bisection). Their weights, the context and the initial
 //! states go to a temporary folder; `benches/pytorch/rollout.py` rolls them out in its two
 //! forms (plain: a full forward pass per query over its context; cached: the context's keys and
-//! values once), and ours runs [`CertifiedModel::rollout`] on the flex backend, on a rayon pool
-//! of the same number of threads as torch's.
+//! values once), both with lilad's search for `gamma` (ITP's points), and the cached form again
+//! with the paper's bisection (cached-bisection); ours runs [`CertifiedModel::rollout`] on the
+//! flex backend, on a rayon pool of the same number of threads as torch's.
 //!
 //! A case rolls out `states` initial states for up to `--rollout-steps` steps; when one step
 //! of ours takes long enough that the steps would pass `--budget` seconds, fewer, the same
 //! number for every form (a PyTorch form that passes the budget stops after the step that
 //! passed it and reports its steps; the plain form, whose cost grows linearly with the states
 //! past one batch of queries, rolls out a case's first 256). Each rate is certified
-//! state-steps per second, the certificate's fresh evaluation of `V` included. Before a time is reported the first
-//! trajectories of each form are checked against ours ([`check_agreement`]).
+//! state-steps per second, the certificate's fresh evaluation of `V` included. Before a time is
+//! reported the first trajectories of the forms with our search are checked against ours
+//! ([`check_agreement`]); the bisection's are another point of each bracket, so only how far
+//! they lie from ours is reported.
 
 use std::path::Path;
 use std::process::{Command, Stdio};
@@ -23,6 +26,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, ensure};
 use lilad_benches::{GAMMA_BETA, GammaBench, StepSize, named_parameters};
+use lilad_certify::gamma::{ITP_KAPPA1, ITP_N0};
 use lilad_certify::{CertifiedModel, CertifyConfig, EncodedContext};
 use lilad_tensor::BackendKind;
 use serde::{Deserialize, Serialize};
@@ -36,6 +40,10 @@ use lilad_experiments::manifest::Machine;
 const SCRIPT: &str = "benches/pytorch/rollout.py";
 /// Initial states of the cases.
 pub const CASES: [usize; 4] = [1, 64, 1024, 8192];
+/// The forms of `rollout.py` a comparison runs.
+const FORMS: &str = "plain,cached,cached-bisection";
+/// The form with the paper's bisection: another search than ours, not checked against it.
+const BISECTION: &str = "cached-bisection";
 /// Trajectories of each case checked against ours.
 const KEEP: usize = 64;
 /// A coordinate of two next states further apart than this, relative to the largest
@@ -136,7 +144,13 @@ struct Setup {
     warp: Warp,
     beta: f64,
     margin: f64,
+    /// The search's settings: the bracket width it stops at, the cap on its evaluations, the
+    /// bisection's count of them and ITP's constants.
+    tolerance: f64,
+    max_iterations: usize,
     halvings: usize,
+    itp_kappa1: f64,
+    itp_n0: u32,
     cases: Vec<SetupCase>,
 }
 
@@ -180,7 +194,7 @@ pub fn run(args: &Args, sizes: &[StepSize], threads: usize) -> Result<()> {
         ours.push(cases);
     }
     let keys: Vec<&str> = sizes.iter().map(|size| size.key).collect();
-    let python = run_python(args, dir.path(), &keys, threads, "plain,cached")?;
+    let python = run_python(args, dir.path(), &keys, threads, FORMS)?;
     let mut reports = Vec::new();
     for (((&size, bench), ours), theirs) in sizes.iter().zip(&benches).zip(ours).zip(&python.sizes)
     {
@@ -303,7 +317,11 @@ pub(crate) fn write_setup(
         },
         beta: GAMMA_BETA,
         margin: config.margin,
+        tolerance: config.tolerance,
+        max_iterations: config.max_iterations,
         halvings: halvings(&config),
+        itp_kappa1: ITP_KAPPA1,
+        itp_n0: ITP_N0,
         cases: cases
             .iter()
             .map(|(case, _)| SetupCase {
@@ -364,14 +382,18 @@ fn compare_size(
         let ours_rate = (case.states * ours.steps) as f64 / ours.seconds;
         let mut forms = Vec::new();
         for (form, result) in &python.forms {
-            let disagreement =
-                check_agreement(&model, &context, &result.trajectories, result.steps)
-                    .with_context(|| {
+            let disagreement = if form == BISECTION {
+                step_disagreement(&model, &context, &result.trajectories, result.steps)?
+            } else {
+                check_agreement(&model, &context, &result.trajectories, result.steps).with_context(
+                    || {
                         format!(
                             "{} with {} states: the {form} PyTorch rollouts are not ours",
                             size.key, case.states
                         )
-                    })?;
+                    },
+                )?
+            };
             let rate = (result.states_run * result.steps) as f64 / result.seconds;
             forms.push(FormReport {
                 form: form.clone(),
@@ -473,6 +495,27 @@ pub fn check_agreement(
     theirs: &[f32],
     steps: usize,
 ) -> Result<Disagreement> {
+    let found = step_disagreement(model, context, theirs, steps)?;
+    ensure!(
+        found.states_apart <= STATES_APART,
+        "{:.1}% of the states differ by more than {AGREEMENT:.0e} of the largest coordinate \
+         (up to {:.2e}), more than the {:.0}% that halvings decided the other way by rounding \
+         explain: the two do not compute the same certified step",
+        100.0 * found.states_apart,
+        found.largest,
+        100.0 * STATES_APART
+    );
+    Ok(found)
+}
+
+/// [`trajectory_disagreement`] of our certified step from every state of `theirs` and their
+/// next state.
+fn step_disagreement(
+    model: &CertifiedModel<'_>,
+    context: &EncodedContext,
+    theirs: &[f32],
+    steps: usize,
+) -> Result<Disagreement> {
     let d = model.dim();
     let len = (steps + 1) * d;
     ensure!(
@@ -486,17 +529,7 @@ pub fn check_agreement(
         let next = model.gamma(context, &trajectory[..steps * d])?.next_states;
         mine[d..].copy_from_slice(&next);
     }
-    let found = trajectory_disagreement(&ours, steps, theirs, steps, d)?;
-    ensure!(
-        found.states_apart <= STATES_APART,
-        "{:.1}% of the states differ by more than {AGREEMENT:.0e} of the largest coordinate \
-         (up to {:.2e}), more than the {:.0}% that halvings decided the other way by rounding \
-         explain: the two do not compute the same certified step",
-        100.0 * found.states_apart,
-        found.largest,
-        100.0 * STATES_APART
-    );
-    Ok(found)
+    trajectory_disagreement(&ours, steps, theirs, steps, d)
 }
 
 /// The tables: a row per case, ours and each PyTorch form in state-steps per second.
@@ -510,7 +543,7 @@ fn render(report: &Report) -> String {
     );
     for size in &report.sizes {
         out += &format!(
-            "\n{} ({}, {}, {}), context {}\n\n| states | steps | ours | plain (states x steps) | cached (states x steps) | ours / plain | ours / cached | states apart |\n|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+            "\n{} ({}, {}, {}), context {}\n\n| states | steps | ours | plain (states x steps) | cached (states x steps) | cached, bisection | ours / plain | ours / cached | ours / bisection | states apart |\n|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
             size.size, size.d_model, size.n_layer, size.n_head, size.context
         );
         for case in &size.cases {
@@ -522,20 +555,24 @@ fn render(report: &Report) -> String {
             };
             let ratio =
                 |f: Option<&FormReport>| f.map_or("-".into(), |f| format!("{:.2}x", f.speedup));
+            // Over the forms checked against ours (the bisection's points are others).
             let worst = case
                 .forms
                 .iter()
+                .filter(|f| f.form != BISECTION)
                 .map(|f| f.disagreement.states_apart)
                 .fold(0.0, f64::max);
             out += &format!(
-                "| {} | {} | {:.0} | {} | {} | {} | {} | {:.1}% |\n",
+                "| {} | {} | {:.0} | {} | {} | {} | {} | {} | {} | {:.1}% |\n",
                 case.states,
                 case.steps,
                 case.ours_rate,
                 cell(form("plain")),
                 cell(form("cached")),
+                cell(form(BISECTION)),
                 ratio(form("plain")),
                 ratio(form("cached")),
+                ratio(form(BISECTION)),
                 100.0 * worst,
             );
         }
