@@ -319,7 +319,7 @@ pub(crate) fn write_setup(
         margin: config.margin,
         tolerance: config.tolerance,
         max_iterations: config.max_iterations,
-        halvings: halvings(&config),
+        halvings: config.bisection_steps(),
         itp_kappa1: ITP_KAPPA1,
         itp_n0: ITP_N0,
         cases: cases
@@ -334,11 +334,6 @@ pub(crate) fn write_setup(
     let path = dir.join(format!("{key}-rollout.json"));
     std::fs::write(&path, serde_json::to_vec(&setup)?)
         .with_context(|| format!("cannot write {}", path.display()))
-}
-
-/// The halvings of a bisection from `[0, 1]` (`lilad_certify`'s rule).
-fn halvings(config: &CertifyConfig) -> usize {
-    ((1.0 / config.tolerance).log2().ceil() as usize).min(config.max_iterations)
 }
 
 /// Runs the script on the setups `keys` in `dir` in `forms` and parses what it prints.

@@ -204,6 +204,13 @@ impl CertifyConfig {
         Ok(())
     }
 
+    /// The evaluations bisection from `[0, 1]` takes to the tolerance,
+    /// `ceil(log2(1 / tolerance))` capped at `max_iterations`: the paper's search, and the
+    /// count the search's bound is one beyond.
+    pub fn bisection_steps(&self) -> usize {
+        self.steps_for(1.0)
+    }
+
     /// Bisection steps a bracket of width `width` needs to reach the tolerance (capped).
     fn steps_for(&self, width: f64) -> usize {
         ((width / self.tolerance).log2().ceil().max(0.0) as usize).min(self.max_iterations)

@@ -124,6 +124,13 @@ proptest! {
     }
 }
 
+/// `V(g p | C)` of one state `p` queried alone, `g` cast to `f32` before it scales `p`, as the
+/// search scales a prediction.
+fn v_at(model: &CertifiedModel<'_>, ctx: &EncodedContext, p: &[f32], g: f64) -> f64 {
+    let scaled: Vec<f32> = p.iter().map(|&v| g as f32 * v).collect();
+    f64::from(model.lyapunov_values(ctx, &scaled).unwrap()[0])
+}
+
 /// The paper's bisection of `H(g) = V(g p) - t` from `[0, 1]`, written out here on
 /// [`CertifiedModel::lyapunov_values`]: `halvings` midpoints, the lower end returned.
 fn bisection(
@@ -136,9 +143,8 @@ fn bisection(
     let (mut lo, mut hi) = (0.0f64, 1.0f64);
     for _ in 0..halvings {
         let mid = 0.5 * (lo + hi);
-        let scaled: Vec<f32> = p.iter().map(|&v| mid as f32 * v).collect();
-        let v = model.lyapunov_values(ctx, &scaled).unwrap()[0];
-        if v.is_finite() && f64::from(v) < t {
+        let v = v_at(model, ctx, p, mid);
+        if v.is_finite() && v < t {
             lo = mid;
         } else {
             hi = mid;
@@ -173,10 +179,7 @@ proptest! {
         for i in (0..12).filter(|&i| batch.attenuated[i] && !batch.fallback[i]) {
             let p = &batch.prediction[i * D..(i + 1) * D];
             let t = model.target(batch.v_state[i]);
-            let at = |gamma: f64| {
-                let scaled: Vec<f32> = p.iter().map(|&v| gamma as f32 * v).collect();
-                f64::from(model.lyapunov_values(&ctx, &scaled).unwrap()[0])
-            };
+            let at = |gamma: f64| v_at(&model, &ctx, p, gamma);
             let ours = at(batch.gamma[i]);
             prop_assert!(ours < t, "state {i}: V(gamma G(x)) = {ours} >= t(x) = {t}");
             let gap = t - f64::from(batch.v_next[i]);
@@ -243,13 +246,7 @@ fn gamma_is_one_exactly_where_there_is_no_violation_and_the_bracket_is_tight() {
                     "bracket [{lo}, {hi}], t - V(lo G(x)) = {gap}"
                 );
                 // H(lo) < 0 <= H(hi), evaluated afresh.
-                let at = |g: f64| -> f64 {
-                    let p: Vec<f32> = prediction[i * D..(i + 1) * D]
-                        .iter()
-                        .map(|&v| g as f32 * v)
-                        .collect();
-                    model.lyapunov_values(&ctx, &p).unwrap()[0] as f64
-                };
+                let at = |g: f64| v_at(&model, &ctx, &prediction[i * D..(i + 1) * D], g);
                 assert!(at(lo) < target(i) * (1.0 + 1e-5), "H(lo) >= 0 at state {i}");
                 assert!(at(hi) >= target(i) * (1.0 - 1e-5), "H(hi) < 0 at state {i}");
             }
