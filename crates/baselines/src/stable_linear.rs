@@ -270,12 +270,70 @@ fn spectral_norm(a: &Mat<f64>) -> f64 {
 }
 
 /// The nearest matrix with `|A|_2 <= r` in Frobenius norm: singular values clipped at `r`.
+///
+/// `P(i, j) = sum_k (u(i, k) s_k) v(j, k)`, each sum taken over `k = 0..d` in order, so the
+/// result is that of the plain triple loop bit for bit; the loop runs over `j` innermost, on
+/// contiguous copies, where it vectorises (this is most of a constrained fit's time).
 fn project(a: &Mat<f64>, r: f64) -> Mat<f64> {
     let svd = a.svd().expect("SVD of a finite matrix");
     let (u, v) = (svd.U(), svd.V());
     let s: Vec<f64> = svd.S().column_vector().iter().map(|&s| s.min(r)).collect();
     let d = a.nrows();
-    Mat::<f64>::from_fn(d, d, |i, j| {
-        (0..d).map(|k| u[(i, k)] * s[k] * v[(j, k)]).sum()
-    })
+    // `v_cols[k d + j] = v(j, k)`: column `k` of `V`.
+    let v_cols: Vec<f64> = (0..d)
+        .flat_map(|k| (0..d).map(move |j| v[(j, k)]))
+        .collect();
+    let mut rows = vec![0.0f64; d * d];
+    for (i, row) in rows.chunks_exact_mut(d).enumerate() {
+        for (k, v_col) in v_cols.chunks_exact(d).enumerate() {
+            let us = u[(i, k)] * s[k];
+            if k == 0 {
+                // The first term as it is: a sum that starts from `-0.0`, as `Iterator::sum`'s.
+                row.iter_mut().zip(v_col).for_each(|(p, &v)| *p = us * v);
+            } else {
+                row.iter_mut().zip(v_col).for_each(|(p, &v)| *p += us * v);
+            }
+        }
+    }
+    Mat::<f64>::from_fn(d, d, |i, j| rows[i * d + j])
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    use super::*;
+
+    /// The clipped reconstruction written as the formula reads, the sums over `k` in order.
+    fn project_reference(a: &Mat<f64>, r: f64) -> Mat<f64> {
+        let svd = a.svd().unwrap();
+        let (u, v) = (svd.U(), svd.V());
+        let s: Vec<f64> = svd.S().column_vector().iter().map(|&s| s.min(r)).collect();
+        let d = a.nrows();
+        Mat::<f64>::from_fn(d, d, |i, j| {
+            (0..d).map(|k| u[(i, k)] * s[k] * v[(j, k)]).sum()
+        })
+    }
+
+    #[test]
+    fn the_projection_is_the_formula_bit_for_bit_and_inside_the_ball() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for d in [1, 2, 3, 7, 16, 33] {
+            let a = Mat::<f64>::from_fn(d, d, |_, _| rng.random_range(-2.0..2.0));
+            for r in [0.01, 0.5, 0.99, 1e3] {
+                let (got, want) = (project(&a, r), project_reference(&a, r));
+                for i in 0..d {
+                    for j in 0..d {
+                        assert_eq!(
+                            got[(i, j)].to_bits(),
+                            want[(i, j)].to_bits(),
+                            "d {d}, r {r}"
+                        );
+                    }
+                }
+                assert!(spectral_norm(&got) <= r * (1.0 + 1e-12), "d {d}, r {r}");
+            }
+        }
+    }
 }
