@@ -341,3 +341,37 @@ fn at_the_papers_size_a_state_has_the_same_g_and_v_in_any_batch() {
         );
     }
 }
+
+#[test]
+fn at_the_quick_size_every_batch_size_gives_each_state_the_same_g_and_v() {
+    // The quick profile's (d_model, n_layer, n_head) = (32, 2, 4), a context of 32 pairs:
+    // batches of every size up to 300, so some end in an attention block of one query
+    // (64 k + 1 states a chunk) and some are cut into chunks of odd sizes.
+    let device = BackendKind::Flex.device();
+    let quick = |output_dim| {
+        InContextTransformerConfig::new(D, output_dim)
+            .with_d_model(32)
+            .with_n_layer(2)
+            .with_n_head(4)
+            .with_max_context(32)
+    };
+    let g = quick(D).init_seeded(4, &device);
+    let v = LyapunovConfig::new(quick(1)).init_seeded(4, &device);
+    let model = CertifiedModel::new(&g, &v, BETA, CertifyConfig::default()).unwrap();
+    let (cx, cy) = context(3, 32);
+    let ctx = model.encode(&cx, &cy).unwrap();
+    let n = 300;
+    let x = values(17, n * D, 0.1);
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    let (g_all, v_all) = (
+        bits(&model.predict(&ctx, &x).unwrap()),
+        bits(&model.lyapunov_values(&ctx, &x).unwrap()),
+    );
+    for size in 1..n {
+        let part = &x[..size * D];
+        let g_part = bits(&model.predict(&ctx, part).unwrap());
+        let v_part = bits(&model.lyapunov_values(&ctx, part).unwrap());
+        assert_eq!(g_part, g_all[..size * D], "G, a batch of {size}");
+        assert_eq!(v_part, v_all[..size], "V, a batch of {size}");
+    }
+}

@@ -247,6 +247,7 @@ pub(crate) fn forward(
     prefixes: &[usize],
     shape: AttentionShape,
 ) -> Vec<f32> {
+    let single_as_two = context_qkv.is_some();
     let context_qkv = context_qkv.unwrap_or(query_qkv);
     shape.check(query_qkv, context_qkv, prefixes);
     let (d, hd, queries) = (shape.d_model(), shape.head_dim, shape.queries);
@@ -256,6 +257,9 @@ pub(crate) fn forward(
         return out;
     }
     let context_rows = shape.context * row;
+    let run_block = |rows: &Rows<'_>, prefixes: &[usize], out: &mut [f32]| {
+        forward_block(rows, prefixes, shape.n_head, single_as_two, out)
+    };
     out.par_chunks_mut(queries * d)
         .enumerate()
         .for_each(|(b, out)| {
@@ -281,27 +285,57 @@ pub(crate) fn forward(
                         scale: (hd as f32).sqrt().recip(),
                     };
                     if rows.masked_keys_finite(prefixes) {
-                        Arch::new().dispatch(ForwardBlock {
-                            rows: &rows,
-                            prefixes,
-                            n_head: shape.n_head,
-                            out,
-                        });
+                        run_block(&rows, prefixes, out);
                         return;
                     }
                     // A key that some query of the block does not see is not finite, and a
                     // zero weight times it is NaN: each query on its own, over the keys it sees.
                     for (i, out) in out.chunks_mut(d).enumerate() {
-                        Arch::new().dispatch(ForwardBlock {
-                            rows: &rows.one_query(i, prefixes[i]),
-                            prefixes: &prefixes[i..=i],
-                            n_head: shape.n_head,
-                            out,
-                        });
+                        run_block(&rows.one_query(i, prefixes[i]), &prefixes[i..=i], out);
                     }
                 });
         });
     out
+}
+
+/// [`ForwardBlock`], with a block of one query run as two copies of it where `single_as_two`
+/// (queries against a context), keeping the first's output.
+///
+/// Why: faer computes a product of one row on its vector path, whose sums run in another
+/// order than those of a product of several rows, so the last query of a batch of `64 k + 1`
+/// (a block of its own) would differ in the last bits from the same query in any other batch;
+/// a state's `G` and `V` are meant to be the same bit for bit in any batch (lilad-certify's
+/// tests). Causal self-attention (training) keeps the one-row product: its values are the
+/// ones every trained model was trained with.
+fn forward_block(
+    rows: &Rows<'_>,
+    prefixes: &[usize],
+    n_head: usize,
+    single_as_two: bool,
+    out: &mut [f32],
+) {
+    if !(single_as_two && rows.queries == 1) {
+        Arch::new().dispatch(ForwardBlock {
+            rows,
+            prefixes,
+            n_head,
+            out,
+        });
+        return;
+    }
+    let query = rows.query.repeat(2);
+    let mut two = vec![0.0f32; 2 * out.len()];
+    Arch::new().dispatch(ForwardBlock {
+        rows: &Rows {
+            query: &query,
+            queries: 2,
+            ..*rows
+        },
+        prefixes: &[prefixes[0]; 2],
+        n_head,
+        out: &mut two,
+    });
+    out.copy_from_slice(&two[..out.len()]);
 }
 
 simd_kernel! {
@@ -650,6 +684,46 @@ mod tests {
         let expected = reference(&qkv, &qkv, &prefixes, causal);
         for (o, e) in out.iter().zip(&expected) {
             assert!((*o as f64 - e).abs() < 1e-6, "{o} against {e}");
+        }
+    }
+
+    /// A query against a context has the same output, bit for bit, as the lone query of the
+    /// last block of a batch of `64 k + 1` and inside a full block: the quick profile's sizes
+    /// (4 heads of 8, 64 context tokens), where faer's one-row product sums in another order.
+    #[test]
+    fn a_query_alone_in_its_block_is_the_query_in_any_block() {
+        let s = |queries| AttentionShape {
+            batch: 1,
+            queries,
+            context: 64,
+            n_head: 4,
+            head_dim: 8,
+        };
+        let row = 3 * 32;
+        let context_qkv = values(64 * row, 11);
+        for trial in 0..16 {
+            let queries = QUERY_BLOCK + 1;
+            let query_qkv = values(queries * row, 100 + trial);
+            let lone = forward(
+                &query_qkv,
+                Some(&context_qkv),
+                &[64; QUERY_BLOCK + 1],
+                s(queries),
+            );
+            // The same last query at the end of a full block of 64.
+            let within = &query_qkv[row..];
+            let full = forward(
+                within,
+                Some(&context_qkv),
+                &[64; QUERY_BLOCK],
+                s(QUERY_BLOCK),
+            );
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(
+                bits(&lone[QUERY_BLOCK * 32..]),
+                bits(&full[(QUERY_BLOCK - 1) * 32..]),
+                "trial {trial}"
+            );
         }
     }
 
