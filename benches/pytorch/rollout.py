@@ -6,8 +6,9 @@ V = sigma(c tanh(Vraw(x)) - c tanh(Vraw(0))) + eps |x|^2, sigma the smoothed ReL
 certified step as crates/certify/src/gamma.rs: the target t(x) = max(beta (1 - margin) V(x), B)
 - 2 r in float64 (r = 8 c eps_f32 the resolution of V, B = 4 r the band), the search for gamma
 with H(lo) < 0 <= H(hi) kept at every evaluation, g cast to float32 before it scales G(x), the
-step to the origin where G(x) or V is not finite, and V evaluated afresh at every state of the
-finished trajectories for the certificate (V(x_{k+1}) <= max(beta V(x_k), B)). The search is
+step to the origin where G(x) or V is not finite, V at a step's states the previous step's V at
+its next states, and the certificate (V(x_{k+1}) <= max(beta V(x_k), B)) checked on the values
+the steps computed (lilad's default; --reevaluate evaluates V afresh at every state). The search is
 lilad's, ITP's points; the cached form also runs with the paper's bisection, a fixed number of
 halvings (form cached-bisection), which finds another point of a bracket as narrow. The forms:
 
@@ -164,13 +165,15 @@ def bisection(models, p, t, setup, form):
     torch = models.torch
     lo = torch.zeros(t.shape[0], dtype=torch.float64)
     hi = torch.ones(t.shape[0], dtype=torch.float64)
+    v_lo = torch.zeros(t.shape[0], dtype=torch.float32)
     for _ in range(setup["halvings"]):
         mid = 0.5 * (lo + hi)
         v = models.lyapunov(mid.float()[:, None] * p, form)
         below = torch.isfinite(v) & (v.double() < t)
         lo = torch.where(below, mid, lo)
+        v_lo = torch.where(below, v, v_lo)
         hi = torch.where(below, hi, mid)
-    return lo
+    return lo, v_lo
 
 
 def itp(models, p, t, v_full, setup, form):
@@ -178,7 +181,7 @@ def itp(models, p, t, v_full, setup, form):
     points (regula falsi, truncated towards the midpoint, projected), each narrowing the
     bracket by the sign of H; a state leaves when its bracket is within the tolerance, V at its
     lower end is within the tolerance of the target relative to it, or its evaluations are
-    spent. Only the states still searching are queried."""
+    spent. Only the states still searching are queried. Returns (gamma, V(gamma G(x)))."""
     torch = models.torch
     tol, n0, kappa = setup["tolerance"], setup["itp_n0"], setup["itp_kappa1"]
     n = t.shape[0]
@@ -191,7 +194,7 @@ def itp(models, p, t, v_full, setup, form):
     while True:
         active = ((hi - lo > tol) & (t - v_lo > tol * t) & (done_after < steps)).nonzero()[:, 0]
         if active.numel() == 0:
-            return lo
+            return lo, v_lo.float()
         a_lo, a_hi, f_lo = lo[active], hi[active], v_lo[active] - t[active]
         f_hi = torch.where(torch.isfinite(v_hi[active]), v_hi[active] - t[active],
                            torch.full_like(a_lo, float("inf")))
@@ -215,44 +218,53 @@ def itp(models, p, t, v_full, setup, form):
         done_after[active] += 1
 
 
-def certified_step(models, states, form, search):
-    """One certified step of every state: (next states, gamma float64)."""
+def certified_step(models, states, v_state, form, search):
+    """One certified step of every state, V at them given (None: queried):
+    (next states, gamma float64, V at the states, V at the next states)."""
     torch = models.torch
     setup = models.setup
     prediction = models.query(models.g, states, form)
-    v_state = models.lyapunov(states, form)
+    if v_state is None:
+        v_state = models.lyapunov(states, form)
     v_full = models.lyapunov(prediction, form)
     target = targets(setup, v_state)
     finite = torch.isfinite(prediction).all(1) & torch.isfinite(v_state) & torch.isfinite(v_full)
     gamma = torch.ones(states.shape[0], dtype=torch.float64)
     gamma[~finite] = 0.0
+    v_next = torch.where(finite, v_full, 0.0)
     todo = (finite & (v_full.double() >= target)).nonzero()[:, 0]
     if todo.numel() > 0:
         p, t = prediction[todo], target[todo]
         if search == "itp":
-            gamma[todo] = itp(models, p, t, v_full[todo], setup, form)
+            gamma[todo], v_next[todo] = itp(models, p, t, v_full[todo], setup, form)
         else:
-            gamma[todo] = bisection(models, p, t, setup, form)
+            gamma[todo], v_next[todo] = bisection(models, p, t, setup, form)
     # Exactly the origin where G(x) or V is not finite (0 * inf would be NaN).
     next_states = torch.where(finite[:, None], prediction * gamma.float()[:, None], 0.0)
-    return next_states, gamma
+    return next_states, gamma, v_state, v_next
 
 
-def rollout(models, x0, steps, form, search, budget):
+def rollout(models, x0, steps, form, search, budget, reevaluate):
     """Certified rollouts of x0 [n, d]: (trajectories [n, k + 1, d], gammas [n, k], k, s)."""
     torch = models.torch
     start = time.perf_counter()
-    states, trajectory, gammas = x0, [x0], []
+    states, trajectory, gammas, v, values = x0, [x0], [], None, []
     for _ in range(steps):
-        states, gamma = certified_step(models, states, form, search)
+        states, gamma, v_state, v = certified_step(models, states, v, form, search)
+        values += [v_state, v] if not values else [v]
         trajectory.append(states)
         gammas.append(gamma)
         if time.perf_counter() - start > budget:
             break
     trajectories = torch.stack(trajectory, dim=1)
-    # The certificate: V afresh at every state, the decrease checked at every step.
+    # The certificate: the decrease checked at every step, on V as the steps computed it, or
+    # on V afresh at every state.
     n, k1, d = trajectories.shape
-    values = models.lyapunov(trajectories.reshape(n * k1, d), form).reshape(n, k1).double()
+    if reevaluate:
+        values = models.lyapunov(trajectories.reshape(n * k1, d), form).reshape(n, k1)
+    else:
+        values = torch.stack(values, dim=1)
+    values = values.double()
     band = 4.0 * resolution(models.setup)
     decrease = values[:, 1:] <= (models.setup["beta"] * values[:, :-1]).clamp_min(band)
     decrease &= torch.isfinite(values).all(1, keepdim=True)
@@ -273,7 +285,7 @@ def run_case(torch, models, case, args):
         query, search = ("cached", "bisection") if form == "cached-bisection" else (form, "itp")
         with torch.no_grad():
             trajectories, gammas, steps, seconds, held = rollout(
-                models, x0, case["steps"], query, search, args.budget
+                models, x0, case["steps"], query, search, args.budget, args.reevaluate
             )
         rate = n * steps / seconds
         print(
@@ -310,6 +322,11 @@ def parse_args(argv):
     )
     parser.add_argument(
         "--plain-states", type=int, default=256, help="states the plain form rolls out at most"
+    )
+    parser.add_argument(
+        "--reevaluate",
+        action="store_true",
+        help="the certificate on V afresh at every state (lilad's CertifyConfig::reevaluate)",
     )
     args = parser.parse_args(argv)
     args.sizes = [key.strip() for key in args.sizes.split(",") if key.strip()]

@@ -15,7 +15,9 @@
 //! number for every form (a PyTorch form that passes the budget stops after the step that
 //! passed it and reports its steps; the plain form, whose cost grows linearly with the states
 //! past one batch of queries, rolls out a case's first 256). Each rate is certified
-//! state-steps per second, the certificate's fresh evaluation of `V` included. Before a time is
+//! state-steps per second, the certificate included: both sides check it on the values of `V`
+//! the steps computed, and both query `V` at a step's states only at the first step (after it,
+//! they are the previous step's `V` at its next states). Before a time is
 //! reported the first trajectories of the forms with our search are checked against ours
 //! ([`check_agreement`]); the bisection's are another point of each bracket, so only how far
 //! they lie from ours is reported.

@@ -160,6 +160,13 @@ pub struct CertifyConfig {
     /// on those values (the `f32` one is kept beside it).
     #[serde(default)]
     pub recheck: Precision,
+    /// Whether a rollout's `f32` certificate re-evaluates `V` at every state, in one batched
+    /// query, instead of checking the values the steps computed there. On the CPU backends the
+    /// two are the same bits (a state's `V` does not depend on its batch; tested), so this
+    /// checks the bookkeeping between the search and the trajectory, at the cost of one more
+    /// query of `V` a state.
+    #[serde(default)]
+    pub reevaluate: bool,
 }
 
 impl Default for CertifyConfig {
@@ -170,6 +177,7 @@ impl Default for CertifyConfig {
             margin: 1e-4,
             mode: GammaMode::Bisection,
             recheck: Precision::F32,
+            reevaluate: false,
         }
     }
 }

@@ -6,9 +6,9 @@
 //! attenuating, the batched search for `gamma`, against the same encoded context. `V` at a
 //! step's states is the previous step's `V` at its next states, not queried twice.
 //!
-//! The [`Certificate`] does not trust the search: it evaluates `V` afresh at every state of
-//! the finished trajectory (one batched query) and checks the guarantee the search aims at,
-//! with `B` the band ([`CertifiedModel::band`]):
+//! The [`Certificate`] does not trust the search's verdicts: it takes `V` at every state of
+//! the finished trajectory and checks the guarantee the search aims at, with `B` the band
+//! ([`CertifiedModel::band`]):
 //! - every `V(x_k | C)` is finite (a rollout whose `V(x_0)` overflowed proves nothing);
 //! - `V(x_{k+1}) <= max(beta V(x_k), B)` at every step: `V(x_{k+1}) / V(x_k) <= beta` at every
 //!   step that ends outside the band, so [`Certificate::max_ratio`], taken over those steps,
@@ -20,6 +20,14 @@
 //! to the band `{V <= B}` and no exit from it; with `V >= eps |x|^2` the third follows, and
 //! it is checked on its own. With [`Precision::F64`] the same checks run on `V`
 //! re-evaluated in `f64` and the verdict rests on those values.
+//!
+//! The `f32` values are those the steps computed at exactly these states: `V(x_0)` of the
+//! first step, then `V(gamma G(x_k))` of each search. On the CPU backends a state's `V` is the
+//! same bit for bit in any batch, so these are `V` evaluated afresh at the states (tested); on
+//! any backend they are the values the search's target was met on, and the target's margin
+//! covers another evaluation of `V`. [`CertifyConfig::reevaluate`](crate::CertifyConfig::reevaluate)
+//! evaluates them afresh instead (one batched query): a check of the bookkeeping between the
+//! search and the trajectory, at the cost of one more query of `V` a state.
 
 use serde::Serialize;
 
@@ -147,7 +155,7 @@ pub struct CertifiedRollout {
     pub gamma: Vec<f64>,
     /// Whether step `k` was attenuated.
     pub attenuated: Vec<bool>,
-    /// `V(x_k | C)`, evaluated afresh for the certificate.
+    /// `V(x_k | C)` in `f32`, the values the `f32` certificate checks.
     pub lyapunov: Vec<f32>,
     /// `V(x_k | C)` re-evaluated in `f64` ([`Precision::F64`]).
     pub lyapunov_f64: Option<Vec<f64>>,
@@ -194,6 +202,8 @@ impl CertifiedModel<'_> {
         let mut gammas = vec![Vec::with_capacity(steps); s];
         let mut attenuated = vec![Vec::with_capacity(steps); s];
         let mut fallbacks = vec![0usize; s];
+        // `V` at each state of each trajectory, as the steps evaluated it.
+        let mut searched = vec![Vec::with_capacity(steps + 1); s];
         let mut current = initial_states.to_vec();
         // `V` at the current states, as the last step's search evaluated it.
         let mut v_current: Option<Vec<f32>> = None;
@@ -204,13 +214,21 @@ impl CertifiedModel<'_> {
                 gammas[r].push(batch.gamma[r]);
                 attenuated[r].push(batch.gamma[r] < 1.0);
                 fallbacks[r] += batch.fallback[r] as usize;
+                if searched[r].is_empty() {
+                    searched[r].push(batch.v_state[r]);
+                }
+                searched[r].push(batch.v_next[r]);
             }
             current = batch.next_states;
             v_current = Some(batch.v_next);
         }
-        // V afresh at every state of every trajectory, in chunks of queries on the pool.
         let all_states = trajectories.concat();
-        let lyapunov = self.lyapunov_values(context, &all_states)?;
+        let lyapunov = if self.config.reevaluate || steps == 0 {
+            // V afresh at every state of every trajectory, in chunks of queries on the pool.
+            self.lyapunov_values(context, &all_states)?
+        } else {
+            searched.concat()
+        };
         let lyapunov_f64 = self.lyapunov_values_f64(context, &all_states)?;
         let per_rollout = steps + 1;
         Ok(trajectories

@@ -280,7 +280,8 @@ proptest! {
     #![proptest_config(ProptestConfig::with_cases(16))]
 
     /// Whatever the weights, the states and the chunk, every rollout of a batch carries a
-    /// certificate that holds and that an independent re-check of its trajectory confirms.
+    /// certificate that holds, that an independent re-check of its trajectory confirms, and
+    /// that re-evaluating `V` at every state (`reevaluate`) gives bit for bit.
     #[test]
     fn every_certificate_of_a_batch_holds_for_any_weights(
         seed in any::<u64>(),
@@ -295,7 +296,14 @@ proptest! {
         let x0 = values(seed ^ 9, states * D, scale);
         let (rollouts, _) = in_chunks(&model, &ctx, &x0, 15, chunk);
         prop_assert_eq!(rollouts.len(), states);
+        let reevaluating = CertifyConfig { reevaluate: true, ..CertifyConfig::default() };
+        let fresh = CertifiedModel::new(&g, &v, BETA, reevaluating)
+            .unwrap()
+            .rollout(&ctx, &x0, 15)
+            .unwrap();
         for (i, rollout) in rollouts.iter().enumerate() {
+            // The certificate on the values the steps computed is the one on `V` afresh.
+            prop_assert!(common::same_bits(rollout, &fresh[i]), "state {}", i);
             prop_assert!(rollout.certificate.holds(), "state {}: {:?}", i, rollout.certificate);
             prop_assert_eq!(&rollout.states[..D], &x0[i * D..(i + 1) * D]);
             prop_assert!(model.certify_trajectory(&ctx, &rollout.states).unwrap().holds());

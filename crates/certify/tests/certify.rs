@@ -356,6 +356,18 @@ fn a_rollout_whose_v_overflows_at_x0_is_not_certified() {
     let x0 = [3e30, -3e30, 1e30];
     assert!(model.lyapunov_values(&ctx, &x0).unwrap()[0].is_infinite());
     let rollout = model.rollout(&ctx, &x0, 5).unwrap().remove(0);
+    // The values the steps computed (an infinite V(x_0), then the fallback's origin) are
+    // V afresh.
+    let reevaluating = CertifyConfig {
+        reevaluate: true,
+        ..CertifyConfig::default()
+    };
+    let fresh = CertifiedModel::new(&g, &v, BETA, reevaluating).unwrap();
+    let fresh = fresh.rollout(&ctx, &x0, 5).unwrap().remove(0);
+    assert!(
+        common::same_bits(&rollout, &fresh),
+        "{rollout:?}\n{fresh:?}"
+    );
     let c = &rollout.certificate;
     assert!(
         !c.holds() && !c.decrease_holds && !c.exponential_bound_holds,

@@ -91,7 +91,17 @@ proptest! {
         let ctx = model.encode(&cx, &cy).unwrap();
         let x0 = values(seed ^ 6, 4 * D, 10f64.powf(exponent) as f32);
         let (band, eps) = (model.band(), v.warp().eps);
-        for rollout in model.rollout(&ctx, &x0, 20).unwrap() {
+        let rollouts = model.rollout(&ctx, &x0, 20).unwrap();
+        // The f32 values the steps computed are `V` afresh at those states, bit for bit.
+        let fresh = CertifiedModel::new(&g, &v, BETA, CertifyConfig { reevaluate: true, ..recheck() })
+            .unwrap()
+            .rollout(&ctx, &x0, 20)
+            .unwrap();
+        for (ours, fresh) in rollouts.iter().zip(&fresh) {
+            prop_assert!(common::same_bits(ours, fresh), "{:?}\n{:?}", ours, fresh);
+            prop_assert_eq!(&ours.f32_certificate, &fresh.f32_certificate);
+        }
+        for rollout in rollouts {
             let c32 = rollout.f32_certificate.as_ref().unwrap();
             let c64 = &rollout.certificate;
             prop_assert_eq!(c64.precision, Precision::F64);

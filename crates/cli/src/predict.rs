@@ -82,6 +82,11 @@ pub struct Args {
     /// beside it).
     #[arg(long, default_value = "f32", value_parser = crate::util::parse_precision)]
     recheck: lilad_certify::Precision,
+    /// Re-evaluate `V` at every state for the f32 certificate instead of checking the values
+    /// the steps computed there (the same bits: this checks the bookkeeping, at the cost of
+    /// one more query of `V` a state).
+    #[arg(long)]
+    reevaluate: bool,
     /// Backend: ndarray, flex or wgpu (when built with it).
     #[arg(long, default_value_t = BackendKind::default())]
     backend: BackendKind,
@@ -144,6 +149,7 @@ pub fn run(args: Args) -> Result<()> {
     let certify = CertifyConfig {
         mode: args.gamma_mode,
         recheck: args.recheck,
+        reevaluate: args.reevaluate,
         ..CertifyConfig::default()
     };
     let method = InContextMethod::new(&model, name, certify).in_recorded_coordinates();

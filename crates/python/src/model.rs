@@ -108,15 +108,17 @@ impl Model {
     }
 
     /// The model adapted to `context` `[N, 2 d]` (pairs `x, f(x)` a row, in recorded
-    /// coordinates), `lilad predict`'s gamma search and precision. Returns the adapted model
-    /// and the notes `lilad predict` prints (a context cut to `max_context`, a shift).
-    #[pyo3(signature = (context, gamma_mode="bisection", recheck="f32"))]
+    /// coordinates), `lilad predict`'s gamma search, precision and `--reevaluate`. Returns the
+    /// adapted model and the notes `lilad predict` prints (a context cut to `max_context`, a
+    /// shift).
+    #[pyo3(signature = (context, gamma_mode="bisection", recheck="f32", reevaluate=false))]
     fn adapt(
         &self,
         py: Python<'_>,
         context: &Bound<'_, PyAny>,
         gamma_mode: &str,
         recheck: &str,
+        reevaluate: bool,
     ) -> PyResult<(Adapted, Vec<String>)> {
         let d = self.model.dim();
         let (_, values) = arrays::matrix(
@@ -148,6 +150,7 @@ impl Model {
             certify: CertifyConfig {
                 mode,
                 recheck,
+                reevaluate,
                 ..CertifyConfig::default()
             },
         };

@@ -67,6 +67,16 @@ def test_batch_equals_x0_file(which: str, sp_lilad: Path, shifted_lilad: Path, t
         assert prediction.gamma is not None and prediction.V is not None
         assert same_bits(prediction.gamma, np.load(tmp_path / "gamma.npy"))
         assert same_bits(prediction.V, np.load(tmp_path / "v.npy"))
+        # V afresh at every state: the same bits as the values the steps computed.
+        run_cli(
+            "predict", "--model", model_dir, "--context", tmp_path / "context.npy",
+            "--x0-file", tmp_path / "x0.npy", "--steps", str(STEPS), "--out", tmp_path / "fresh.npy",
+            "--lyapunov-out", tmp_path / "v-fresh.npy", "--reevaluate",
+        )
+        assert same_bits(prediction.V, np.load(tmp_path / "v-fresh.npy"))
+        fresh = model.adapt(context, reevaluate=True).predict(x0, STEPS)
+        assert same_bits(fresh.states, prediction.states) and same_bits(fresh.V, prediction.V)
+        assert fresh.certificates == prediction.certificates
         assert len(prediction.certificates) == 5
         summary_py = prediction.summary
         assert summary_py is not None

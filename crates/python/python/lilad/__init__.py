@@ -521,12 +521,15 @@ class Model:
         *,
         gamma_mode: str = "bisection",
         recheck: str = "f32",
+        reevaluate: bool = False,
     ) -> Adapted:
         """The model adapted to ``context`` ``[N, 2 d]``, one pair ``x, f(x)`` a row in
         recorded coordinates (``lilad predict --context``). ``gamma_mode`` is ``bisection``
         or ``largest-root[:K]``; ``recheck="f64"`` re-evaluates ``V`` in double precision
-        for the certificates."""
-        inner, notes = self._inner.adapt(_array(context), gamma_mode, recheck)
+        for the certificates; ``reevaluate=True`` checks the ``f32`` certificates on ``V``
+        evaluated afresh at every state instead of the values the steps computed there (the
+        same bits on the CPU; ``lilad predict --reevaluate``)."""
+        inner, notes = self._inner.adapt(_array(context), gamma_mode, recheck, reevaluate)
         return Adapted(self, inner, notes)
 
     def __repr__(self) -> str:

@@ -83,7 +83,11 @@ class Model:
     def path(self) -> str | None: ...
     def info_json(self) -> str: ...
     def adapt(
-        self, context: Any, gamma_mode: str = "bisection", recheck: str = "f32"
+        self,
+        context: Any,
+        gamma_mode: str = "bisection",
+        recheck: str = "f32",
+        reevaluate: bool = False,
     ) -> tuple[Adapted, list[str]]: ...
 
 class Adapted:
