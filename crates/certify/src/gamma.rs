@@ -42,10 +42,11 @@
 //! batched query of `V` against the cached context, of the states not yet done (no per-state
 //! loop over the model, no re-encoding of the prompt).
 //!
-//! A batch of more than [`GAMMA_CHUNK`] states is cut into chunks of that many, certified in
-//! parallel on the rayon pool: the CPU backends run an element-wise kernel on one thread per
-//! graph, so one batched query leaves the other cores idle between matrix products. The chunks
-//! do not depend on the number of threads, so neither do the results.
+//! A batch is cut into chunks of at most [`GAMMA_CHUNK`] states, and into one chunk a thread
+//! of the rayon pool where that leaves at least 64 states each, certified in parallel: the CPU
+//! backends run an element-wise kernel on one thread per graph, so one batched query leaves
+//! the other cores idle between matrix products. A state's results do not depend on the chunk
+//! it is in, so neither the chunks nor the number of threads change any value.
 //!
 //! # The largest root
 //!
@@ -69,8 +70,21 @@ use serde::{Deserialize, Serialize};
 use crate::error::CertifyError;
 
 /// The most states one batched query takes ([`CertifiedModel::gamma`], `predict`,
-/// `lyapunov_values`); larger batches are cut into chunks of this many, run in parallel.
+/// `lyapunov_values`); larger batches are cut into chunks of at most this many, run in
+/// parallel.
 pub const GAMMA_CHUNK: usize = 1024;
+
+/// The fewest states a chunk is cut to so that every thread of the pool has one.
+const MIN_CHUNK: usize = 64;
+
+/// States per chunk of a batch of `n`: as many as spread the batch over the pool's threads,
+/// within `[MIN_CHUNK, GAMMA_CHUNK]`. A state's results do not depend on the chunk it is in
+/// (see [`batched_queries`]), so this choice, the only one here that depends on the number of
+/// threads, changes no value.
+fn chunk_states(n: usize) -> usize {
+    n.div_ceil(rayon::current_num_threads().max(1))
+        .clamp(MIN_CHUNK, GAMMA_CHUNK)
+}
 
 /// How `gamma` is searched for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -514,15 +528,15 @@ impl<'a> CertifiedModel<'a> {
         if let Some(v) = v_state {
             assert_eq!(v.len(), n, "one known V a state");
         }
-        if n <= GAMMA_CHUNK {
+        let per_chunk = chunk_states(n);
+        if n <= per_chunk {
             return self.gamma_chunk(context, states, n, v_state);
         }
         let chunks = states
-            .par_chunks(GAMMA_CHUNK * d)
+            .par_chunks(per_chunk * d)
             .enumerate()
             .map(|(k, chunk)| {
-                let known =
-                    v_state.map(|v| &v[k * GAMMA_CHUNK..(k * GAMMA_CHUNK + chunk.len() / d)]);
+                let known = v_state.map(|v| &v[k * per_chunk..(k * per_chunk + chunk.len() / d)]);
                 self.gamma_chunk(context, chunk, chunk.len() / d, known)
             })
             .collect::<Result<Vec<_>, _>>()?;
@@ -851,13 +865,14 @@ pub(crate) fn batched_queries<E: Send>(
         out.truncate(n * outputs);
         Ok(out)
     };
+    let per_chunk = chunk_states(states.len() / d);
     if states.is_empty() {
         Ok(Vec::new())
-    } else if states.len() <= GAMMA_CHUNK * d {
+    } else if states.len() <= per_chunk * d {
         one(states)
     } else {
         Ok(states
-            .par_chunks(GAMMA_CHUNK * d)
+            .par_chunks(per_chunk * d)
             .map(one)
             .collect::<Result<Vec<_>, E>>()?
             .concat())

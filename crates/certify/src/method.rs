@@ -315,7 +315,8 @@ impl AdaptedInContext<'_> {
     }
 
     /// ICL's plain rollouts in the model's coordinates, `[steps + 1, d]` each: one query of
-    /// `G` per step and chunk of [`GAMMA_CHUNK`](crate::GAMMA_CHUNK) states, the chunks on the rayon pool.
+    /// `G` per step and chunk of at most [`GAMMA_CHUNK`](crate::GAMMA_CHUNK) states, the chunks on
+    /// the rayon pool.
     fn plain_rollouts(
         &self,
         cache: &ContextCache,

@@ -186,8 +186,8 @@ impl CertifiedModel<'_> {
     /// Certified rollouts of `steps` steps from initial states `[S, d]`, advanced together.
     ///
     /// Each rollout is the same, bit for bit, as that state rolled out alone: every step of a
-    /// batch is one query per chunk of [`GAMMA_CHUNK`](crate::GAMMA_CHUNK) states, and each state's result does
-    /// not depend on the others in its query.
+    /// batch is one query per chunk of at most [`GAMMA_CHUNK`](crate::GAMMA_CHUNK) states, and
+    /// each state's result does not depend on the others in its query.
     pub fn rollout(
         &self,
         context: &EncodedContext,
