@@ -586,7 +586,8 @@ fn a_batch_of_several_chunks_is_certified_chunk_by_chunk_whatever_the_threads() 
 fn a_rollout_is_its_steps_taken_one_at_a_time_with_v_queried_afresh() {
     // The rollout carries each step's V at the next states into the next step; taking the
     // steps one at a time with `gamma`, which queries V at the states itself, must give the
-    // same rollout bit for bit, and the certificate's fresh V must equal the search's.
+    // same rollout bit for bit, and the V the certificate checks must equal V queried afresh
+    // at each state (`v_state`) and the search's at the next (`v_next`).
     for seed in 0..4u64 {
         let (g, v) = paper_models(seed);
         let model = CertifiedModel::new(&g, &v, BETA, CertifyConfig::default()).unwrap();
