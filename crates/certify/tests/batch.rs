@@ -311,19 +311,30 @@ proptest! {
     }
 }
 
+/// The transformer's config at `(d_model, n_layer, n_head)` with a context of `context` pairs,
+/// for an output of the width given.
+fn sized(
+    d_model: usize,
+    n_layer: usize,
+    n_head: usize,
+    context: usize,
+) -> impl Fn(usize) -> InContextTransformerConfig {
+    move |output_dim| {
+        InContextTransformerConfig::new(D, output_dim)
+            .with_d_model(d_model)
+            .with_n_layer(n_layer)
+            .with_n_head(n_head)
+            .with_max_context(context)
+    }
+}
+
 #[test]
 fn at_the_papers_size_a_state_has_the_same_g_and_v_in_any_batch() {
     // The paper's (d_model, n_layer, n_head) = (128, 6, 4), context 128, V with a quadratic
     // part of rank 4: products past every block-size choice of gemm's (more than 64 rows,
     // depth up to 512).
     let device = BackendKind::Flex.device();
-    let paper = |output_dim| {
-        InContextTransformerConfig::new(D, output_dim)
-            .with_d_model(128)
-            .with_n_layer(6)
-            .with_n_head(4)
-            .with_max_context(128)
-    };
+    let paper = sized(128, 6, 4, 128);
     let g = paper(D).init_seeded(2, &device);
     let v = LyapunovConfig::with_quadratic(paper(1), 4).init_seeded(2, &device);
     let model = CertifiedModel::new(&g, &v, BETA, CertifyConfig::default()).unwrap();
@@ -356,13 +367,7 @@ fn at_the_quick_size_every_batch_size_gives_each_state_the_same_g_and_v() {
     // batches of every size up to 300, so some end in an attention block of one query
     // (64 k + 1 states a chunk) and some are cut into chunks of odd sizes.
     let device = BackendKind::Flex.device();
-    let quick = |output_dim| {
-        InContextTransformerConfig::new(D, output_dim)
-            .with_d_model(32)
-            .with_n_layer(2)
-            .with_n_head(4)
-            .with_max_context(32)
-    };
+    let quick = sized(32, 2, 4, 32);
     let g = quick(D).init_seeded(4, &device);
     let v = LyapunovConfig::new(quick(1)).init_seeded(4, &device);
     let model = CertifiedModel::new(&g, &v, BETA, CertifyConfig::default()).unwrap();
