@@ -175,10 +175,10 @@ pub struct CertifyConfig {
     #[serde(default)]
     pub recheck: Precision,
     /// Whether a rollout's `f32` certificate re-evaluates `V` at every state, in one batched
-    /// query, instead of checking the values the steps computed there. On the CPU backends the
-    /// two are the same bits (a state's `V` does not depend on its batch; tested), so this
-    /// checks the bookkeeping between the search and the trajectory, at the cost of one more
-    /// query of `V` a state.
+    /// query, instead of checking the values the steps computed there. On the flex backend
+    /// (the default) the two are the same bits (a state's `V` does not depend on its batch;
+    /// tested), so this checks the bookkeeping between the search and the trajectory, at the
+    /// cost of one more query of `V` a state.
     #[serde(default)]
     pub reevaluate: bool,
 }

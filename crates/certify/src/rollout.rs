@@ -22,12 +22,13 @@
 //! re-evaluated in `f64` and the verdict rests on those values.
 //!
 //! The `f32` values are those the steps computed at exactly these states: `V(x_0)` of the
-//! first step, then `V(gamma G(x_k))` of each search. On the CPU backends a state's `V` is the
-//! same bit for bit in any batch, so these are `V` evaluated afresh at the states (tested); on
-//! any backend they are the values the search's target was met on, and the target's margin
-//! covers another evaluation of `V`. [`CertifyConfig::reevaluate`](crate::CertifyConfig::reevaluate)
-//! evaluates them afresh instead (one batched query): a check of the bookkeeping between the
-//! search and the trajectory, at the cost of one more query of `V` a state.
+//! first step, then `V(gamma G(x_k))` of each search. On the flex backend (the default) a
+//! state's `V` is the same bit for bit in any batch, so these are `V` evaluated afresh at the
+//! states (tested); on any backend they are the values the search's target was met on, and
+//! the target's margin covers another evaluation of `V`.
+//! [`CertifyConfig::reevaluate`](crate::CertifyConfig::reevaluate) evaluates them afresh
+//! instead (one batched query): a check of the bookkeeping between the search and the
+//! trajectory, at the cost of one more query of `V` a state.
 
 use serde::Serialize;
 

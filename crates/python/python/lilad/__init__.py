@@ -528,7 +528,7 @@ class Model:
         or ``largest-root[:K]``; ``recheck="f64"`` re-evaluates ``V`` in double precision
         for the certificates; ``reevaluate=True`` checks the ``f32`` certificates on ``V``
         evaluated afresh at every state instead of the values the steps computed there (the
-        same bits on the CPU; ``lilad predict --reevaluate``)."""
+        same bits on the default flex backend; ``lilad predict --reevaluate``)."""
         inner, notes = self._inner.adapt(_array(context), gamma_mode, recheck, reevaluate)
         return Adapted(self, inner, notes)
 
