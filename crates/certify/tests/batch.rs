@@ -12,7 +12,7 @@ use lilad_tensor::BackendKind;
 use proptest::prelude::*;
 
 mod common;
-use common::values;
+use common::{bits, values};
 
 const D: usize = 2;
 const BETA: f64 = 0.9;
@@ -375,7 +375,6 @@ fn at_the_quick_size_every_batch_size_gives_each_state_the_same_g_and_v() {
     let ctx = model.encode(&cx, &cy).unwrap();
     let n = 300;
     let x = values(17, n * D, 0.1);
-    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     let (g_all, v_all) = (
         bits(&model.predict(&ctx, &x).unwrap()),
         bits(&model.lyapunov_values(&ctx, &x).unwrap()),

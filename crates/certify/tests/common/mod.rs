@@ -35,10 +35,15 @@ pub fn context(seed: u64, pairs: usize, dim: usize) -> (Vec<f32>, Vec<f32>) {
 /// Whether two rollouts are the same bit for bit: states, `gamma`, `V` and the certificate
 /// (compared through `Debug`, so that a NaN ratio equals itself).
 pub fn same_bits(a: &lilad_certify::CertifiedRollout, b: &lilad_certify::CertifiedRollout) -> bool {
-    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     let bits64 = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     bits(&a.states) == bits(&b.states)
         && bits64(&a.gamma) == bits64(&b.gamma)
         && bits(&a.lyapunov) == bits(&b.lyapunov)
         && format!("{:?}", a.certificate) == format!("{:?}", b.certificate)
+}
+
+/// The bits of each value, so that comparisons are exact (`-0.0` apart from `0.0`, NaN equal
+/// to itself).
+pub fn bits(values: &[f32]) -> Vec<u32> {
+    values.iter().map(|x| x.to_bits()).collect()
 }
